@@ -1,0 +1,193 @@
+"""The competitive K-layer learner of the paper (§II, eqs. 4-5) and its SARSA baselines.
+
+A learner owns K Q-tables over nested meshes: layer 1 sees the first ``layer_dims[0]``
+observation dimensions, layer k the first ``layer_dims[k-1]`` (each layer adds dimensions to the
+one before). The total value used for action choice *and* the TD target is
+
+    Q(s, a) = sum_k lam_k * Q_k[s_k, a] + b                                   (paper §III.A)
+
+and one shared on-policy TD error ``delta = r + gamma * Q(s', a') - Q(s, a)`` (``r - Q(s, a)`` at a
+terminal transition) updates every layer, ``Q_k[s_k, a] += alpha_k * delta`` (eqs. 4, 5).
+
+The paper's three systems are presets of that one learner (:func:`presets`): ``sarsa1`` has
+``alpha = lam = 0`` on every layer but the first, ``sarsa2`` on every layer but the last, and
+``proposed`` uses all layers. Because an inactive table stays exactly zero, ``proposed`` with
+``alpha_2 = 0`` computes bit for bit what ``sarsa1`` computes.
+
+Everything here is a single-run pure function; the trainer (:mod:`jaxattn.train`) vmaps them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from jaxattn.mesh import Mesh, cell_index
+
+Tables = tuple  # tuple of K float32 arrays, layer k shaped [layers.sizes[k], n_actions]
+
+
+@dataclass(frozen=True)
+class Layers:
+    """Static description of K nested layers over one observation mesh.
+
+    Attributes:
+      mesh: the mesh over every observation dimension the deepest layer uses.
+      dims: for each layer, how many leading observation dimensions it sees (strictly increasing,
+        the last equal to ``mesh.ndim``). The paper's system is ``dims=(2, 3)`` on the capture task:
+        layer 1 = (dx, dy), layer 2 = (dx, dy, ydot).
+      n_actions: number of discrete actions.
+    """
+
+    mesh: Mesh
+    dims: tuple[int, ...]
+    n_actions: int
+
+    def __post_init__(self):
+        if not self.dims or any(b <= a for a, b in zip(self.dims, self.dims[1:], strict=False)):
+            raise ValueError(f"layers: dims {self.dims} must be non-empty and strictly increasing")
+        if self.dims[0] < 1 or self.dims[-1] != self.mesh.ndim:
+            raise ValueError(
+                f"layers: dims {self.dims} must start >= 1 and end at mesh.ndim={self.mesh.ndim}"
+            )
+        if self.n_actions < 1:
+            raise ValueError("layers: n_actions must be >= 1")
+
+    @property
+    def n_layers(self) -> int:
+        return len(self.dims)
+
+    @property
+    def meshes(self) -> tuple[Mesh, ...]:
+        return tuple(self.mesh.prefix(d) for d in self.dims)
+
+    @property
+    def sizes(self) -> tuple[int, ...]:
+        return tuple(m.size for m in self.meshes)
+
+
+class LearnerParams(NamedTuple):
+    """Traced learner parameters; every field is an array so a batch of learners is a vmap.
+
+    alpha: float32 [K]  learning rate of each layer (eqs. 4, 5)
+    lam:   float32 [K]  weight of each layer in the total value
+    epsilon: float32 [] exploration rate of epsilon-greedy
+    gamma: float32 []   discount
+    bias:  float32 []   optimistic bias b added to every total value
+    """
+
+    alpha: jnp.ndarray
+    lam: jnp.ndarray
+    epsilon: jnp.ndarray
+    gamma: jnp.ndarray
+    bias: jnp.ndarray
+
+
+def learner_names(n_layers: int) -> tuple[str, ...]:
+    """``sarsa1`` .. ``sarsaK`` (one layer each) and ``proposed`` (all layers)."""
+    return tuple(f"sarsa{k + 1}" for k in range(n_layers)) + ("proposed",)
+
+
+def presets(
+    n_layers: int,
+    alpha,
+    lam,
+    epsilon: float,
+    gamma: float,
+    bias: float,
+) -> dict[str, LearnerParams]:
+    """The paper's systems as parameter sets of the one K-layer learner.
+
+    ``alpha`` and ``lam`` are per-layer sequences (length K). ``sarsaK`` keeps only layer K's
+    ``alpha`` and ``lam`` (the others are 0, so their tables stay zero and contribute nothing);
+    ``proposed`` keeps all.
+    """
+    alpha = jnp.asarray(alpha, jnp.float32).reshape(n_layers)
+    lam = jnp.asarray(lam, jnp.float32).reshape(n_layers)
+    out = {}
+    for name in learner_names(n_layers):
+        if name == "proposed":
+            mask = jnp.ones(n_layers, jnp.float32)
+        else:
+            mask = jnp.zeros(n_layers, jnp.float32).at[int(name[5:]) - 1].set(1.0)
+        out[name] = LearnerParams(
+            alpha=alpha * mask,
+            lam=lam * mask,
+            epsilon=jnp.float32(epsilon),
+            gamma=jnp.float32(gamma),
+            bias=jnp.float32(bias),
+        )
+    return out
+
+
+def init(layers: Layers) -> Tables:
+    """All tables start at zero (paper §III.A)."""
+    return tuple(jnp.zeros((n, layers.n_actions), jnp.float32) for n in layers.sizes)
+
+
+def layer_cells(layers: Layers, obs: jnp.ndarray) -> jnp.ndarray:
+    """Cell index of ``obs`` in every layer: int32 [K]."""
+    return jnp.stack([cell_index(m, obs) for m in layers.meshes])
+
+
+def layer_rows(tables: Tables, cells: jnp.ndarray) -> jnp.ndarray:
+    """Each layer's action values at its cell: float32 [K, n_actions]."""
+    return jnp.stack([t[cells[k]] for k, t in enumerate(tables)])
+
+
+def total_value(rows: jnp.ndarray, params: LearnerParams) -> jnp.ndarray:
+    """``Q = sum_k lam_k * Q_k + b`` from per-layer values ``rows[K, ...]``.
+
+    The sum runs layer by layer in a fixed order so that the same values give the same float
+    whichever code path computes them.
+    """
+    q = params.lam[0] * rows[0]
+    for k in range(1, rows.shape[0]):
+        q = q + params.lam[k] * rows[k]
+    return q + params.bias
+
+
+def q_values(tables: Tables, cells: jnp.ndarray, params: LearnerParams) -> jnp.ndarray:
+    """Total action values ``Q(s, .)`` at layer cells ``cells``: float32 [n_actions]."""
+    return total_value(layer_rows(tables, cells), params)
+
+
+def act(u: jnp.ndarray, q: jnp.ndarray, epsilon: jnp.ndarray) -> jnp.ndarray:
+    """Epsilon-greedy action with uniform random tie-breaking, from one uniform ``u`` in [0, 1).
+
+    With probability epsilon (``u < epsilon``) the action is uniform over all actions, otherwise
+    uniform over the greedy set ``argmax Q``. The one uniform is reused: given ``u < eps``,
+    ``u / eps`` is again uniform on [0, 1), and given ``u >= eps``, ``(u - eps) / (1 - eps)`` is.
+    The chosen candidate is the ``floor(v * m)``-th of the ``m`` candidates in index order.
+    """
+    explore = u < epsilon
+    v = jnp.where(
+        explore,
+        u / jnp.maximum(epsilon, 1e-30),
+        (u - epsilon) / jnp.maximum(1.0 - epsilon, 1e-30),
+    )
+    candidates = explore | (q == jnp.max(q, axis=-1, keepdims=True))
+    m = jnp.sum(candidates, axis=-1, dtype=jnp.int32)
+    j = jnp.minimum(jnp.floor(v * m).astype(jnp.int32), m - 1)
+    rank = jnp.cumsum(candidates, axis=-1, dtype=jnp.int32) - 1
+    return jnp.argmax(candidates & (rank == j[..., None]), axis=-1).astype(jnp.int32)
+
+
+def td_error(q_sa, reward, q_next, terminal, gamma):
+    """SARSA TD error ``r + gamma * Q(s', a') - Q(s, a)``; ``r - Q(s, a)`` if terminal."""
+    target = jnp.where(terminal, reward, reward + gamma * q_next)
+    return target - q_sa
+
+
+def add(tables: Tables, cells: jnp.ndarray, action: jnp.ndarray, inc: jnp.ndarray) -> Tables:
+    """``Q_k[s_k, a] += inc_k`` for every layer k."""
+    return tuple(t.at[cells[k], action].add(inc[k]) for k, t in enumerate(tables))
+
+
+def update(
+    tables: Tables, cells: jnp.ndarray, action: jnp.ndarray, delta, params: LearnerParams
+) -> Tables:
+    """Eqs. 4-5: ``Q_k[s_k, a] += alpha_k * delta`` for every layer k, one shared TD error."""
+    return add(tables, cells, action, params.alpha * delta)

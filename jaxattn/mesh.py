@@ -1,0 +1,94 @@
+"""Mesh-type function approximators: a continuous observation -> one cell index.
+
+A :class:`Mesh` is static configuration (hashable): for each observation dimension a range
+``[low, high]`` and a number of equal-width cells. :func:`cell_index` clips each coordinate to its
+range, bins it, and combines the bins row-major (the first dimension varies slowest), so a Q-table
+over the mesh is a flat ``[mesh.size, n_actions]`` array.
+
+Row-major order makes nested layers cheap: if layer ``k+1`` adds dimensions after those of layer
+``k``, then ``cell_{k+1} = cell_k * prod(added cells) + index of the added dims``, and the
+layer-``k`` cell is recovered by integer division (see :func:`parent_cell`).
+
+Non-finite input is defined, never undefined behaviour: ``+inf`` clips to the last cell, ``-inf``
+to the first, and ``NaN`` maps to the first cell of its dimension.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """Equal-width cells over a box. All fields are static (hashable) configuration.
+
+    Attributes:
+      low, high: per-dimension range; values outside are clipped to it.
+      cells: per-dimension number of cells (>= 1).
+      names: optional per-dimension labels, for plots and error messages.
+    """
+
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+    cells: tuple[int, ...]
+    names: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        n = len(self.cells)
+        if not (len(self.low) == len(self.high) == n) or (self.names and len(self.names) != n):
+            raise ValueError("mesh: low, high, cells (and names) must have the same length")
+        for i, (lo, hi, c) in enumerate(zip(self.low, self.high, self.cells, strict=True)):
+            if int(c) != c or c < 1:
+                raise ValueError(f"mesh: cells[{i}] = {c} must be an integer >= 1")
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(
+                    f"mesh: range [{lo}, {hi}] of dimension {i} must be finite, low < high"
+                )
+
+    @property
+    def ndim(self) -> int:
+        return len(self.cells)
+
+    @property
+    def size(self) -> int:
+        """Total number of cells (product of per-dimension cells)."""
+        return math.prod(self.cells)
+
+    def prefix(self, ndim: int) -> Mesh:
+        """The mesh over the first ``ndim`` dimensions (a shallower nested layer)."""
+        return Mesh(self.low[:ndim], self.high[:ndim], self.cells[:ndim], self.names[:ndim])
+
+    def centres(self, dim: int) -> list[float]:
+        """Cell centres along one dimension (for plot axes)."""
+        lo, hi, c = self.low[dim], self.high[dim], self.cells[dim]
+        w = (hi - lo) / c
+        return [lo + (i + 0.5) * w for i in range(c)]
+
+
+def bin_index(mesh: Mesh, obs: jnp.ndarray) -> jnp.ndarray:
+    """Per-dimension bin of ``obs[..., :mesh.ndim]``: int32 array ``[..., mesh.ndim]``."""
+    obs = jnp.asarray(obs, jnp.float32)[..., : mesh.ndim]
+    low = jnp.asarray(mesh.low, jnp.float32)
+    high = jnp.asarray(mesh.high, jnp.float32)
+    cells = jnp.asarray(mesh.cells, jnp.int32)
+    width = (high - low) / cells.astype(jnp.float32)
+    x = jnp.where(jnp.isnan(obs), low, jnp.clip(obs, low, high))
+    idx = jnp.floor((x - low) / width).astype(jnp.int32)
+    return jnp.clip(idx, 0, cells - 1)
+
+
+def cell_index(mesh: Mesh, obs: jnp.ndarray) -> jnp.ndarray:
+    """Flat row-major cell index of ``obs[..., :mesh.ndim]``: int32 ``[...]`` in [0, mesh.size)."""
+    idx = bin_index(mesh, obs)
+    flat = idx[..., 0]
+    for d in range(1, mesh.ndim):
+        flat = flat * mesh.cells[d] + idx[..., d]
+    return flat
+
+
+def parent_cell(mesh: Mesh, cell: jnp.ndarray, ndim: int) -> jnp.ndarray:
+    """The cell of the ``ndim``-dimensional prefix mesh that contains ``cell`` of ``mesh``."""
+    return cell // math.prod(mesh.cells[ndim:])

@@ -1,0 +1,1 @@
+"""Tasks: pure ``reset`` / ``step`` functions with a params dataclass."""
