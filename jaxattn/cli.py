@@ -1,0 +1,116 @@
+"""``jaxattn``: reproduce the paper's figures, show the arena, benchmark.
+
+    jaxattn reproduce capture [--sets N] [--trials T] [--out DIR] [--set F=V ...] [--sweep F=V1,V2]
+    jaxattn reproduce guiding [--sets N] [--episodes E] [--out DIR] [--set F=V ...]
+    jaxattn reproduce all [--out DIR]
+    jaxattn show guiding [--out DIR]
+    jaxattn bench [--quick] [--out DIR]
+
+Bad input is one line on stderr naming the field, the value and what is allowed, and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2, no traceback
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _use_all_cores() -> None:
+    """Expose every CPU core as a JAX device (the trainer spreads sets over devices); must run
+    before jax is imported. A user's own XLA_FLAGS setting wins."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n or 1}".strip()
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="jaxattn", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    rep = sub.add_parser("reproduce", help="train and write a figure's files")
+    rsub = rep.add_subparsers(dest="experiment", required=True, parser_class=_Parser)
+    cap = rsub.add_parser("capture", help="Fig. 3 (and Fig. 4) of the paper")
+    cap.add_argument("--sets", type=int, help="sets (seeds) per learner (default 100)")
+    cap.add_argument("--trials", type=int, help="trials per set (default 20000)")
+    cap.add_argument("--out", type=Path, default=Path("results/capture"))
+    cap.add_argument("--set", dest="sets_", action="append", default=[], metavar="FIELD=VALUE")
+    cap.add_argument("--sweep", action="append", default=[], metavar="FIELD=V1,V2,...")
+    cap.add_argument("--no-progress", action="store_true")
+    allp = rsub.add_parser("all", help="every figure, paper scale")
+    allp.add_argument("--out", type=Path, default=Path("results"))
+    allp.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def _capture_config(args):
+    from jaxattn import config as C
+
+    cfg = C.CaptureExperiment()
+    cfg = C.apply_sets(cfg, args.sets_)
+    if args.sets is not None:
+        cfg = C.set_field(cfg, "run.sets", args.sets)
+    if args.trials is not None:
+        cfg = C.set_field(cfg, "run.trials", args.trials)
+    if len(args.sweep) > 1:
+        raise C.ConfigError("--sweep", args.sweep, "one sweep field at a time")
+    sweep = C.parse_sweep(cfg, args.sweep[0]) if args.sweep else None
+    cfg = C.validate(C.resolve(cfg))
+    return cfg, sweep
+
+
+def _reproduce_capture(args) -> int:
+    from experiments import capture
+
+    cfg, sweep = _capture_config(args)
+    capture.run(cfg, args.out, sweep, progress=not args.no_progress)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _reproduce_all(args) -> int:
+    from experiments import capture
+    from jaxattn import config as C
+
+    cfg = C.CaptureExperiment()
+    capture.run(
+        cfg, args.out / "capture", ("task.sigma2", [0.15, 0.0225]), progress=not args.no_progress
+    )
+    print(f"wrote {args.out}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    _use_all_cores()
+    from jaxattn.config import ConfigError
+
+    try:
+        args = _parser().parse_args(argv)
+        if args.command == "reproduce" and args.experiment == "capture":
+            return _reproduce_capture(args)
+        if args.command == "reproduce" and args.experiment == "all":
+            return _reproduce_all(args)
+        raise UsageError(f"jaxattn: unknown command {args.command}")
+    except (UsageError, ConfigError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,356 @@
+"""Typed experiment configs, validation, and ``--set`` / ``--sweep`` parsing.
+
+Every number the paper or SPEC fixes is a default here, never a constant buried in code.
+``(paper)`` marks the paper's values, ``(chosen)`` ours (the README lists them).
+
+Static fields (shapes: mesh cells and ranges, trial geometry, sets, trials) are hashable config;
+the traced fields (task params such as ``sigma2`` and every learner param) can be swept: all
+values of a sweep train in the same compiled call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A bad config value; ``str(err)`` is one line: the field, the value and what is allowed."""
+
+    def __init__(self, name: str, value: Any, allowed: str):
+        self.field, self.value, self.allowed = name, value, allowed
+        super().__init__(f"{name} = {value!r}: {allowed}")
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """The capture task (SPEC §2)."""
+
+    robot_radius: float = 0.1  # R [m] (paper)
+    move: float = 0.2  # Delta [m] (paper)
+    u0: float = 0.2  # |u| [m] (paper)
+    sigma2: float = 0.15  # sigma^2 [m^2] (paper)
+    flip_every: int = 1  # n (paper)
+    random_start_sign: bool = True  # (chosen)
+    start_gap: float = 1.0  # [m] (paper)
+    speed: float = 0.2  # v [m/s] (paper)
+    dt: float = 0.2  # [s] (paper)
+    dx_range: tuple[float, float] = (-1.05, 1.05)  # (chosen)
+    dx_cells: int = 21  # (chosen)
+    dy_cells: int = 25  # (chosen) one a step
+    ydot_range: tuple[float, float] = (-3.0, 3.0)  # [m/s] (chosen)
+    ydot_cells: int = 6  # (chosen)
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """The learners (SPEC §1). ``alpha`` and ``lam`` are per layer; one value sets every layer."""
+
+    alpha: tuple[float, ...] = (0.08, 0.08)  # (paper)
+    lam: tuple[float, ...] = (1.0, 1.0)  # (paper)
+    bias: float = 0.007  # b, optimistic action selection (paper)
+    epsilon: float = 0.1  # (chosen)
+    gamma: float = 1.0  # (chosen)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    sets: int = 100  # (paper)
+    trials: int = 20000  # (paper)
+    seed: int = 0
+    chunk: int = 1000  # trials per compiled call (never changes a number)
+
+
+@dataclass(frozen=True)
+class CheckpointConfig:
+    # Q-table snapshots after these trials; () resolves to "early" and "final":
+    # (min(1000, run.trials), run.trials), i.e. (1000, 20000) at paper scale.
+    trials: tuple[int, ...] = ()
+    every: int = 0  # resume checkpoints every this many trials (0: only at snapshots)
+
+
+@dataclass(frozen=True)
+class CaptureExperiment:
+    task: CaptureConfig = field(default_factory=CaptureConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+
+
+# Fields whose values are traced arrays (may be swept); all others are static.
+SWEEPABLE = {
+    "task.robot_radius",
+    "task.move",
+    "task.u0",
+    "task.sigma2",
+    "task.flip_every",
+    "task.random_start_sign",
+    "learner.alpha",
+    "learner.lam",
+    "learner.bias",
+    "learner.epsilon",
+    "learner.gamma",
+}
+
+
+def to_dict(cfg) -> dict:
+    """Every field, resolved, as plain JSON-able values."""
+    out = dataclasses.asdict(cfg)
+
+    def fix(x):
+        if isinstance(x, dict):
+            return {k: fix(v) for k, v in x.items()}
+        if isinstance(x, tuple | list):
+            return [fix(v) for v in x]
+        return x
+
+    return fix(out)
+
+
+def from_dict(cls, data: dict):
+    """Inverse of :func:`to_dict` (unknown keys are refused)."""
+    kwargs = {}
+    names = {f.name: f for f in fields(cls)}
+    for key, value in data.items():
+        if key not in names:
+            raise ConfigError(key, value, f"unknown field; known: {', '.join(names)}")
+        f = names[key]
+        default = getattr(cls(), key)
+        if dataclasses.is_dataclass(default):
+            kwargs[key] = from_dict(type(default), value)
+        elif isinstance(default, tuple):
+            kwargs[key] = tuple(value)
+        else:
+            kwargs[key] = value
+        del f
+    return cls(**kwargs)
+
+
+def field_names(cfg, prefix: str = "") -> list[str]:
+    """Dotted names of every leaf field."""
+    out = []
+    for f in fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out += field_names(v, f"{prefix}{f.name}.")
+        else:
+            out.append(prefix + f.name)
+    return out
+
+
+def get_field(cfg, name: str):
+    for part in name.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def _unknown(cfg, name: str, value) -> ConfigError:
+    known = field_names(cfg)
+    close = difflib.get_close_matches(name, known, n=1, cutoff=0.5)
+    hint = f"unknown field; did you mean {close[0]}?" if close else "unknown field"
+    return ConfigError(name, value, hint)
+
+
+def parse_value(cfg, name: str, text: str):
+    """Parse ``text`` as a value of field ``name`` (its type is the default's type)."""
+    if name not in field_names(cfg):
+        raise _unknown(cfg, name, text)
+    default = get_field(cfg, name)
+    text = text.strip()
+    if text == "":
+        raise ConfigError(name, text, "empty value")
+
+    def scalar(kind, t):
+        t = t.strip()
+        try:
+            if kind is bool:
+                if t.lower() in ("1", "true", "yes", "on"):
+                    return True
+                if t.lower() in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError
+            if kind is int:
+                f = float(t)
+                if not f.is_integer():
+                    raise ValueError
+                return int(f)
+            return float(t)
+        except ValueError:
+            raise ConfigError(name, text, f"not a valid {kind.__name__}") from None
+
+    if isinstance(default, tuple):
+        kind = type(default[0]) if default else float
+        parts = [p for p in text.split(",")]
+        values = tuple(scalar(kind, p) for p in parts)
+        if name.startswith("learner.") and len(values) == 1:
+            values = values * len(default)  # one value sets every layer
+        return values
+    return scalar(type(default), text)
+
+
+def set_field(cfg, name: str, value):
+    """A copy of ``cfg`` with dotted field ``name`` replaced."""
+    head, _, rest = name.partition(".")
+    if not rest:
+        return replace(cfg, **{head: value})
+    return replace(cfg, **{head: set_field(getattr(cfg, head), rest, value)})
+
+
+def apply_sets(cfg, assignments: list[str]):
+    """Apply ``FIELD=VALUE`` strings (the CLI's ``--set``)."""
+    for a in assignments:
+        name, eq, text = a.partition("=")
+        if not eq:
+            raise ConfigError(a, a, "expected FIELD=VALUE")
+        cfg = set_field(cfg, name.strip(), parse_value(cfg, name.strip(), text))
+    return cfg
+
+
+def parse_sweep(cfg, text: str) -> tuple[str, list]:
+    """``FIELD=V1,V2,...`` -> (field, values). Tuple fields take ``;`` between values."""
+    name, eq, rest = text.partition("=")
+    name = name.strip()
+    if not eq:
+        raise ConfigError("--sweep", text, "expected FIELD=V1,V2,...")
+    if name not in field_names(cfg):
+        raise _unknown(cfg, name, text)
+    if name not in SWEEPABLE:
+        raise ConfigError(
+            name, rest, f"not sweepable (static shape); sweepable: {', '.join(sorted(SWEEPABLE))}"
+        )
+    sep = ";" if isinstance(get_field(cfg, name), tuple) and ";" in rest else ","
+    items = [p for p in rest.split(sep)] if rest.strip() else []
+    if not items or any(not p.strip() for p in items):
+        raise ConfigError(name, rest, "a sweep needs one or more comma-separated values")
+    if sep == "," and isinstance(get_field(cfg, name), tuple):
+        values = [parse_value(cfg, name, p) for p in items]
+    else:
+        values = [parse_value(cfg, name, p) for p in items]
+    if len(set(map(repr, values))) != len(values):
+        raise ConfigError(name, rest, "sweep values must be distinct")
+    return name, values
+
+
+def resolve(cfg: CaptureExperiment) -> CaptureExperiment:
+    """Fill the fields whose defaults depend on others (``checkpoint.trials``)."""
+    if not cfg.checkpoint.trials and isinstance(cfg.run.trials, int) and cfg.run.trials >= 1:
+        t = cfg.run.trials
+        snaps = tuple(sorted({min(1000, t), t}))
+        cfg = replace(cfg, checkpoint=replace(cfg.checkpoint, trials=snaps))
+    return cfg
+
+
+def _check(ok: bool, name: str, value, allowed: str):
+    if not ok:
+        raise ConfigError(name, value, allowed)
+
+
+def _finite(x) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def validate(cfg: CaptureExperiment) -> CaptureExperiment:
+    """Check every field (types, ranges, combinations) before anything compiles."""
+    t, lc, r, c = cfg.task, cfg.learner, cfg.run, cfg.checkpoint
+    for name in ("robot_radius", "move", "u0", "start_gap", "speed", "dt"):
+        v = getattr(t, name)
+        _check(_finite(v), f"task.{name}", v, "must be a finite number")
+    _check(t.robot_radius > 0, "task.robot_radius", t.robot_radius, "must be > 0")
+    _check(t.move > 0, "task.move", t.move, "must be > 0")
+    _check(t.u0 >= 0, "task.u0", t.u0, "must be >= 0")
+    _check(
+        _finite(t.sigma2) and t.sigma2 > 0, "task.sigma2", t.sigma2, "must be a finite number > 0"
+    )
+    _check(
+        isinstance(t.flip_every, int) and t.flip_every >= 1,
+        "task.flip_every",
+        t.flip_every,
+        "must be an integer >= 1",
+    )
+    _check(t.start_gap > 0, "task.start_gap", t.start_gap, "must be > 0")
+    _check(t.speed > 0, "task.speed", t.speed, "must be > 0")
+    _check(t.dt > 0, "task.dt", t.dt, "must be > 0")
+    steps = t.start_gap / (t.speed * t.dt)
+    _check(
+        abs(steps - round(steps)) < 1e-6 and round(steps) >= 1,
+        "task.start_gap",
+        t.start_gap,
+        f"must be a whole number (>= 1) of steps speed*dt = {t.speed * t.dt:g} m",
+    )
+    _check(round(steps) <= 10_000, "task.start_gap", t.start_gap, "at most 10000 steps a trial")
+    for name in ("dx_range", "ydot_range"):
+        v = getattr(t, name)
+        _check(
+            len(v) == 2 and all(_finite(x) for x in v) and v[0] < v[1],
+            f"task.{name}",
+            v,
+            "must be two finite numbers, low < high",
+        )
+    for name in ("dx_cells", "dy_cells", "ydot_cells"):
+        v = getattr(t, name)
+        _check(
+            isinstance(v, int) and 1 <= v <= 100_000,
+            f"task.{name}",
+            v,
+            "must be an integer in [1, 100000]",
+        )
+    n_layers = 2
+    for name in ("alpha", "lam"):
+        v = getattr(lc, name)
+        _check(
+            isinstance(v, tuple) and len(v) == n_layers,
+            f"learner.{name}",
+            v,
+            f"must have one value per layer ({n_layers})",
+        )
+    for i, a in enumerate(lc.alpha):
+        _check(_finite(a) and 0 <= a <= 1, "learner.alpha", lc.alpha, "each must be in [0, 1]")
+        del i
+    for lam in lc.lam:
+        _check(_finite(lam), "learner.lam", lc.lam, "each must be a finite number")
+    _check(_finite(lc.bias), "learner.bias", lc.bias, "must be a finite number")
+    _check(
+        _finite(lc.epsilon) and 0 <= lc.epsilon <= 1,
+        "learner.epsilon",
+        lc.epsilon,
+        "must be in [0, 1]",
+    )
+    _check(_finite(lc.gamma) and 0 <= lc.gamma <= 1, "learner.gamma", lc.gamma, "must be in [0, 1]")
+    _check(
+        isinstance(r.sets, int) and 1 <= r.sets <= 10_000_000,
+        "run.sets",
+        r.sets,
+        "must be an integer in [1, 10000000]",
+    )
+    _check(
+        isinstance(r.trials, int) and 1 <= r.trials <= 100_000_000,
+        "run.trials",
+        r.trials,
+        "must be an integer in [1, 100000000]",
+    )
+    _check(
+        isinstance(r.seed, int) and 0 <= r.seed < 2**32,
+        "run.seed",
+        r.seed,
+        "must be an integer in [0, 2**32)",
+    )
+    _check(
+        isinstance(r.chunk, int) and r.chunk >= 1, "run.chunk", r.chunk, "must be an integer >= 1"
+    )
+    for tr in c.trials:
+        _check(
+            isinstance(tr, int) and 1 <= tr <= r.trials,
+            "checkpoint.trials",
+            c.trials,
+            f"each must be an integer in [1, run.trials={r.trials}]",
+        )
+    _check(
+        isinstance(c.every, int) and c.every >= 0,
+        "checkpoint.every",
+        c.every,
+        "must be an integer >= 0 (0: only at checkpoint.trials)",
+    )
+    return cfg

@@ -1,0 +1,100 @@
+"""From a config to a trained batch: the glue between :mod:`jaxattn.config` and the trainer.
+
+>>> from jaxattn.config import CaptureExperiment, RunConfig
+>>> result = train_capture(CaptureExperiment(run=RunConfig(sets=8, trials=500)))
+>>> result.success.shape  # [sweep, sets, sarsa1 sarsa2 proposed reference1 reference2, trials]
+(1, 8, 5, 500)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+
+from jaxattn import config as C
+from jaxattn import learners as L
+from jaxattn.tasks.capture import CaptureParams, CaptureTask
+from jaxattn.train import TrainResult, stack_learners, train
+
+
+def capture_task(tc: C.CaptureConfig) -> CaptureTask:
+    return CaptureTask(
+        start_gap=tc.start_gap,
+        speed=tc.speed,
+        dt=tc.dt,
+        dx_range=tuple(tc.dx_range),
+        dx_cells=tc.dx_cells,
+        dy_cells=tc.dy_cells,
+        ydot_range=tuple(tc.ydot_range),
+        ydot_cells=tc.ydot_cells,
+    )
+
+
+def capture_params(tc: C.CaptureConfig) -> CaptureParams:
+    return CaptureParams(
+        robot_radius=tc.robot_radius,
+        move=tc.move,
+        u0=tc.u0,
+        sigma2=tc.sigma2,
+        flip_every=tc.flip_every,
+        random_start_sign=tc.random_start_sign,
+    ).as_arrays()
+
+
+def learner_params(lc: C.LearnerConfig, n_layers: int) -> dict[str, L.LearnerParams]:
+    return L.presets(n_layers, lc.alpha, lc.lam, lc.epsilon, lc.gamma, lc.bias)
+
+
+def sweep_configs(
+    cfg: C.CaptureExperiment, sweep: tuple[str, Sequence] | None
+) -> list[C.CaptureExperiment]:
+    """One config per sweep value (or just ``cfg``)."""
+    if sweep is None:
+        return [cfg]
+    name, values = sweep
+    return [C.set_field(cfg, name, v) for v in values]
+
+
+def build_capture(cfg: C.CaptureExperiment, sweep: tuple[str, Sequence] | None = None):
+    """``(task, layers, tparams [W], lparams [W, L], learner names)`` for a config and sweep.
+
+    The sweep may only change traced fields (``config.SWEEPABLE``): the static task and mesh
+    are those of ``cfg``.
+    """
+    cfgs = sweep_configs(cfg, sweep)
+    task = capture_task(cfg.task)
+    layers = L.Layers(task.mesh, task.layer_dims, task.n_actions)
+    tps = [capture_params(c.task) for c in cfgs]
+    tparams = jax.tree.map(lambda *xs: jnp.stack(xs), *tps)
+    lps = [learner_params(c.learner, layers.n_layers) for c in cfgs]
+    names = tuple(lps[0])
+    lparams = jax.tree.map(lambda *xs: jnp.stack(xs), *[stack_learners(p) for p in lps])
+    return task, layers, tparams, lparams, names
+
+
+def train_capture(
+    cfg: C.CaptureExperiment, sweep: tuple[str, Sequence] | None = None, **kwargs
+) -> TrainResult:
+    """Validate ``cfg`` and train every set x learner (x sweep value) of it in one compiled call.
+
+    ``kwargs`` go to :func:`jaxattn.train.train` (``set_ids``, ``chunk``, ``on_chunk``, ...).
+    """
+    cfg = C.validate(C.resolve(cfg))
+    for c in sweep_configs(cfg, sweep):
+        C.validate(c)
+    task, layers, tparams, lparams, names = build_capture(cfg, sweep)
+    kwargs.setdefault("chunk", cfg.run.chunk)
+    kwargs.setdefault("snapshot_trials", cfg.checkpoint.trials)
+    return train(
+        task,
+        layers,
+        tparams,
+        lparams,
+        names,
+        sets=cfg.run.sets,
+        trials=cfg.run.trials,
+        seed=cfg.run.seed,
+        **kwargs,
+    )
