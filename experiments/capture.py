@@ -1,7 +1,7 @@
 """``jaxattn reproduce capture``: Fig. 3 (success curves) of the paper, optionally swept.
 
-Writes into the output folder ``metrics.json`` and ``fig3.png`` (one subfolder
-``FIELD=VALUE/`` per sweep value, plus ``sweep.png``).
+Writes into the output folder ``metrics.json``, ``fig3.png`` and the Q-table snapshots
+``checkpoints/trial_<t>/`` (one subfolder ``FIELD=VALUE/`` per sweep value, plus ``sweep.png``).
 """
 
 from __future__ import annotations
@@ -11,9 +11,10 @@ from pathlib import Path
 from tqdm import tqdm
 
 from experiments.common import format_value, versions, write_json
+from jaxattn import checkpoint as ckpt
 from jaxattn import config as C
 from jaxattn.analysis import success_metrics
-from jaxattn.runs import sweep_configs, train_capture
+from jaxattn.runs import build_capture, sweep_configs, train_capture
 
 MOVING_AVERAGE = 2000  # trials, the window of success_std (paper Fig. 3 left)
 
@@ -32,6 +33,7 @@ def run(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     label = "capture" + (f" ({sweep[0]} x {len(sweep[1])})" if sweep else "")
+    _, layers, _, _, names = build_capture(cfg, sweep)
     with tqdm(total=cfg.run.trials, desc=label, unit="trial", disable=not progress) as bar:
         result = train_capture(cfg, sweep, on_chunk=lambda done, _: bar.update(done - bar.n))
     written = {}
@@ -54,6 +56,21 @@ def run(
             "versions": versions(),
         }
         write_json(folder / "metrics.json", metrics)
+        meta = {
+            "kind": "snapshot",
+            "task": "capture",
+            "config": metrics["config"],
+            "versions": metrics["versions"],
+            "names": list(names),
+            "layer_sizes": list(layers.sizes),
+            "n_actions": layers.n_actions,
+        }
+        for trial, tables in sorted(result.snapshots.items()):
+            ckpt.save(
+                folder / "checkpoints" / f"trial_{trial:09d}",
+                ckpt.snapshot_arrays(tables, names, w),
+                dict(meta, trial=trial),
+            )
         plots.success_curves(
             result.success[w],
             result.run_names,
