@@ -57,6 +57,18 @@ class Mesh:
         """Total number of cells (product of per-dimension cells)."""
         return math.prod(self.cells)
 
+    @property
+    def scale(self) -> tuple[float, ...]:
+        """Cells per unit of each dimension; a bin is ``floor((x - low) * scale)`` in float32.
+
+        A multiplication, not a division by the cell width: XLA rewrites division by a constant
+        into multiplication by its reciprocal, so spelling it out keeps every implementation
+        (NumPy references included) on the same float32 arithmetic.
+        """
+        return tuple(
+            c / (hi - lo) for lo, hi, c in zip(self.low, self.high, self.cells, strict=True)
+        )
+
     def prefix(self, ndim: int) -> Mesh:
         """The mesh over the first ``ndim`` dimensions (a shallower nested layer)."""
         return Mesh(self.low[:ndim], self.high[:ndim], self.cells[:ndim], self.names[:ndim])
@@ -74,9 +86,8 @@ def bin_index(mesh: Mesh, obs: jnp.ndarray) -> jnp.ndarray:
     low = jnp.asarray(mesh.low, jnp.float32)
     high = jnp.asarray(mesh.high, jnp.float32)
     cells = jnp.asarray(mesh.cells, jnp.int32)
-    width = (high - low) / cells.astype(jnp.float32)
     x = jnp.where(jnp.isnan(obs), low, jnp.clip(obs, low, high))
-    idx = jnp.floor((x - low) / width).astype(jnp.int32)
+    idx = jnp.floor((x - low) * jnp.asarray(mesh.scale, jnp.float32)).astype(jnp.int32)
     return jnp.clip(idx, 0, cells - 1)
 
 

@@ -135,7 +135,7 @@ class CaptureTask:
         done = k >= self.n_steps
         success = done & (jnp.abs(p - x_r) <= params.robot_radius)
         reward = jnp.where(done, jnp.where(success, 1.0, -1.0), 0.0).astype(jnp.float32)
-        new = CaptureState(p=p, x_r=x_r, u=u, ydot=disp / self.dt, k=k)
+        new = CaptureState(p=p, x_r=x_r, u=u, ydot=disp * (1.0 / self.dt), k=k)
         return new, reward, done, success
 
     def observe(self, state: CaptureState, params: CaptureParams) -> jnp.ndarray:
