@@ -35,7 +35,7 @@ def run(
     label = "capture" + (f" ({sweep[0]} x {len(sweep[1])})" if sweep else "")
     _, layers, _, _, names = build_capture(cfg, sweep)
     with tqdm(total=cfg.run.trials, desc=label, unit="trial", disable=not progress) as bar:
-        result = train_capture(cfg, sweep, on_chunk=lambda done, _: bar.update(done - bar.n))
+        result = train_capture(cfg, sweep, on_chunk=lambda p: bar.update(p.trial - bar.n))
     written = {}
     finals = {name: [] for name in result.run_names}
     for w, c in enumerate(cfgs):

@@ -70,14 +70,6 @@ def _no_pending(n_layers: int) -> Pending:
     )
 
 
-def _apply_pending(tables, pend: Pending, q_next, lp: LearnerParams, valid):
-    """SARSA update of the pending transition (eqs. 4-5). Returns (tables, per-layer increment)."""
-    q_sa = L.total_value(pend.vals, lp)
-    delta = L.td_error(q_sa, pend.reward, q_next, pend.term, lp.gamma)
-    inc = lp.alpha * jnp.where(pend.has & valid, delta, 0.0)
-    return L.add(tables, pend.cells, pend.action, inc), inc
-
-
 def _where(c, a, b):
     return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
 
@@ -184,42 +176,66 @@ class Trainer:
         cells_of = jax.vmap(lambda s, tp: L.layer_cells(layers, task.observe(s, tp)))
 
         def body(carry, xs):
-            tables, state, alive, succ, pend = carry
+            tables, state, alive, succ, finite, pend = carry
             u, z = xs
             cells = cells_of(state, tp_runs)
             rows = gather(tables, cells)
             a, vals, inc = jax.vmap(choose)(rows, state, u, lp_runs, tp_runs, policy, pend)
             tables = scatter(tables, pend, inc)
+            finite = finite & jnp.all(jnp.isfinite(inc), axis=1)
             state, alive, succ, pend = jax.vmap(advance)(
                 state, alive, succ, a, z, tp_runs, cells, vals, inc, pend
             )
-            return (tables, state, alive, succ, pend), None
+            return (tables, state, alive, succ, finite, pend), None
 
         carry = (
             tables,
             state0,
             jnp.ones(n, bool),
             jnp.zeros(n, bool),
+            jnp.ones(n, bool),
             jax.tree.map(
                 lambda x: jnp.broadcast_to(x, (n,) + x.shape), _no_pending(layers.n_layers)
             ),
         )
         xs = (uniforms.T, jax.tree.map(lambda x: jnp.moveaxis(x, 1, 0), step_noise))
-        (tables, _, _, succ, pend), _ = jax.lax.scan(body, carry, xs)
+        (tables, _, _, succ, finite, pend), _ = jax.lax.scan(body, carry, xs)
         # The last transition is terminal (done or time limit): target = r.
         q_sa = jax.vmap(L.total_value)(pend.vals, lp_runs)
         inc = lp_runs.alpha * jnp.where(pend.has & valid, pend.reward - q_sa, 0.0)[:, None]
         tables = scatter(tables, pend, inc)
-        return tables, succ.reshape(swr)
+        finite = finite & jnp.all(jnp.isfinite(inc), axis=1)
+        return tables, (succ.reshape(swr), finite.reshape(swr))
 
     def chunk_fn(self, tables, set_keys, trial0, n_valid, lparams, tparams):
-        """Advance all runs by ``chunk`` trials. Returns (tables, success [W, S, R, chunk])."""
+        """Advance all runs by ``chunk`` trials (those past ``n_valid`` learn nothing).
+
+        Returns ``(tables, success, finite)``, the last two bool [S, W, R, chunk]: each trial's
+        success, and whether every TD update of the run so far in that trial was finite.
+        """
 
         def body(tables, i):
             return self._trial(tables, set_keys, trial0 + i, i < n_valid, lparams, tparams)
 
-        tables, succ = jax.lax.scan(body, tables, jnp.arange(self.chunk, dtype=jnp.int32))
-        return tables, jnp.moveaxis(succ, 0, -1)
+        tables, (succ, finite) = jax.lax.scan(body, tables, jnp.arange(self.chunk, dtype=jnp.int32))
+        return tables, jnp.moveaxis(succ, 0, -1), jnp.moveaxis(finite, 0, -1)
+
+
+class NonFiniteError(FloatingPointError):
+    """A Q-value update was inf or NaN; the message names the learner, set and trial."""
+
+
+@dataclass
+class Progress:
+    """Handed to ``on_chunk`` after each chunk.
+
+    trial: trials completed; tables(): learner tables [W, S, L, cells, A] on the host;
+    success(): bool [W, S, L + P, trial - start_trial] so far.
+    """
+
+    trial: int
+    tables: Callable[[], tuple]
+    success: Callable[[], np.ndarray]
 
 
 @dataclass
@@ -272,7 +288,7 @@ def train(
     set_ids: Sequence[int] | None = None,
     chunk: int | None = None,
     snapshot_trials: Sequence[int] = (),
-    on_chunk: Callable[[int, Callable[[], tuple]], None] | None = None,
+    on_chunk: Callable[[Progress], None] | None = None,
     tables=None,
     start_trial: int = 0,
     devices: Sequence[Any] | None = None,
@@ -289,8 +305,7 @@ def train(
       trials: trials (episodes) per run.
       chunk: trials per compiled call (default min(1000, trials)); never changes a number.
       snapshot_trials: trial counts after which every table is copied to the host.
-      on_chunk: ``on_chunk(trials_done, get_tables)`` after each chunk (progress bars,
-        checkpoints); ``get_tables()`` copies the current learner tables to the host.
+      on_chunk: called with a :class:`Progress` after each chunk (progress bars, checkpoints).
       tables, start_trial: resume from saved learner tables [W, S, L, cells, A] after
         ``start_trial`` trials.
       devices: devices to spread the sets over (default: all local devices of the default
@@ -342,6 +357,7 @@ def train(
         lparams,
     )
     keys = set_keys(seed, pad_ids)
+    run_names = tuple(learner_names) + trainer.reference_names
     fn = trainer.chunk_fn
     if n_dev > 1:
         mesh = jax.sharding.Mesh(np.array(devices), ("sets",))
@@ -350,7 +366,7 @@ def train(
             fn,
             mesh=mesh,
             in_specs=(P("sets"), P("sets"), P(), P(), P("sets"), P()),
-            out_specs=(P("sets"), P("sets")),
+            out_specs=(P("sets"), P("sets"), P("sets")),
             check_vma=False,
         )
         shard = jax.sharding.NamedSharding(mesh, P("sets"))
@@ -376,13 +392,26 @@ def train(
     for stop in stops:
         while done < stop:
             n = min(chunk, stop - done)
-            dev_tables, succ = compiled(
+            dev_tables, succ, finite = compiled(
                 dev_tables, keys, jnp.int32(done), jnp.int32(n), lp, tparams
             )
+            finite = np.asarray(finite)[:n_sets, ..., :n]
+            if not finite.all():
+                s, w, r, t = np.argwhere(~finite)[np.argmin(np.argwhere(~finite)[:, 3])]
+                raise NonFiniteError(
+                    f"non-finite Q-value update in learner {run_names[r]} (set {set_ids[s]}, "
+                    f"sweep value {w}) at trial {done + t + 1}"
+                )
             outs.append(np.asarray(succ)[:n_sets, ..., :n])
             done += n
             if on_chunk is not None:
-                on_chunk(done, lambda t=dev_tables: to_host(t))
+                on_chunk(
+                    Progress(
+                        trial=done,
+                        tables=lambda t=dev_tables: to_host(t),
+                        success=lambda o=tuple(outs): np.concatenate(o, -1).transpose(1, 0, 2, 3),
+                    )
+                )
         if stop in snapshot_trials:
             snapshots[stop] = to_host(dev_tables)
     jax.block_until_ready(dev_tables)
@@ -397,7 +426,7 @@ def train(
         success=success,
         tables=final,
         snapshots=snapshots,
-        run_names=tuple(learner_names) + trainer.reference_names,
+        run_names=run_names,
         compile_s=compile_s,
         run_s=run_s,
         backend=jax.default_backend(),
