@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -37,3 +38,289 @@ def success_metrics(success: np.ndarray, names, window: int = 2000) -> dict:
         out["success_std"][name] = ma[:, i].std(axis=0).tolist()
         out["final_success"][name] = float(success[:, i, -last:].mean())
     return out
+
+
+# -- Q-tables: total values, greedy choices, dominance (paper eq. 7) --------------------------
+#
+# Tables are a tuple over the K layers of float32 arrays ``[..., cells_k, n_actions]`` (any
+# leading axes: sets, learners), over row-major nested meshes, so the layer-(k+1) cell of
+# (s_k, j) is ``s_k * J_k + j`` with ``J_k = cells_{k+1} / cells_k`` (see ``mesh.parent_cell``).
+# Everything here is NumPy on host arrays: it reads what the trainer returned or a checkpoint
+# holds, and never changes it.
+
+
+class Dominance(NamedTuple):
+    """What :func:`dominance` returns; index ``k - 1`` holds layer k over layer k + 1.
+
+    values:  tuple over k = 1..K-1 of float64 [..., cells_k]: D_k in [0, 1] at each layer-k cell
+      (NaN only where a table holds NaN).
+    touched: tuple over k = 1..K-1 of bool [..., cells_k]: some table value entering D_k(s_k) is
+      nonzero. Tables start at exactly zero, so an untouched cell has learned nothing and its D_k
+      (1 there, all values tie) says nothing about attention; maps mask it.
+    """
+
+    values: tuple
+    touched: tuple
+
+
+class SetMean(NamedTuple):
+    """Mean and standard deviation over sets of the sets where a cell is touched.
+
+    mean, std: float64 [...] (NaN where no set touched the cell); std has ddof = 0.
+    fraction: float64 [...] the fraction of sets that touched the cell.
+    """
+
+    mean: np.ndarray
+    std: np.ndarray
+    fraction: np.ndarray
+
+
+def learner_weights(config) -> tuple[np.ndarray, np.float32]:
+    """``(lam float32 [K], bias float32)`` of a learner.
+
+    ``config`` is a :class:`jaxattn.config.CaptureExperiment` (its ``learner``), a
+    :class:`jaxattn.config.LearnerConfig` or a :class:`jaxattn.learners.LearnerParams` (e.g. one
+    of ``learners.presets``): anything with ``lam`` and ``bias``, directly or under ``learner``.
+    """
+    src = getattr(config, "learner", config)
+    lam = np.asarray(src.lam, np.float32).reshape(-1)
+    return lam, np.float32(np.asarray(src.bias, np.float32))
+
+
+def _check_tables(tables) -> tuple:
+    tables = tuple(np.asarray(t, np.float32) for t in tables)
+    if not tables:
+        raise ValueError("tables: need at least one layer")
+    for k, (a, b) in enumerate(zip(tables, tables[1:], strict=False)):
+        if a.shape[-1] != b.shape[-1] or a.shape[:-2] != b.shape[:-2]:
+            raise ValueError(f"tables: layers {k + 1} and {k + 2} have shapes {a.shape}, {b.shape}")
+        if b.shape[-2] % a.shape[-2]:
+            raise ValueError(
+                f"tables: layer {k + 2} has {b.shape[-2]} cells, not a refinement of the "
+                f"{a.shape[-2]} cells of layer {k + 1}"
+            )
+    return tables
+
+
+def _on_cells(table: np.ndarray, n: int) -> np.ndarray:
+    """A layer's rows on a deeper layer's ``n`` cells: each row repeated ``n / cells`` times."""
+    return np.repeat(table, n // table.shape[-2], axis=-2)
+
+
+def total_values(tables, config, depth: int | None = None) -> np.ndarray:
+    """``Q_{<=d} = sum_{k<=d} lam_k * Q_k + b`` on the layer-d cells: float32 [..., cells_d, A].
+
+    ``depth`` d defaults to K, which gives the learner's total value ``Q`` of SPEC §1 (the sum in
+    the learner's order, in float32, so that it equals what the learner computes). Each shallower
+    layer's row is the one of the layer-d cell's ancestor.
+    """
+    tables = _check_tables(tables)
+    lam, bias = learner_weights(config)
+    depth = len(tables) if depth is None else depth
+    if not 1 <= depth <= len(tables) or lam.shape[0] != len(tables):
+        raise ValueError(
+            f"total_values: depth {depth} with {lam.shape[0]} weights and {len(tables)} layers"
+        )
+    n = tables[depth - 1].shape[-2]
+    q = lam[0] * _on_cells(tables[0], n)
+    for k in range(1, depth):
+        q = q + lam[k] * _on_cells(tables[k], n)
+    return q + bias
+
+
+def greedy_sets(q: np.ndarray) -> np.ndarray:
+    """bool [..., A]: the actions of maximal value (every tied one; none if a value is NaN)."""
+    q = np.asarray(q)
+    return q == q.max(axis=-1, keepdims=True)
+
+
+def greedy_policy(tables, config, depth: int | None = None) -> np.ndarray:
+    """The learner's greedy choice as action probabilities: float64 [..., cells_d, A].
+
+    Ties are broken uniformly at random, as the learner does (SPEC §1), so each tied action has
+    probability 1 / (number of tied actions); an untouched cell (all values equal) is uniform.
+    """
+    g = greedy_sets(total_values(tables, config, depth)).astype(np.float64)
+    return g / np.maximum(g.sum(axis=-1, keepdims=True), 1.0)
+
+
+def touched_cells(tables, config, depth: int | None = None) -> np.ndarray:
+    """bool [..., cells_d]: some layer k <= d with ``lam_k != 0`` holds a nonzero value at the
+    layer-d cell's ancestor (tables start at zero, so False means nothing was learned there)."""
+    tables = _check_tables(tables)
+    lam, _ = learner_weights(config)
+    depth = len(tables) if depth is None else depth
+    n = tables[depth - 1].shape[-2]
+    out = np.zeros(tables[depth - 1].shape[:-1], bool)
+    for k in range(depth):
+        if lam[k] != 0:
+            out |= _on_cells(np.any(tables[k] != 0, axis=-1, keepdims=True), n)[..., 0]
+    return out
+
+
+def dominance(tables, config) -> Dominance:
+    """Dominance of each layer over the next (paper eq. 7, SPEC §1 "Dominance").
+
+    For K = 2, D1 of layer-1 cell s1 with its J layer-2 refinements (s1, j), cell ``s1 * J + j``::
+
+        D1(s1) = (1/J) * sum_j [argmax_a Q(s1, j, a) == argmax_a Q1(s1, a)]
+
+    with the learner's total ``Q = lam1 * Q1 + lam2 * Q2 + b`` (``config``'s lam and bias) and,
+    for layer 1 alone, ``lam1 * Q1 + b`` (the same argmax as Q1 for lam1 > 0). 1: layer 1
+    dominates (shallow attention); 0: layer 2 dominates (deep attention).
+
+    K layers: D_k(s_k) compares the total of layers 1..k at s_k with the total of layers 1..k+1
+    at each refinement (s_k, j), ``Q_{<=k} = sum_{i<=k} lam_i Q_i + b``; D_{K-1} is D1's formula
+    with Q_{<=K} = Q, the value the learner acts on.
+
+    Ties. Tables start at zero, so ties are common early on (untried actions stay at 0), and
+    the learner breaks them uniformly at random. The indicator is generalised to greedy *sets*:
+    ``|G ∩ G_k| / |G ∪ G_k|`` (G = argmax set of the deeper total, G_k of the shallower). With
+    unique maxima it is exactly eq. 7's Kronecker delta; identical value rows (a refinement whose
+    deeper table is untouched, where the learner acts as layer k alone) give 1; and unlike a
+    first-index argmax it does not depend on the order of the actions, so a left/right mirrored
+    table has the mirrored D. An untouched layer-k cell (every value zero) has D = 1 and
+    ``touched`` False: mask it (:func:`set_mean` does).
+
+    Args:
+      tables: tuple over K >= 2 layers of float32 [..., cells_k, A] (e.g. the ``proposed``
+        learner's tables of every set, [S, cells_k, A]).
+      config: where lam and bias come from (see :func:`learner_weights`).
+    """
+    tables = _check_tables(tables)
+    if len(tables) < 2:
+        raise ValueError("dominance: needs at least two layers")
+    values, touched = [], []
+    for k in range(1, len(tables)):
+        n_k, n_deep = tables[k - 1].shape[-2], tables[k].shape[-2]
+        lead = tables[k].shape[:-2]
+        shallow = greedy_sets(total_values(tables, config, k))[..., :, None, :]
+        deep = greedy_sets(total_values(tables, config, k + 1))
+        deep = deep.reshape(lead + (n_k, n_deep // n_k, deep.shape[-1]))
+        inter = np.sum(shallow & deep, axis=-1)
+        union = np.sum(shallow | deep, axis=-1)
+        agree = np.where(union > 0, inter / np.maximum(union, 1), np.nan)
+        values.append(agree.mean(axis=-1))
+        deeper = _any_deeper(tables[k], n_k, learner_weights(config)[0][k])
+        touched.append(touched_cells(tables, config, k) | deeper)
+    return Dominance(values=tuple(values), touched=tuple(touched))
+
+
+def _any_deeper(table: np.ndarray, n: int, lam) -> np.ndarray:
+    """bool [..., n]: a deeper table holds a nonzero value in some refinement of each cell."""
+    if lam == 0:
+        return np.zeros(table.shape[:-2] + (n,), bool)
+    nz = np.any(table != 0, axis=-1)
+    return np.any(nz.reshape(nz.shape[:-1] + (n, -1)), axis=-1)
+
+
+def set_mean(values, touched, axis: int = 0) -> SetMean:
+    """Mean and std over sets (``axis``) of ``values`` where ``touched``; NaN where none is."""
+    values = np.asarray(values, np.float64)
+    touched = np.broadcast_to(np.asarray(touched, bool), values.shape)
+    count = touched.sum(axis=axis)
+    safe = np.where(touched, values, 0.0)
+    mean = np.where(count > 0, safe.sum(axis=axis) / np.maximum(count, 1), np.nan)
+    dev = np.where(touched, values - np.expand_dims(mean, axis), 0.0)
+    std = np.where(count > 0, np.sqrt((dev**2).sum(axis=axis) / np.maximum(count, 1)), np.nan)
+    return SetMean(mean=mean, std=std, fraction=count / values.shape[axis])
+
+
+def mesh_grid(x, cells, axis: int = -1) -> np.ndarray:
+    """Unflatten a row-major cell axis: ``axis`` of length ``prod(cells)`` becomes the mesh's
+    axes ``cells[0], cells[1], ...`` (the first varying slowest, as in ``mesh.cell_index``)."""
+    x = np.asarray(x)
+    axis = axis % x.ndim
+    if x.shape[axis] != math.prod(cells):
+        raise ValueError(f"mesh_grid: axis {axis} of {x.shape} is not {tuple(cells)} cells")
+    return x.reshape(x.shape[:axis] + tuple(cells) + x.shape[axis + 1 :])
+
+
+def xy_map(x, cells) -> np.ndarray:
+    """Per-cell values ``[..., prod(cells)]`` over a mesh whose first two dimensions are (x, y)
+    as images: ``[..., *cells[2:], cells[1], cells[0]]`` (further dimensions first, then y rows,
+    x columns; row i is the y cell i, counted from the mesh's low end)."""
+    g = mesh_grid(x, cells, axis=-1)
+    m = len(cells)
+    if m < 2:
+        raise ValueError(f"xy_map: a mesh of {m} dimension(s) has no (x, y) map")
+    return np.moveaxis(g, (-m, -m + 1), (-1, -2))
+
+
+def dominance_map(tables, config, cells) -> SetMean:
+    """D1 over the layer-1 mesh as an image, mean and std over sets of the touched ones.
+
+    ``tables``: one learner's tables, tuple over layers of [S, cells_k, A]; ``cells``: the
+    layer-1 mesh cells, (x, y) first (the capture task: (dx, dy)). Returns [dy, dx] images
+    (``[*cells[2:], dy, dx]`` for a deeper layer-1 mesh); see :func:`dominance` for D1.
+    """
+    d = dominance(tables, config)
+    return set_mean(xy_map(d.values[0], cells), xy_map(d.touched[0], cells), axis=0)
+
+
+def policy_map(tables, config, cells, action_values) -> SetMean:
+    """The greedy choice over the deepest mesh as images, mean and std over the touched sets.
+
+    Each set's value at a cell is the expected ``action_values[a]`` of the greedy action with the
+    learner's uniform tie-breaking (:func:`greedy_policy`); e.g. the capture task's moves
+    (-1, 0, +1) for (left, stay, right) give -1 where every set moves left. ``config``: this
+    learner's lam and bias (a preset of ``learners.presets``). ``cells``: the deepest mesh's cells.
+    Returns ``[*cells[2:], cells[1], cells[0]]`` images (:func:`xy_map`).
+    """
+    value = greedy_policy(tables, config) @ np.asarray(action_values, np.float64)
+    return set_mean(xy_map(value, cells), xy_map(touched_cells(tables, config), cells), axis=0)
+
+
+def snapshots_at(snapshots: dict[int, tuple], sweep_index: int) -> dict[int, tuple]:
+    """``TrainResult.snapshots`` (trial -> per layer [W, S, L, cells_k, A]) for one sweep value:
+    trial -> per layer [S, L, cells_k, A]."""
+    return {t: tuple(np.asarray(x[sweep_index]) for x in tabs) for t, tabs in snapshots.items()}
+
+
+def learner_tables(tables: tuple, names, name: str) -> tuple:
+    """One learner's tables (per layer [S, cells_k, A]) from per layer [S, L, cells_k, A]."""
+    names = tuple(names)
+    if name not in names:
+        raise ValueError(f"learner {name!r} is not among {names}")
+    i = names.index(name)
+    return tuple(np.asarray(t)[:, i] for t in tables)
+
+
+class Snapshots(NamedTuple):
+    """Snapshots of one config read back from checkpoints.
+
+    snapshots: trial -> tuple over layers of float32 [S, L, cells_k, A] (L in ``names`` order).
+    names: the learners' names.
+    config: the resolved config they were written with (``config.to_dict`` form).
+    """
+
+    snapshots: dict[int, tuple]
+    names: tuple[str, ...]
+    config: dict
+
+
+def snapshots_from_checkpoints(checkpoints) -> Snapshots:
+    """Loaded snapshot checkpoints (``jaxattn.checkpoint.load``) of one config, in any order,
+    to the ``snapshots`` form the experiments and plots take.
+
+    Raises ValueError if they were written by different configs or learners, or twice for the
+    same trial.
+    """
+    from jaxattn.checkpoint import tables_by_learner
+
+    checkpoints = list(checkpoints)
+    if not checkpoints:
+        raise ValueError("snapshots_from_checkpoints: no checkpoint given")
+    first = checkpoints[0]
+    names = tuple(first.meta["names"])
+    out: dict[int, tuple] = {}
+    for c in checkpoints:
+        if c.config != first.config or tuple(c.meta["names"]) != names:
+            raise ValueError(
+                f"snapshots_from_checkpoints: trial {c.trial} has another config or learners "
+                f"than trial {first.trial}"
+            )
+        if c.trial in out:
+            raise ValueError(f"snapshots_from_checkpoints: trial {c.trial} given twice")
+        out[c.trial] = tables_by_learner(c, names)
+    return Snapshots(snapshots=dict(sorted(out.items())), names=names, config=first.config)

@@ -71,8 +71,11 @@ def success_curves(
         ax.set_xlabel(xlabel)
         ax.set_ylabel(f"success rate ({w}-{xlabel} moving average)")
         ax.set_xlim(1, n)
+        ax.set_ylim(0, min(1.0, max(0.05, 1.1 * float(ma.mean(0).max()) + 0.05)))
         ax.grid(alpha=0.3)
-        ax.set_title(f"{title}  {w}-{xlabel} moving average, mean ± std over sets".strip())
+        ax.set_title(f"{w}-{xlabel} moving average, mean ± std over sets")
+    if title:
+        fig.suptitle(title)
     axes[0][0].legend(loc="lower right", fontsize=8)
     return _save(fig, path)
 
@@ -91,4 +94,212 @@ def sweep_summary(field: str, values, final: dict[str, list[float]], path) -> Pa
     ax.set_ylabel("final success (last 10 % of trials)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
+    return _save(fig, path)
+
+
+# -- Q-tables: dominance (Fig. 4), greedy policies, table slices -----------------------------
+
+SYMBOLS = {"dx": "Δx", "dy": "Δy", "ydot": "ẏ"}
+UNITS = {"dx": "m", "dy": "m", "ydot": "m/s"}
+UNTOUCHED = "0.4"  # dark grey, unlike any colour of the maps: cells no set learned anything in
+
+
+def mesh_extent(mesh) -> tuple[float, float, float, float]:
+    """``(x_low, x_high, y_low, y_high)`` of a mesh's first two dimensions, for ``imshow``."""
+    return (mesh.low[0], mesh.high[0], mesh.low[1], mesh.high[1])
+
+
+def extra_labels(mesh) -> list[str]:
+    """One label per cell of the dimensions after the first two (row-major), e.g.
+    ``"ẏ ∈ [-3, -2) m/s"``; ``[""]`` for a 2-D mesh."""
+    labels = [""]
+    for d in range(2, mesh.ndim):
+        name = mesh.names[d] if mesh.names else f"x{d}"
+        w = (mesh.high[d] - mesh.low[d]) / mesh.cells[d]
+        here = [
+            f"{SYMBOLS.get(name, name)} ∈ [{mesh.low[d] + i * w:g}, {mesh.low[d] + (i + 1) * w:g})"
+            f" {UNITS.get(name, '')}".rstrip()
+            for i in range(mesh.cells[d])
+        ]
+        labels = [f"{a}, {b}" if a else b for a in labels for b in here]
+    return labels
+
+
+def _axis_labels(ax, mesh):
+    names = mesh.names or ("x0", "x1")
+    ax.set_xlabel(f"{SYMBOLS.get(names[0], names[0])} [{UNITS.get(names[0], '')}]")
+    ax.set_ylabel(f"{SYMBOLS.get(names[1], names[1])} [{UNITS.get(names[1], '')}]")
+
+
+def _robot(ax, radius):
+    """The robot's centre O (the origin of (Δx, Δy)) and its half circle of radius R."""
+    from matplotlib.patches import Wedge
+
+    ax.add_patch(Wedge((0.0, 0.0), radius, 0, 180, fill=False, ec="k", lw=1.2, clip_on=False))
+    ax.plot([0.0], [0.0], "k+", ms=8, mew=1.5, clip_on=False)
+    ax.annotate("O", (0.0, 0.0), xytext=(4, -10), textcoords="offset points", fontsize=9)
+
+
+def _image(ax, img, mesh, cmap, vmin, vmax):
+    cm = plt.get_cmap(cmap).copy()
+    cm.set_bad(UNTOUCHED)
+    img = np.ma.masked_invalid(np.asarray(img, np.float64))
+    return ax.imshow(
+        img,
+        origin="lower",
+        extent=mesh_extent(mesh),
+        cmap=cm,
+        vmin=vmin,
+        vmax=vmax,
+        interpolation="nearest",
+        aspect="auto",
+    )
+
+
+def dominance_maps(
+    panels,
+    mesh,
+    path,
+    robot_radius: float | None = None,
+    title: str = "",
+    label: str = "D1, dominance of layer 1 over layer 2",
+) -> Path:
+    """The paper's Fig. 4: D1 over the (Δx, Δy) mesh, one panel per ``(title, image)``.
+
+    ``image`` is [Δy rows, Δx columns] (``analysis.dominance_map(...).mean``); ``mesh`` the
+    layer-1 mesh. Blue: layer 1 dominates (D1 = 1, shallow attention); red: layer 2 dominates
+    (D1 = 0, deep attention); dark grey: no set touched the cell. The colour bar is on top, as
+    in the paper, and the robot's centre is marked as the origin O, its half circle around it.
+    """
+    n = len(panels)
+    fig, axes = plt.subplots(1, n, figsize=(4.6 * n, 5.2), squeeze=False, sharey=True)
+    im = None
+    for ax, (name, img) in zip(axes[0], panels, strict=True):
+        im = _image(ax, img, mesh, "coolwarm_r", 0.0, 1.0)
+        if robot_radius is not None:
+            _robot(ax, robot_radius)
+            ax.set_ylim(min(mesh.low[1], 0.0) - 0.6 * robot_radius, mesh.high[1])
+        ax.set_title(name, fontsize=10)
+        _axis_labels(ax, mesh)
+    for ax in axes[0][1:]:
+        ax.set_ylabel("")
+    bar = fig.colorbar(im, ax=list(axes[0]), location="top", shrink=0.8, aspect=40, pad=0.08)
+    bar.set_ticks([0.0, 0.5, 1.0])
+    bar.set_ticklabels(["0: layer 2 dominates (deep)", "0.5", "1: layer 1 dominates (shallow)"])
+    bar.set_label(f"{label}; dark grey: untouched")
+    if title:
+        fig.suptitle(title, y=0.99)
+    return _save(fig, path)
+
+
+def policy_maps(
+    rows,
+    mesh,
+    path,
+    title: str = "",
+    value_label: str = "mean greedy move",
+    ticks: dict | None = None,
+    vmin: float = -1.0,
+    vmax: float = 1.0,
+) -> Path:
+    """Greedy choice maps: one row per ``(label, images [n_extra, Δy, Δx])``, one column per
+    cell of the mesh's dimensions after (Δx, Δy) (e.g. each ẏ cell); ``mesh`` the deepest mesh.
+
+    ``images`` is ``analysis.policy_map(...).mean``; ``ticks`` names colour-bar values (default
+    -1: left, 0: stay, +1: right): purple left, white stay, green right; dark grey: no set
+    touched the cell.
+    """
+    ticks = {-1.0: "left", 0.0: "stay", 1.0: "right"} if ticks is None else ticks
+    cols = extra_labels(mesh)
+    nr, nc = len(rows), len(cols)
+    fig, axes = plt.subplots(
+        nr, nc, figsize=(2.1 * nc + 1.2, 2.3 * nr + 0.8), squeeze=False, sharex=True, sharey=True
+    )
+    im = None
+    for r, (label, imgs) in enumerate(rows):
+        imgs = np.asarray(imgs).reshape((nc,) + np.shape(imgs)[-2:])
+        for c in range(nc):
+            ax = axes[r][c]
+            im = _image(ax, imgs[c], mesh, "PRGn", vmin, vmax)
+            if r == 0 and cols[c]:
+                ax.set_title(cols[c], fontsize=9)
+            if c == 0:
+                ax.set_ylabel(f"{label}\n{SYMBOLS.get(mesh.names[1], 'y')} [m]", fontsize=9)
+            if r == nr - 1:
+                ax.set_xlabel(f"{SYMBOLS.get(mesh.names[0], 'x')} [m]", fontsize=9)
+            ax.tick_params(labelsize=7)
+    bar = fig.colorbar(im, ax=axes.ravel().tolist(), location="right", shrink=0.6)
+    bar.set_ticks(list(ticks))
+    bar.set_ticklabels(list(ticks.values()))
+    bar.set_label(f"{value_label} (mean over sets; dark grey: untouched)")
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def q_slices(tables, meshes, path, action_names=("left", "stay", "right"), title="") -> Path:
+    """Every action's Q-values of one set and learner, layer by layer, as (Δx, Δy) images.
+
+    ``tables``: tuple over layers of [cells_k, A]; ``meshes``: the layers' meshes
+    (``Layers.meshes``). Layer 1 is one row; a deeper layer one row per cell of its further
+    dimensions (each ẏ cell). One symmetric colour scale per layer (red > 0 > blue).
+    """
+    from jaxattn.analysis import xy_map
+
+    rows = []
+    for k, (t, m) in enumerate(zip(tables, meshes, strict=True)):
+        imgs = xy_map(np.moveaxis(np.asarray(t, np.float64), -1, 0), m.cells)  # [A, *extra, y, x]
+        imgs = imgs.reshape((imgs.shape[0], -1) + imgs.shape[-2:])
+        scale = float(np.nanmax(np.abs(imgs))) or 1.0
+        for e, lab in enumerate(extra_labels(m)):
+            rows.append((f"Q{k + 1}" + (f"\n{lab}" if lab else ""), imgs[:, e], m, scale))
+    n_a = len(action_names)
+    fig, axes = plt.subplots(
+        len(rows), n_a, figsize=(2.4 * n_a + 1.5, 2.2 * len(rows) + 0.6), squeeze=False
+    )
+    for r, (label, imgs, m, scale) in enumerate(rows):
+        for a in range(n_a):
+            ax = axes[r][a]
+            im = _image(ax, imgs[a], m, "RdBu_r", -scale, scale)
+            if r == 0:
+                ax.set_title(action_names[a], fontsize=10)
+            ax.set_ylabel(label if a == 0 else "", fontsize=8)
+            ax.tick_params(labelsize=7)
+        fig.colorbar(im, ax=list(axes[r]), shrink=0.9, pad=0.02)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def success_curves_from_metrics(
+    metrics: dict,
+    path,
+    windows=(2000, 200),
+    std_window: int = 2000,
+    title: str = "",
+    dotted=("reference1", "reference2", "random"),
+) -> Path:
+    """Fig. 3 from ``metrics.json`` alone: moving averages of the mean-over-sets success rate
+    (the mean of the sets' moving averages), with the ± std band where ``metrics`` records it
+    (``success_std``, of the ``std_window``-trial moving average)."""
+    rates = {k: np.asarray(v, np.float64) for k, v in metrics["success_rate"].items()}
+    stds = {k: np.asarray(v, np.float64) for k, v in metrics.get("success_std", {}).items()}
+    n = len(next(iter(rates.values())))
+    fig, axes = plt.subplots(1, len(windows), figsize=(6 * len(windows), 4.2), squeeze=False)
+    x = np.arange(1, n + 1)
+    for ax, w in zip(axes[0], windows, strict=True):
+        for name, rate in rates.items():
+            m = moving_average(rate, min(w, n))
+            style = ":" if name in dotted else "-"
+            color = COLORS.get(name)
+            ax.plot(x, m, style, color=color, lw=1.6, label=LABELS.get(name, name))
+            if w == std_window and name in stds and name not in dotted:
+                ax.fill_between(x, m - stds[name], m + stds[name], color=color, alpha=0.15, lw=0)
+        band = ", ± std over sets" if w == std_window and stds else ""
+        ax.set_xlabel("trial")
+        ax.set_ylabel(f"success rate ({w}-trial moving average)")
+        ax.set_xlim(1, n)
+        ax.grid(alpha=0.3)
+        ax.set_title(f"{title}  {w}-trial moving average, mean over sets{band}".strip())
+    axes[0][0].legend(loc="lower right", fontsize=8)
     return _save(fig, path)

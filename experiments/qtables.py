@@ -1,0 +1,230 @@
+"""Q-table analysis files of one capture config: Fig. 4 (dominance), ``dominance.json`` and the
+greedy policy maps.
+
+:func:`write_outputs` is called by ``jaxattn reproduce capture`` for each output folder;
+:func:`load_outputs` and :func:`train_small` give the notebook ``notebooks/explore_qtables.ipynb``
+the same inputs, read back from a folder's checkpoints or trained on the spot.
+
+``dominance.json``::
+
+    {"learner": "proposed", "sets": S,
+     "snapshots": [{"trial": t,
+                    "d1_mean": [[...]],  # Δy rows x Δx columns, mean over the touched sets
+                    "d1_std": [[...]],   # their standard deviation (ddof 0)
+                    "touched_fraction": [[...]]},  # fraction of sets that touched the cell
+                   ...],
+     "dx_centres": [...], "dy_centres": [...]}   # row i is dy_centres[i], column j dx_centres[j]
+
+``null`` marks a cell no set touched (every value exactly zero: nothing learned there). D1 and
+its convention for ties are those of :func:`jaxattn.analysis.dominance`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from experiments.common import write_json
+from jaxattn import analysis as A
+from jaxattn.tasks.capture import LEFT, RIGHT, STAY
+
+DOMINANT = "proposed"  # the learner whose D1 is mapped (the only one with two active layers)
+
+
+def capture_moves(n_actions: int) -> np.ndarray:
+    """Each capture action's horizontal move in units of Δ: left -1, stay 0, right +1."""
+    moves = np.zeros(n_actions)
+    moves[LEFT], moves[STAY], moves[RIGHT] = -1.0, 0.0, 1.0
+    return moves
+
+
+def _json_grid(x: np.ndarray) -> list:
+    """A float image as nested lists, NaN -> None (JSON null)."""
+    return [[None if np.isnan(v) else float(v) for v in row] for row in np.asarray(x)]
+
+
+def dominance_record(snapshots: dict[int, tuple], names, cfg, layers) -> dict:
+    """The content of ``dominance.json`` (see the module docstring)."""
+    mesh1 = layers.meshes[0]
+    out = []
+    sets = None
+    for trial in sorted(snapshots):
+        tables = A.learner_tables(snapshots[trial], names, DOMINANT)
+        sets = int(tables[0].shape[0])
+        m = A.dominance_map(tables, cfg, mesh1.cells)
+        out.append(
+            {
+                "trial": int(trial),
+                "d1_mean": _json_grid(m.mean),
+                "d1_std": _json_grid(m.std),
+                "touched_fraction": _json_grid(m.fraction),
+            }
+        )
+    return {
+        "learner": DOMINANT,
+        "sets": sets,
+        "snapshots": out,
+        "dx_centres": mesh1.centres(0),
+        "dy_centres": mesh1.centres(1),
+    }
+
+
+def learner_presets(cfg, layers) -> dict:
+    """Each learner's lam and bias (``learners.presets`` of the config), by name."""
+    from jaxattn.runs import learner_params
+
+    return learner_params(cfg.learner, layers.n_layers)
+
+
+def _stage(trial: int, trials: list[int]) -> str:
+    if len(trials) > 1 and trial == trials[0]:
+        return f"early: trial {trial:,}"
+    if trial == trials[-1]:
+        return f"final: trial {trial:,}"
+    return f"trial {trial:,}"
+
+
+def write_outputs(
+    folder: Path, snapshots: dict[int, tuple], names: tuple[str, ...], cfg, layers
+) -> list[Path]:
+    """Write ``fig4.png``, ``dominance.json`` and ``policy.png`` of one config into ``folder``.
+
+    Args:
+      snapshots: trial -> tuple over layers of float32 [S, L, cells_k, A] (one config's sets;
+        ``analysis.snapshots_at(result.snapshots, w)``), L in ``names`` order.
+      names: the learners' names (``proposed`` among them).
+      cfg: the resolved :class:`jaxattn.config.CaptureExperiment` of this folder (lam and bias
+        of the total value, the robot's radius, sigma2 for titles).
+      layers: the :class:`jaxattn.learners.Layers` of the tables.
+
+    fig4.png shows the early (first) and the final (last) snapshot side by side; dominance.json
+    holds every snapshot. Returns the paths written.
+    """
+    from jaxattn import plots
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    if not snapshots:
+        raise ValueError("write_outputs: no snapshot to analyse")
+    trials = sorted(snapshots)
+    record = dominance_record(snapshots, names, cfg, layers)
+    paths = [write_json(folder / "dominance.json", record)]
+    shown = sorted({trials[0], trials[-1]})
+    by_trial = {s["trial"]: s for s in record["snapshots"]}
+    panels = [
+        (_stage(t, trials), np.array(by_trial[t]["d1_mean"], dtype=np.float64)) for t in shown
+    ]
+    sets = record["sets"]
+    sigma = f"σ² = {cfg.task.sigma2:g}"
+    paths.append(
+        plots.dominance_maps(
+            panels,
+            layers.meshes[0],
+            folder / "fig4.png",
+            robot_radius=cfg.task.robot_radius,
+            title=f"Fig. 4: dominance of layer 1 ({DOMINANT}), mean over {sets} sets, {sigma}",
+        )
+    )
+    presets = learner_presets(cfg, layers)
+    moves = capture_moves(layers.n_actions)
+    rows = []
+    for t in trials:
+        for name in names:
+            m = A.policy_map(
+                A.learner_tables(snapshots[t], names, name), presets[name], layers.mesh.cells, moves
+            )
+            rows.append((f"{name}\n{_stage(t, trials)}", m.mean))
+    paths.append(
+        plots.policy_maps(
+            rows,
+            layers.mesh,
+            folder / "policy.png",
+            title=f"Greedy policy of each learner (mean over {sets} sets), {sigma}",
+        )
+    )
+    return paths
+
+
+class Explored(NamedTuple):
+    """What the notebook explores: one config's snapshots and success curves.
+
+    snapshots: trial -> tuple over layers of float32 [S, L, cells_k, A].
+    names: the learners' names (L axis).
+    cfg: the resolved :class:`jaxattn.config.CaptureExperiment`.
+    layers: the :class:`jaxattn.learners.Layers`.
+    metrics: ``metrics.json``'s content (success curves), or None if there is none.
+    """
+
+    snapshots: dict[int, tuple]
+    names: tuple[str, ...]
+    cfg: Any
+    layers: Any
+    metrics: dict | None
+
+
+def _layers(cfg):
+    from jaxattn import learners as L
+    from jaxattn.runs import capture_task
+
+    task = capture_task(cfg.task)
+    return L.Layers(task.mesh, task.layer_dims, task.n_actions)
+
+
+def load_outputs(path) -> Explored:
+    """Read the snapshots of one output folder of ``jaxattn reproduce capture``.
+
+    ``path``: the folder holding ``checkpoints/`` (and ``metrics.json``), its ``checkpoints/``
+    folder, or one ``checkpoints/trial_<t>/`` checkpoint. Every checkpoint is verified
+    (``jaxattn.checkpoint.load``) and they must share one config.
+    """
+    from jaxattn import checkpoint as ckpt
+    from jaxattn import config as C
+
+    path = Path(path)
+    if (path / "checkpoints").is_dir():
+        path = path / "checkpoints"
+    if path.name.startswith("trial_"):
+        folders, root = [path], path.parent.parent
+    else:
+        folders, root = sorted(p for p in path.glob("trial_*") if p.is_dir()), path.parent
+    if not folders:
+        raise ckpt.CheckpointError(f"{path}: no checkpoints/trial_* folder")
+    snaps = A.snapshots_from_checkpoints(ckpt.load(p) for p in folders)
+    cfg = C.validate(C.from_dict(C.CaptureExperiment, snaps.config))
+    metrics = None
+    if (root / "metrics.json").is_file():
+        metrics = json.loads((root / "metrics.json").read_text())
+    return Explored(snaps.snapshots, snaps.names, cfg, _layers(cfg), metrics)
+
+
+def train_small(
+    sets: int = 4,
+    trials: int = 2000,
+    sigma2: float = 0.0225,
+    snapshot_trials: tuple[int, ...] = (),
+    seed: int = 0,
+) -> Explored:
+    """Train every learner of a small capture config (seconds on a CPU) and return what
+    :func:`load_outputs` would read back from its folder. ``snapshot_trials`` () means the
+    config's default (early and final)."""
+    from jaxattn import config as C
+    from jaxattn.runs import train_capture
+
+    cfg = C.CaptureExperiment(
+        task=C.CaptureConfig(sigma2=sigma2),
+        run=C.RunConfig(sets=sets, trials=trials, seed=seed),
+        checkpoint=C.CheckpointConfig(trials=tuple(snapshot_trials)),
+    )
+    cfg = C.validate(C.resolve(cfg))
+    result = train_capture(cfg)
+    names = result.run_names[: result.tables[0].shape[2]]
+    metrics = {
+        "config": C.to_dict(cfg),
+        "sets": sets,
+        "trials": trials,
+        **A.success_metrics(result.success[0], result.run_names),
+    }
+    return Explored(A.snapshots_at(result.snapshots, 0), names, cfg, _layers(cfg), metrics)
