@@ -1,7 +1,8 @@
-"""``jaxattn reproduce capture``: Fig. 3 (success curves) of the paper, optionally swept.
+"""``jaxattn reproduce capture``: Fig. 3 (success curves) and the Q-table outputs, optionally swept.
 
 Writes into the output folder ``metrics.json``, ``fig3.png`` and the Q-table snapshots
-``checkpoints/trial_<t>/`` (one subfolder ``FIELD=VALUE/`` per sweep value, plus ``sweep.png``).
+``checkpoints/trial_<t>/`` (one subfolder ``FIELD=VALUE/`` per sweep value, plus ``sweep.png``),
+and keeps a resumable train state in ``checkpoints/train_state/`` (see experiments.common).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from experiments import common
 from experiments.common import format_value, versions, write_json
 from jaxattn import checkpoint as ckpt
 from jaxattn import config as C
@@ -19,64 +21,117 @@ from jaxattn.runs import build_capture, sweep_configs, train_capture
 MOVING_AVERAGE = 2000  # trials, the window of success_std (paper Fig. 3 left)
 
 
+def sweep_folder(out: Path, sweep, w: int) -> Path:
+    return out / f"{sweep[0]}={format_value(sweep[1][w])}" if sweep else out
+
+
+def identity(cfg: C.CaptureExperiment, sweep) -> dict:
+    """What a resumed run must match: the resolved config and the sweep."""
+    return {
+        "task": "capture",
+        "config": C.to_dict(cfg),
+        "sweep": [sweep[0], [list(v) if isinstance(v, tuple) else v for v in sweep[1]]]
+        if sweep
+        else None,
+    }
+
+
+def config_from_identity(ident: dict):
+    """Inverse of :func:`identity`: ``(cfg, sweep)``."""
+    cfg = C.from_dict(C.CaptureExperiment, ident["config"])
+    sweep = ident["sweep"]
+    if sweep is not None:
+        sweep = (sweep[0], [tuple(v) if isinstance(v, list) else v for v in sweep[1]])
+    return cfg, sweep
+
+
 def run(
     cfg: C.CaptureExperiment,
     out: Path,
     sweep: tuple[str, list] | None = None,
     progress: bool = True,
+    force: bool = False,
+    resume: bool = False,
 ) -> dict:
-    """Train, then write the files. Returns ``{folder: metrics}``."""
+    """Train (or continue an interrupted run), then write the files. Returns {folder: metrics}."""
+    from experiments import qtables
     from jaxattn import plots
 
     cfg = C.validate(C.resolve(cfg))
     cfgs = [C.validate(c) for c in sweep_configs(cfg, sweep)]
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    label = "capture" + (f" ({sweep[0]} x {len(sweep[1])})" if sweep else "")
+    ident = identity(cfg, sweep)
+    state = common.prepare_output(out, ident, force=force, resume=resume)
     _, layers, _, _, names = build_capture(cfg, sweep)
-    with tqdm(total=cfg.run.trials, desc=label, unit="trial", disable=not progress) as bar:
-        result = train_capture(cfg, sweep, on_chunk=lambda p: bar.update(p.trial - bar.n))
+    snapshot_trials = set(cfg.checkpoint.trials)
+    saver = common.StateSaver(out, ident, cfg.checkpoint.every, state)
+
+    snap_meta = {
+        "kind": "snapshot",
+        "task": "capture",
+        "versions": versions(),
+        "names": list(names),
+        "layer_sizes": list(layers.sizes),
+        "n_actions": layers.n_actions,
+    }
+
+    def on_chunk(p):
+        bar.update(p.trial - bar.n)
+        if p.trial in snapshot_trials:  # persist snapshots as soon as they are taken
+            tables = p.tables()
+            for w, c in enumerate(cfgs):
+                ckpt.save(
+                    sweep_folder(out, sweep, w) / "checkpoints" / f"trial_{p.trial:09d}",
+                    ckpt.snapshot_arrays(tables, names, w),
+                    dict(snap_meta, config=C.to_dict(c), trial=p.trial),
+                )
+        saver.maybe_save(p, final=p.trial == cfg.run.trials)
+
+    label = "capture" + (f" ({sweep[0]} x {len(sweep[1])})" if sweep else "")
+    start = state.trial if state else 0
+    with tqdm(
+        total=cfg.run.trials, initial=start, desc=label, unit="trial", disable=not progress
+    ) as bar:
+        result = train_capture(
+            cfg,
+            sweep,
+            on_chunk=on_chunk,
+            tables=state.tables if state else None,
+            start_trial=start,
+        )
+    success = common.join_success(state, result.success)
+
     written = {}
     finals = {name: [] for name in result.run_names}
     for w, c in enumerate(cfgs):
-        folder = out / f"{sweep[0]}={format_value(sweep[1][w])}" if sweep else out
+        folder = sweep_folder(out, sweep, w)
         folder.mkdir(parents=True, exist_ok=True)
         metrics = {
             "task": "capture",
             "config": C.to_dict(c),
             "sets": c.run.sets,
             "trials": c.run.trials,
-            **success_metrics(result.success[w], result.run_names, MOVING_AVERAGE),
+            **success_metrics(success[w], result.run_names, MOVING_AVERAGE),
             "timing": {
                 "compile_s": result.compile_s,
                 "run_s": result.run_s,
                 "backend": result.backend,
                 "device": result.device,
+                "resumed_from_trial": start,
             },
             "versions": versions(),
         }
         write_json(folder / "metrics.json", metrics)
-        meta = {
-            "kind": "snapshot",
-            "task": "capture",
-            "config": metrics["config"],
-            "versions": metrics["versions"],
-            "names": list(names),
-            "layer_sizes": list(layers.sizes),
-            "n_actions": layers.n_actions,
-        }
-        for trial, tables in sorted(result.snapshots.items()):
-            ckpt.save(
-                folder / "checkpoints" / f"trial_{trial:09d}",
-                ckpt.snapshot_arrays(tables, names, w),
-                dict(meta, trial=trial),
-            )
         plots.success_curves(
-            result.success[w],
-            result.run_names,
-            folder / "fig3.png",
-            title=f"σ² = {c.task.sigma2:g}",
+            success[w], result.run_names, folder / "fig3.png", title=f"σ² = {c.task.sigma2:g}"
         )
+        snapshots = {}
+        for trial in sorted(snapshot_trials):
+            loaded = ckpt.load(
+                folder / "checkpoints" / f"trial_{trial:09d}", expect_config=C.to_dict(c)
+            )
+            snapshots[trial] = ckpt.tables_by_learner(loaded, names)
+        qtables.write_outputs(folder, snapshots, names, c, layers)
         for name in result.run_names:
             finals[name].append(metrics["final_success"][name])
         written[str(folder)] = metrics

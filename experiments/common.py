@@ -5,8 +5,13 @@ from __future__ import annotations
 import json
 import os
 import platform
+import shutil
 import tempfile
+import time
+from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 
 def write_json(path: Path, data) -> Path:
@@ -48,3 +53,99 @@ def format_value(v) -> str:
     if isinstance(v, float):
         return f"{v:g}"
     return str(v)
+
+
+# -- resumable runs ------------------------------------------------------------------------------
+
+
+class OutputError(RuntimeError):
+    """The output folder cannot be used as asked (exists, or has nothing to resume)."""
+
+
+STATE_DIR = ("checkpoints", "train_state")
+AUTO_EVERY_S = 60.0  # checkpoint.every = 0: save the train state at most once a minute
+
+
+@dataclass
+class SavedState:
+    trial: int
+    tables: tuple  # learner tables [W, S, L, cells, A] per layer
+    success: np.ndarray  # bool [W, S, runs, trial]
+
+
+def state_path(out: Path) -> Path:
+    return Path(out).joinpath(*STATE_DIR)
+
+
+def prepare_output(out: Path, ident: dict, force: bool, resume: bool) -> SavedState | None:
+    """Refuse to clobber a results folder; with ``resume`` load its train state."""
+    from jaxattn import checkpoint as ckpt
+
+    out = Path(out)
+    if resume:
+        path = state_path(out)
+        if not path.exists():
+            raise OutputError(f"{out}: nothing to resume (no {'/'.join(STATE_DIR)})")
+        saved = ckpt.load(path)
+        if saved.meta.get("identity") != ident:
+            diff = ckpt._first_difference(saved.meta.get("identity"), ident)
+            raise OutputError(f"{out}: cannot resume with a different config ({diff})")
+        bits = saved.arrays["success_bits"]
+        shape = tuple(saved.meta["success_shape"])
+        success = np.unpackbits(bits, axis=-1, count=shape[-1]).astype(bool).reshape(shape)
+        n_layers = len([k for k in saved.arrays["tables"] if k.startswith("layer")])
+        tables = tuple(saved.arrays["tables"][f"layer{k + 1}"] for k in range(n_layers))
+        return SavedState(trial=saved.trial, tables=tables, success=success)
+    if out.exists() and any(out.iterdir()):
+        if not force:
+            raise OutputError(
+                f"{out} exists and is not empty: pass --force to overwrite it, "
+                f"or --resume {out} to continue it"
+            )
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return None
+
+
+class StateSaver:
+    """Saves the resumable train state every ``every`` trials (0: at most once a minute)."""
+
+    def __init__(self, out: Path, ident: dict, every: int, state: SavedState | None):
+        self.path, self.ident, self.every = state_path(out), ident, every
+        self.prior = state
+        self.last_trial = state.trial if state else 0
+        self.last_time = time.monotonic()
+
+    def maybe_save(self, progress, final: bool = False) -> bool:
+        due = (
+            progress.trial - self.last_trial >= self.every
+            if self.every > 0
+            else time.monotonic() - self.last_time >= AUTO_EVERY_S
+        )
+        if not (due or final):
+            return False
+        from jaxattn import checkpoint as ckpt
+
+        success = join_success(self.prior, progress.success())
+        tables = progress.tables()
+        arrays = {
+            "tables": {f"layer{k + 1}": t for k, t in enumerate(tables)},
+            "success_bits": np.packbits(success, axis=-1),
+        }
+        meta = {
+            "kind": "train_state",
+            "trial": progress.trial,
+            "identity": self.ident,
+            "success_shape": list(success.shape),
+            "versions": versions(),
+        }
+        ckpt.save(self.path, arrays, meta)
+        self.last_trial, self.last_time = progress.trial, time.monotonic()
+        return True
+
+
+def join_success(state: SavedState | None, success: np.ndarray) -> np.ndarray:
+    """Success of the trials before a resume followed by those after it."""
+    if state is None:
+        return success
+    return np.concatenate([state.success, success], axis=-1)

@@ -50,16 +50,25 @@ def _parser() -> argparse.ArgumentParser:
     cap.add_argument("--set", dest="sets_", action="append", default=[], metavar="FIELD=VALUE")
     cap.add_argument("--sweep", action="append", default=[], metavar="FIELD=V1,V2,...")
     cap.add_argument("--no-progress", action="store_true")
+    cap.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
+    cap.add_argument(
+        "--resume",
+        type=Path,
+        metavar="DIR",
+        help="continue the interrupted run in DIR (its saved config, or the same flags)",
+    )
     allp = rsub.add_parser("all", help="every figure, paper scale")
     allp.add_argument("--out", type=Path, default=Path("results"))
     allp.add_argument("--no-progress", action="store_true")
+    allp.add_argument("--force", action="store_true", help="overwrite existing result folders")
     return p
 
 
-def _capture_config(args):
+def _capture_config(args, base=None, base_sweep=None):
+    """The config of the command line: ``base`` (default: the defaults) with the flags applied."""
     from jaxattn import config as C
 
-    cfg = C.CaptureExperiment()
+    cfg = base or C.CaptureExperiment()
     cfg = C.apply_sets(cfg, args.sets_)
     if args.sets is not None:
         cfg = C.set_field(cfg, "run.sets", args.sets)
@@ -67,17 +76,30 @@ def _capture_config(args):
         cfg = C.set_field(cfg, "run.trials", args.trials)
     if len(args.sweep) > 1:
         raise C.ConfigError("--sweep", args.sweep, "one sweep field at a time")
-    sweep = C.parse_sweep(cfg, args.sweep[0]) if args.sweep else None
+    sweep = C.parse_sweep(cfg, args.sweep[0]) if args.sweep else base_sweep
     cfg = C.validate(C.resolve(cfg))
     return cfg, sweep
 
 
 def _reproduce_capture(args) -> int:
-    from experiments import capture
+    from experiments import capture, common
 
-    cfg, sweep = _capture_config(args)
-    capture.run(cfg, args.out, sweep, progress=not args.no_progress)
-    print(f"wrote {args.out}")
+    out = args.resume or args.out
+    if args.resume and args.force:
+        raise UsageError("jaxattn: --resume and --force exclude each other")
+    base = base_sweep = None
+    if args.resume:  # the saved config; flags given too must not change it
+        state = common.state_path(out)
+        if not state.exists():
+            raise common.OutputError(f"{out}: nothing to resume (no {'/'.join(common.STATE_DIR)})")
+        from jaxattn import checkpoint
+
+        base, base_sweep = capture.config_from_identity(checkpoint.load(state).meta["identity"])
+    cfg, sweep = _capture_config(args, base, base_sweep)
+    capture.run(
+        cfg, out, sweep, progress=not args.no_progress, force=args.force, resume=bool(args.resume)
+    )
+    print(f"wrote {out}")
     return 0
 
 
@@ -87,7 +109,11 @@ def _reproduce_all(args) -> int:
 
     cfg = C.CaptureExperiment()
     capture.run(
-        cfg, args.out / "capture", ("task.sigma2", [0.15, 0.0225]), progress=not args.no_progress
+        cfg,
+        args.out / "capture",
+        ("task.sigma2", [0.15, 0.0225]),
+        progress=not args.no_progress,
+        force=args.force,
     )
     print(f"wrote {args.out}")
     return 0
@@ -95,7 +121,10 @@ def _reproduce_all(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     _use_all_cores()
+    from experiments.common import OutputError
+    from jaxattn.checkpoint import CheckpointError
     from jaxattn.config import ConfigError
+    from jaxattn.train import NonFiniteError
 
     try:
         args = _parser().parse_args(argv)
@@ -104,9 +133,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "reproduce" and args.experiment == "all":
             return _reproduce_all(args)
         raise UsageError(f"jaxattn: unknown command {args.command}")
-    except (UsageError, ConfigError) as err:
+    except (UsageError, ConfigError, OutputError) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
+    except (CheckpointError, NonFiniteError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
