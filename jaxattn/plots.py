@@ -141,8 +141,7 @@ def _robot(ax, radius):
 
 
 def _image(ax, img, mesh, cmap, vmin, vmax):
-    cm = plt.get_cmap(cmap).copy()
-    cm.set_bad(UNTOUCHED)
+    cm = plt.get_cmap(cmap).with_extremes(bad=UNTOUCHED)
     img = np.ma.masked_invalid(np.asarray(img, np.float64))
     return ax.imshow(
         img,
