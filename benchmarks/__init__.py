@@ -1,0 +1,1 @@
+"""The throughput suite (``jaxattn bench``) and its NumPy / pure-Python baselines."""
