@@ -89,11 +89,13 @@ def run(
     references: bool = True,
     cfg: CaptureExperiment | None = None,
     seed: int = 0,
+    tables: list | None = None,
 ) -> tuple[np.ndarray, tuple[str, ...], float]:
     """Train ``sets`` x ``learners`` (plus the two references per set) for ``trials`` trials.
 
     Returns ``(success bool [sets, runs, trials], run names, seconds)``; runs are the learners in
-    order, then ``reference1``, ``reference2`` if ``references``.
+    order, then ``reference1``, ``reference2`` if ``references``. If ``tables`` is a list, the
+    final tables ``Q1 [sets * L, cells1, A]``, ``Q2 [sets * L, cells2, A]`` are appended to it.
     """
     cfg = cfg or CaptureExperiment()
     t, lc = cfg.task, cfg.learner
@@ -153,6 +155,8 @@ def run(
         success[:, :L, trial] = caught.reshape(sets, L)
         if references:
             success[:, L:, trial] = _references(p, u, g, cfg)
+    if tables is not None:
+        tables += [q1, q2]
     return success, tuple(learners) + (REFERENCES if references else ()), time.perf_counter() - t0
 
 

@@ -25,9 +25,15 @@ def _bin(x: float, low: float, high: float, cells: int) -> int:
 
 
 def run_one(
-    name: str, trials: int, *, cfg: CaptureExperiment | None = None, seed: int = 0
+    name: str,
+    trials: int,
+    *,
+    cfg: CaptureExperiment | None = None,
+    seed: int = 0,
+    tables: list | None = None,
 ) -> list[bool]:
-    """Success of each trial of one run of ``name`` (a learner or a reference)."""
+    """Success of each trial of one run of ``name`` (a learner or a reference). If ``tables``
+    is a list, the final flat tables ``Q1``, ``Q2`` (index ``3 * cell + action``) go into it."""
     cfg = cfg or CaptureExperiment()
     t, lc = cfg.task, cfg.learner
     rng = random.Random(seed)
@@ -88,6 +94,8 @@ def run_one(
             q1[i1] += a1 * delta
             q2[i2] += a2 * delta
         out.append(caught)
+    if tables is not None:
+        tables += [q1, q2]
     return out
 
 

@@ -1,0 +1,173 @@
+"""The benchmark suite: the shape of bench.json, and the baselines' statistical agreement with JAX.
+
+Speed is never asserted here (the machine is shared); what is asserted is that the suite writes
+every section with the right types, and that the NumPy and Python baselines compute the same
+thing as the JAX trainer (their success rates agree within stated error), so the ratios in
+BENCHMARKS.md compare equal work.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks import numpy_baseline as nb
+from benchmarks import python_baseline as pb
+from benchmarks.run import Z_TOLERANCE, agreement
+from jaxattn.config import CaptureExperiment, set_field
+
+ROOT = Path(__file__).resolve().parent.parent
+NAMES = ("sarsa1", "sarsa2", "proposed", "reference1", "reference2")
+
+
+@pytest.fixture(scope="module")
+def bench_json(tmp_path_factory):
+    """A tiny run of ``jaxattn bench --quick`` on two CPU devices, in a fresh process."""
+    out = tmp_path_factory.mktemp("bench")
+    env = dict(os.environ)
+    env.update(
+        JAX_PLATFORMS="cpu",
+        XLA_FLAGS="--xla_force_host_platform_device_count=2",
+        PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")])),
+    )
+    cmd = [
+        sys.executable, "-m", "benchmarks.run", "--quick", "--out", str(out),
+        "--runs", "1,30", "--single-device-runs", "30", "--repeats", "2",
+        "--target-steps", "2e4", "--fig3", "6,40", "--agree", "6,40,2",
+        "--numpy", "30", "--numpy-trials", "4", "--python-trials", "4", "--arena", "0",
+    ]  # fmt: skip
+    p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads((out / "bench.json").read_text()), p.stdout, out
+
+
+def test_bench_json_shape(bench_json):
+    data, stdout, out = bench_json
+    assert data["schema"] == 1 and data["quick"] is True
+    assert {"machine", "versions", "settings", "capture", "baselines", "ratios", "agreement",
+            "arena", "goals", "load_before", "load_after", "date"} <= set(data)  # fmt: skip
+    assert data["machine"]["backend"] == "cpu" and data["machine"]["devices"] == 2
+    assert set(data["versions"]) >= {"jax", "jaxlib", "numpy", "python", "jaxattn"}
+
+    scaling = data["capture"]["scaling"]
+    assert [r["runs"] for r in scaling] == [1, 30]
+    assert [r["devices"] for r in scaling] == [1, 2]  # one set cannot be split; 10 sets are
+    for r in scaling + data["capture"]["single_device"]:
+        assert r["steps_per_s"] > 0 and r["compile_s"] > 0 and r["run_s"] > 0
+        assert len(r["run_s_all"]) == 2
+        assert r["learner_steps_per_call"] == r["runs"] * r["chunk_trials"] * 25
+        assert r["steps_per_s"] == pytest.approx(r["learner_steps_per_call"] / r["run_s"])
+        assert r["us_per_dependent_step"] == pytest.approx(
+            1e6 * r["run_s"] / (r["chunk_trials"] * 25)
+        )
+        assert 0.0 <= r["success_rate"] <= 1.0
+    assert [(r["runs"], r["devices"]) for r in data["capture"]["single_device"]] == [(30, 1)]
+
+    fig3 = data["capture"]["fig3"]
+    assert (fig3["sets"], fig3["trials"], fig3["learners"], fig3["references"]) == (6, 40, 3, 2)
+    assert fig3["wall_s"] >= fig3["compile_s"] + fig3["run_s"] > 0
+    assert fig3["peak_rss_bytes"] >= fig3["rss_before_train_bytes"] > 0
+    assert fig3["device_peak_bytes"] is None  # CPU: RSS is the memory figure
+    assert set(fig3["final_success"]) == set(NAMES)
+
+    (npr,) = data["baselines"]["numpy"]
+    assert (npr["runs"], npr["sets"], npr["trials"]) == (30, 10, 4)
+    assert npr["learner_steps"] == 30 * 4 * 25 and npr["steps_per_s"] > 0
+    py = data["baselines"]["python"]
+    assert py["runs"] == 1 and py["learner_steps"] == 3 * 4 * 25 and py["steps_per_s"] > 0
+    assert data["ratios"]["jax_1_run / python_1_run"] > 0
+    assert data["ratios"]["jax_300_runs / numpy_300_runs"] is None  # 300 runs not timed here
+
+    for label in ("numpy", "python"):
+        a = data["agreement"][label]
+        assert a["trials"] == 40 and a["z_tolerance"] == Z_TOLERANCE
+        assert len(a["rows"]) == 2 * len(NAMES)  # two trial windows per run name
+    assert data["arena"] == {"skipped": "no worlds asked for"}
+
+    goals = {g["goal"]: g for g in data["goals"]}
+    fig3_goal = goals["Paper-scale Fig. 3 on the CPU, compile included"]
+    assert fig3_goal["measured"] == pytest.approx(fig3["wall_s"])
+    assert "not paper scale" in fig3_goal["note"]
+    assert goals["Learner steps/s at 300 runs, JAX / NumPy (CPU)"]["met"] is None
+
+    assert (out / "bench.txt").read_text().strip() in stdout
+    assert "Capture learner throughput" in stdout
+
+
+# -- statistical agreement of the baselines with JAX ---------------------------------------------
+
+SETS, TRIALS, PY_SETS = 40, 300, 6
+
+
+@pytest.fixture(scope="module")
+def jax_runs():
+    from benchmarks.capture import jax_success
+
+    return jax_success(SETS, TRIALS, seed=3)
+
+
+def _check(result):
+    assert result["rows"], result
+    bad = [r for r in result["rows"] if not abs(r["z"]) < Z_TOLERANCE]
+    assert not bad, bad
+
+
+def test_numpy_baseline_agrees_with_jax(jax_runs):
+    js, jn = jax_runs
+    assert tuple(jn) == NAMES
+    ns, nn, _ = nb.run(SETS, TRIALS, seed=4)
+    assert ns.shape == (SETS, 5, TRIALS) and nn == NAMES
+    result = agreement(js, jn, ns, nn, "numpy")
+    _check(result)
+    # The references do not learn: at sigma^2 = 0.15 both catch about 14 % of agents (SPEC §2:
+    # almost equal), and the learners start near 4 % (optimistic, untrained tables).
+    rates = {r["run"]: r["numpy"] for r in result["rows"] if r["window"] == "second half"}
+    assert 0.11 < rates["reference1"] < 0.18 and 0.11 < rates["reference2"] < 0.18
+    assert all(0.01 < rates[n] < 0.1 for n in ("sarsa1", "sarsa2", "proposed"))
+
+
+def test_python_baseline_agrees_with_jax(jax_runs):
+    js, jn = jax_runs
+    ps, pn, _ = pb.run(PY_SETS, TRIALS, seed=5)
+    assert np.asarray(ps).shape == (PY_SETS, 5, TRIALS) and pn == NAMES
+    _check(agreement(js, jn, np.asarray(ps), pn, "python"))
+
+
+def test_agreement_detects_a_different_task(jax_runs):
+    """The check has power: a baseline of a different task (sigma^2 = 0.0225, where reference 2
+    catches far more often) fails it."""
+    js, jn = jax_runs
+    cfg = set_field(CaptureExperiment(), "task.sigma2", 0.0225)
+    ns, nn, _ = nb.run(SETS, TRIALS, cfg=cfg, seed=6)
+    result = agreement(js, jn, ns, nn, "numpy")
+    assert not result["all_agree"]
+    z = {(r["run"], r["window"]): r["z"] for r in result["rows"]}
+    assert z[("reference2", "first half")] > 3 * Z_TOLERANCE
+
+
+@pytest.mark.parametrize("baseline", ["numpy", "python"])
+def test_baseline_updates_by_hand(baseline):
+    """One trial of one ``proposed`` run with epsilon = 1, alpha = 0.5, gamma = 0.5. From zero
+    tables every non-terminal TD error is gamma*b - b = -0.0035 and the terminal one r - b; each
+    of the 25 steps is in its own dy cell, so each table holds 24 entries 0.5 * -0.0035 and one
+    0.5 * (r - 0.007), and both layers got the same shared increments (SPEC §1)."""
+    cfg = set_field(CaptureExperiment(), "learner.epsilon", 1.0)
+    cfg = set_field(cfg, "learner.alpha", (0.5, 0.5))
+    cfg = set_field(cfg, "learner.gamma", 0.5)
+    tables = []
+    if baseline == "numpy":
+        s, _, _ = nb.run(1, 1, learners=("proposed",), references=False, cfg=cfg, tables=tables)
+        caught = bool(s[0, 0, 0])
+    else:
+        caught = pb.run_one("proposed", 1, cfg=cfg, tables=tables)[0]
+    r = 1.0 if caught else -1.0
+    expected = sorted([0.5 * (0.5 * 0.007 - 0.007)] * 24 + [0.5 * (r - 0.007)])
+    for q in tables:
+        q = np.asarray(q, np.float64).ravel()
+        np.testing.assert_allclose(sorted(q[q != 0]), expected, rtol=1e-5)
