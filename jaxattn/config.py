@@ -154,6 +154,15 @@ def _unknown(cfg, name: str, value) -> ConfigError:
     return ConfigError(name, value, hint)
 
 
+def _element_kind(cfg, name: str) -> type:
+    """Element type of a tuple field, from its annotation (``tuple[int, ...]`` -> int)."""
+    *path, leaf = name.split(".")
+    for part in path:
+        cfg = getattr(cfg, part)
+    annotation = str(next(f.type for f in fields(cfg) if f.name == leaf))
+    return int if "int" in annotation else float
+
+
 def parse_value(cfg, name: str, text: str):
     """Parse ``text`` as a value of field ``name`` (its type is the default's type)."""
     if name not in field_names(cfg):
@@ -182,7 +191,7 @@ def parse_value(cfg, name: str, text: str):
             raise ConfigError(name, text, f"not a valid {kind.__name__}") from None
 
     if isinstance(default, tuple):
-        kind = type(default[0]) if default else float
+        kind = _element_kind(cfg, name)
         parts = [p for p in text.split(",")]
         values = tuple(scalar(kind, p) for p in parts)
         if name.startswith("learner.") and len(values) == 1:

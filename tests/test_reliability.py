@@ -1,0 +1,244 @@
+"""Reliability (issue 7): validation, resume after SIGKILL, refusals, determinism, properties."""
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxattn import checkpoint as ckpt
+from jaxattn import config as C
+from jaxattn import learners as L
+from jaxattn.cli import main
+from jaxattn.mesh import Mesh, cell_index
+from jaxattn.runs import train_capture
+from jaxattn.train import NonFiniteError
+
+R = ["reproduce", "capture", "--no-progress", "--out"]
+
+# (argv after `reproduce capture --no-progress --out DIR`, exit code, message fragment)
+BAD_CLI = [
+    (["--set", "task.sigma2=abc"], 2, "task.sigma2 = 'abc': not a valid float"),
+    (["--set", "task.sigma2=0"], 2, "task.sigma2 = 0.0: must be a finite number > 0"),
+    (["--set", "task.sigma2=-1"], 2, "task.sigma2 = -1.0: must be a finite number > 0"),
+    (["--set", "task.sigma2=inf"], 2, "task.sigma2 = inf"),
+    (["--set", "task.sigma2=nan"], 2, "task.sigma2 = nan"),
+    (["--set", "learner.epsilon=1.5"], 2, "learner.epsilon = 1.5: must be in [0, 1]"),
+    (["--set", "learner.epsilon=-0.1"], 2, "learner.epsilon = -0.1: must be in [0, 1]"),
+    (["--set", "learner.gamma=2"], 2, "learner.gamma = 2.0: must be in [0, 1]"),
+    (["--set", "learner.alpha=1.5"], 2, "learner.alpha = (1.5, 1.5): each must be in [0, 1]"),
+    (["--set", "learner.alpha=-0.01"], 2, "each must be in [0, 1]"),
+    (["--set", "learner.alpha=0.1,0.2,0.3"], 2, "must have one value per layer (2)"),
+    (["--set", "learner.bias=x"], 2, "learner.bias = 'x': not a valid float"),
+    (["--set", "task.dx_cells=0"], 2, "task.dx_cells = 0: must be an integer in [1, 100000]"),
+    (["--set", "task.dx_cells=2.5"], 2, "task.dx_cells = '2.5': not a valid int"),
+    (["--set", "task.dx_range=1,-1"], 2, "task.dx_range = (1.0, -1.0): must be two finite"),
+    (["--set", "task.ydot_range=0,0"], 2, "task.ydot_range = (0.0, 0.0)"),
+    (["--set", "task.ydot_range=0"], 2, "task.ydot_range = (0.0,)"),
+    (["--set", "task.move=0"], 2, "task.move = 0.0: must be > 0"),
+    (["--set", "task.flip_every=0"], 2, "task.flip_every = 0: must be an integer >= 1"),
+    (["--set", "task.start_gap=0.5001"], 2, "task.start_gap = 0.5001: must be a whole number"),
+    (["--set", "task.random_start_sign=maybe"], 2, "not a valid bool"),
+    (["--sets", "0"], 2, "run.sets = 0: must be an integer in [1, 10000000]"),
+    (["--trials", "0"], 2, "run.trials = 0: must be an integer in [1, 100000000]"),
+    (["--sets", "abc"], 2, "argument --sets: invalid int value: 'abc'"),
+    (["--set", "run.seed=-1"], 2, "run.seed = -1: must be an integer in [0, 2**32)"),
+    (["--set", "run.chunk=0"], 2, "run.chunk = 0: must be an integer >= 1"),
+    (["--set", "task.sigm2=1"], 2, "unknown field; did you mean task.sigma2?"),
+    (["--set", "learnr.epsilon=0.1"], 2, "did you mean learner.epsilon?"),
+    (["--set", "nonsense"], 2, "expected FIELD=VALUE"),
+    (["--set", "task.sigma2="], 2, "task.sigma2 = '': empty value"),
+    (["--sweep", "task.sigma2="], 2, "a sweep needs one or more comma-separated values"),
+    (["--sweep", "x="], 2, "x = 'x=': unknown field"),
+    (["--sweep", "task.sigma2"], 2, "expected FIELD=V1,V2,..."),
+    (["--sweep", "task.dx_cells=1,2"], 2, "task.dx_cells = '1,2': not sweepable"),
+    (["--sweep", "task.sigma2=0.1,0.1"], 2, "sweep values must be distinct"),
+    (["--sweep", "task.sigma2=0.1,-1"], 2, "task.sigma2 = -1.0: must be a finite number > 0"),
+    (["--sweep", "task.sigma2=0.1", "--sweep", "learner.epsilon=0,1"], 2, "one sweep field"),
+    (["--set", "checkpoint.trials=0"], 2, "checkpoint.trials = (0,): each must be an integer in"),
+    (["--trials", "100", "--set", "checkpoint.trials=500"], 2, "in [1, run.trials=100]"),
+    (["--set", "checkpoint.every=-1"], 2, "checkpoint.every = -1: must be an integer >= 0"),
+    (["--bogus"], 2, "unrecognized arguments: --bogus"),
+]
+
+
+@pytest.mark.parametrize("argv,code,fragment", BAD_CLI, ids=[" ".join(b[0]) for b in BAD_CLI])
+def test_bad_cli_input(tmp_path, capsys, argv, code, fragment):
+    assert main(R + [str(tmp_path / "out")] + argv) == code
+    err = capsys.readouterr().err
+    assert fragment in err, err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert not (tmp_path / "out").exists()  # nothing was started
+
+
+def test_bad_commands(tmp_path, capsys):
+    assert main(["reproduce", "nope"]) == 2
+    assert "invalid choice: 'nope'" in capsys.readouterr().err
+    assert main(["reproduce", "capture", "--resume", str(tmp_path / "none")]) == 2
+    assert "nothing to resume" in capsys.readouterr().err
+    assert main(["reproduce", "capture", "--resume", str(tmp_path), "--force"]) == 2
+    assert "--resume and --force exclude each other" in capsys.readouterr().err
+
+
+def test_bad_library_input():
+    with pytest.raises(ValueError, match=r"cells\[0\] = 0 must be an integer >= 1"):
+        Mesh((0.0,), (1.0,), (0,))
+    with pytest.raises(ValueError, match="low < high"):
+        Mesh((1.0,), (0.0,), (3,))
+    with pytest.raises(ValueError, match="strictly increasing"):
+        L.Layers(Mesh((0.0, 0.0), (1.0, 1.0), (2, 2)), (2, 2), 3)
+    with pytest.raises(C.ConfigError, match="task.sigma2 = -0.5"):
+        train_capture(C.CaptureExperiment(task=C.CaptureConfig(sigma2=-0.5)))
+    with pytest.raises(C.ConfigError, match="unknown field"):
+        C.from_dict(C.RunConfig, {"setz": 3})
+    with pytest.raises(ckpt.CheckpointError, match="no checkpoint folder"):
+        ckpt.load("/nonexistent/ckpt")
+
+
+def _small(tmp_path, name, *extra):
+    return R + [str(tmp_path / name), "--sets", "3", "--trials", "600", *extra]
+
+
+def test_existing_results_are_not_overwritten(tmp_path, capsys):
+    assert main(_small(tmp_path, "a")) == 0
+    before = (tmp_path / "a" / "metrics.json").read_bytes()
+    assert main(_small(tmp_path, "a", "--set", "learner.epsilon=0.2")) == 2
+    assert "exists and is not empty: pass --force" in capsys.readouterr().err
+    assert (tmp_path / "a" / "metrics.json").read_bytes() == before
+    assert main(_small(tmp_path, "a", "--set", "learner.epsilon=0.2", "--force")) == 0
+    cfg = json.loads((tmp_path / "a" / "metrics.json").read_text())["config"]
+    assert cfg["learner"]["epsilon"] == 0.2
+
+
+def test_truncated_train_state_is_refused(tmp_path, capsys):
+    assert main(_small(tmp_path, "b")) == 0
+    state = tmp_path / "b" / "checkpoints" / "train_state"
+    data = sorted(
+        (p for p in state.rglob("*") if p.is_file() and "/d/" in str(p)), key=os.path.getsize
+    )
+    victim = data[-1]
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+    assert main(["reproduce", "capture", "--no-progress", "--resume", str(tmp_path / "b")]) == 1
+    err = capsys.readouterr().err
+    assert "unreadable checkpoint" in err or "corrupt" in err, err
+
+
+def _metrics_without_timing(path: Path) -> dict:
+    m = json.loads(path.read_text())
+    m.pop("timing")
+    return m
+
+
+@pytest.mark.timeout(400)
+def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
+    args = ["--sets", "4", "--trials", "3000", "--set", "run.chunk=100"]
+    args += ["--set", "checkpoint.every=300", "--set", "task.sigma2=0.0225"]
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "jaxattn.cli", "reproduce", "capture", "--no-progress"]
+    proc = subprocess.Popen(cmd + ["--out", str(out)] + args, stderr=subprocess.DEVNULL)
+    state = out / "checkpoints" / "train_state"
+    deadline = time.monotonic() + 300
+    while not state.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (out / "metrics.json").exists(), "the run finished before it could be killed"
+    saved = ckpt.load(state)
+    assert 0 < saved.trial < 3000
+    resumed = subprocess.run(cmd + ["--resume", str(out)], capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    assert main(R + [str(tmp_path / "whole")] + args) == 0
+    a = _metrics_without_timing(out / "metrics.json")
+    b = _metrics_without_timing(tmp_path / "whole" / "metrics.json")
+    assert a.keys() == b.keys()
+    for key in a:
+        assert a[key] == b[key], key
+    for trial in (1000, 3000):
+        name = f"checkpoints/trial_{trial:09d}"
+        ta, tb = ckpt.load(out / name).tables, ckpt.load(tmp_path / "whole" / name).tables
+        for learner in ta:
+            for layer in ta[learner]:
+                assert ta[learner][layer].tobytes() == tb[learner][layer].tobytes()
+
+
+# The final tables of this small run pin the semantics of task, learner and trainer: any change
+# to what a run computes changes this digest (jax is pinned in pyproject.toml). Recompute it
+# only for an intended change of semantics, and say so in the commit.
+GOLDEN = "1a92c8816455f8c599d48cbbfc76696eff9b0a8e15495132f2201923605d087e"
+
+
+def test_golden_checksum():
+    cfg = C.CaptureExperiment(
+        run=C.RunConfig(sets=2, trials=50, seed=0), checkpoint=C.CheckpointConfig(trials=(50,))
+    )
+    r = train_capture(cfg)
+    assert hashlib.sha256(b"".join(t.tobytes() for t in r.tables)).hexdigest() == GOLDEN
+    assert int(r.success.sum()) == 43
+
+
+def test_non_finite_values_stop_the_run():
+    cfg = C.CaptureExperiment(
+        learner=C.LearnerConfig(alpha=(1.0, 1.0), lam=(40.0, 40.0)),
+        run=C.RunConfig(sets=2, trials=200, chunk=50),
+        checkpoint=C.CheckpointConfig(trials=(200,)),
+    )
+    with pytest.raises(
+        NonFiniteError,
+        match=r"in learner (sarsa1|sarsa2|proposed) \(set \d, sweep value 0\) at trial \d+$",
+    ):
+        train_capture(cfg)
+
+
+floats = st.floats(allow_nan=True, allow_infinity=True, width=32)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(floats, min_size=3, max_size=3))
+def test_mesh_index_always_in_range(obs):
+    mesh = Mesh((-1.05, 0.02, -3.0), (1.05, 1.02, 3.0), (21, 25, 6))
+    idx = int(cell_index(mesh, jnp.asarray(obs, jnp.float32)))
+    assert 0 <= idx < mesh.size
+    # NaN is the first cell of its dimension, +-inf the clipped edges (documented in mesh.py)
+    for d, (x, n) in enumerate(zip(obs, mesh.cells, strict=True)):
+        b = (idx // int(np.prod(mesh.cells[d + 1 :]))) % n
+        if np.isnan(x) or x == -np.inf:
+            assert b == 0
+        elif x == np.inf:
+            assert b == n - 1
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(st.floats(-100, 100, width=32), min_size=2, max_size=2),
+    st.floats(-1, 1, width=32),
+    st.floats(-100, 100, width=32),
+    st.floats(0, 1, width=32),
+    st.floats(0, 1, width=32),
+)
+def test_learner_update_stays_finite(values, reward, q_next, alpha, gamma):
+    layers = L.Layers(Mesh((0.0, 0.0), (1.0, 1.0), (2, 2)), (1, 2), 3)
+    tables = (jnp.full((2, 3), values[0]), jnp.full((4, 3), values[1]))
+    p = L.LearnerParams(
+        jnp.float32([alpha, alpha]),
+        jnp.float32([1, 1]),
+        jnp.float32(0.1),
+        jnp.float32(gamma),
+        jnp.float32(0.007),
+    )
+    cells = L.layer_cells(layers, jnp.float32([0.3, 0.7]))
+    q_sa = L.q_values(tables, cells, p)[1]
+    delta = L.td_error(q_sa, reward, q_next, False, p.gamma)
+    new = L.update(tables, cells, 1, delta, p)
+    assert all(bool(jnp.all(jnp.isfinite(t))) for t in new)
+    # the shared TD error moves the total value toward the target by (alpha1 + alpha2) * delta
+    moved = float(L.q_values(new, cells, p)[1] - q_sa)
+    assert moved == pytest.approx(2 * alpha * float(delta), rel=1e-4, abs=1e-3)
