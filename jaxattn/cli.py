@@ -57,6 +57,11 @@ def _parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="continue the interrupted run in DIR (its saved config, or the same flags)",
     )
+    show = sub.add_parser("show", help="pictures of a task")
+    ssub = show.add_subparsers(dest="what", required=True, parser_class=_Parser)
+    sg = ssub.add_parser("guiding", help="force field, episodes and camera features of the arena")
+    sg.add_argument("--out", type=Path, default=Path("results/guiding_show"))
+    sub.add_parser("bench", help="throughput benchmarks: jaxattn bench [--quick] [--out DIR]")
     allp = rsub.add_parser("all", help="every figure, paper scale")
     allp.add_argument("--out", type=Path, default=Path("results"))
     allp.add_argument("--no-progress", action="store_true")
@@ -126,12 +131,23 @@ def main(argv: list[str] | None = None) -> int:
     from jaxattn.config import ConfigError
     from jaxattn.train import NonFiniteError
 
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
+        if argv[:1] == ["bench"]:  # the benchmark runner parses its own flags
+            from benchmarks import run as bench_run
+
+            return bench_run.main(argv[1:])
         args = _parser().parse_args(argv)
         if args.command == "reproduce" and args.experiment == "capture":
             return _reproduce_capture(args)
         if args.command == "reproduce" and args.experiment == "all":
             return _reproduce_all(args)
+        if args.command == "show" and args.what == "guiding":
+            from experiments import show_guiding
+
+            for path in show_guiding.main(args.out):
+                print(f"wrote {path}")
+            return 0
         raise UsageError(f"jaxattn: unknown command {args.command}")
     except (UsageError, ConfigError, OutputError) as err:
         print(f"error: {err}", file=sys.stderr)
