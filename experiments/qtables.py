@@ -11,8 +11,9 @@ the same inputs, read back from a folder's checkpoints or trained on the spot.
      "snapshots": [{"trial": t,
                     "d1_mean": [[...]],  # Δy rows x Δx columns, mean over the touched sets
                     "d1_std": [[...]],   # their standard deviation (ddof 0)
-                    "touched_fraction": [[...]]},  # fraction of sets that touched the cell
-                   ...],
+                    "touched_fraction": [[...]],  # fraction of sets that touched the cell
+                    "region_means": {"near the robot": m, "sight limit": m, "far": m}},
+                   ...],                 # mean of d1_mean over each region's cells (REGIONS)
      "dx_centres": [...], "dy_centres": [...]}   # row i is dy_centres[i], column j dx_centres[j]
 
 ``null`` marks a cell no set touched (every value exactly zero: nothing learned there). D1 and
@@ -32,6 +33,21 @@ from jaxattn import analysis as A
 from jaxattn.tasks.capture import LEFT, RIGHT, STAY
 
 DOMINANT = "proposed"  # the learner whose D1 is mapped (the only one with two active layers)
+
+# The places of the paper's reading of Fig. 4 (§III.B.2), as regions of the (Δx, Δy) mesh: the
+# cell centres inside each (chosen; the paper draws no borders). "sight limit": the clipped edge
+# columns of the Δx mesh, which hold every agent farther than ±0.95 m; "near the robot": within
+# 0.3 m of it both ways; "far": the agent still more than 0.6 m above, inside the sight limit.
+REGIONS = {
+    "near the robot": lambda x, y: (np.abs(x) <= 0.3 + 1e-9) & (y <= 0.3 + 1e-9),
+    "sight limit": lambda x, y: np.abs(x) >= 0.95,
+    "far": lambda x, y: (np.abs(x) < 0.95) & (y >= 0.6 - 1e-9),
+}
+
+
+def format_regions(means: dict) -> str:
+    """``region_means`` as one line: ``near the robot: 0.62, sight limit: 0.71, far: 0.97``."""
+    return ", ".join(f"{k}: {'—' if v is None else f'{v:.2f}'}" for k, v in means.items())
 
 
 def capture_moves(n_actions: int) -> np.ndarray:
@@ -61,6 +77,7 @@ def dominance_record(snapshots: dict[int, tuple], names, cfg, layers) -> dict:
                 "d1_mean": _json_grid(m.mean),
                 "d1_std": _json_grid(m.std),
                 "touched_fraction": _json_grid(m.fraction),
+                "region_means": A.region_means(m.mean, mesh1.centres(0), mesh1.centres(1), REGIONS),
             }
         )
     return {

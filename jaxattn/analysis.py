@@ -324,3 +324,18 @@ def snapshots_from_checkpoints(checkpoints) -> Snapshots:
             raise ValueError(f"snapshots_from_checkpoints: trial {c.trial} given twice")
         out[c.trial] = tables_by_learner(c, names)
     return Snapshots(snapshots=dict(sorted(out.items())), names=names, config=first.config)
+
+
+def region_means(image, x_centres, y_centres, regions: dict) -> dict[str, float | None]:
+    """Mean of an image's finite values inside named regions of the (x, y) plane.
+
+    ``image`` is [y rows, x columns] (e.g. a D1 map); ``regions`` maps a name to a predicate
+    ``f(x, y) -> bool array`` over the cell centres. None where a region holds no finite value.
+    """
+    image = np.asarray(image, np.float64)
+    x, y = np.meshgrid(np.asarray(x_centres), np.asarray(y_centres))
+    out: dict[str, float | None] = {}
+    for name, inside in regions.items():
+        v = image[np.asarray(inside(x, y), bool) & np.isfinite(image)]
+        out[name] = float(v.mean()) if v.size else None
+    return out

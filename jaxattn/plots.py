@@ -171,7 +171,9 @@ def dominance_maps(
     in the paper, and the robot's centre is marked as the origin O, its half circle around it.
     """
     n = len(panels)
-    fig, axes = plt.subplots(1, n, figsize=(4.6 * n, 5.2), squeeze=False, sharey=True)
+    fig, axes = plt.subplots(
+        1, n, figsize=(4.6 * n, 5.2), squeeze=False, sharey=True, layout="constrained"
+    )
     im = None
     for ax, (name, img) in zip(axes[0], panels, strict=True):
         im = _image(ax, img, mesh, "coolwarm_r", 0.0, 1.0)
@@ -182,12 +184,12 @@ def dominance_maps(
         _axis_labels(ax, mesh)
     for ax in axes[0][1:]:
         ax.set_ylabel("")
-    bar = fig.colorbar(im, ax=list(axes[0]), location="top", shrink=0.8, aspect=40, pad=0.08)
+    bar = fig.colorbar(im, ax=list(axes[0]), location="top", shrink=0.8, aspect=40)
     bar.set_ticks([0.0, 0.5, 1.0])
     bar.set_ticklabels(["0: layer 2 dominates (deep)", "0.5", "1: layer 1 dominates (shallow)"])
     bar.set_label(f"{label}; dark grey: untouched")
     if title:
-        fig.suptitle(title, y=0.99)
+        fig.suptitle(title)
     return _save(fig, path)
 
 
@@ -212,7 +214,13 @@ def policy_maps(
     cols = extra_labels(mesh)
     nr, nc = len(rows), len(cols)
     fig, axes = plt.subplots(
-        nr, nc, figsize=(2.1 * nc + 1.2, 2.3 * nr + 0.8), squeeze=False, sharex=True, sharey=True
+        nr,
+        nc,
+        figsize=(2.1 * nc + 1.2, 2.3 * nr + 0.8),
+        squeeze=False,
+        sharex=True,
+        sharey=True,
+        layout="constrained",
     )
     im = None
     for r, (label, imgs) in enumerate(rows):
@@ -254,7 +262,11 @@ def q_slices(tables, meshes, path, action_names=("left", "stay", "right"), title
             rows.append((f"Q{k + 1}" + (f"\n{lab}" if lab else ""), imgs[:, e], m, scale))
     n_a = len(action_names)
     fig, axes = plt.subplots(
-        len(rows), n_a, figsize=(2.4 * n_a + 1.5, 2.2 * len(rows) + 0.6), squeeze=False
+        len(rows),
+        n_a,
+        figsize=(2.4 * n_a + 1.5, 2.2 * len(rows) + 0.6),
+        squeeze=False,
+        layout="constrained",
     )
     for r, (label, imgs, m, scale) in enumerate(rows):
         for a in range(n_a):
@@ -264,7 +276,7 @@ def q_slices(tables, meshes, path, action_names=("left", "stay", "right"), title
                 ax.set_title(action_names[a], fontsize=10)
             ax.set_ylabel(label if a == 0 else "", fontsize=8)
             ax.tick_params(labelsize=7)
-        fig.colorbar(im, ax=list(axes[r]), shrink=0.9, pad=0.02)
+        fig.colorbar(im, ax=list(axes[r]), shrink=0.9)
     if title:
         fig.suptitle(title)
     return _save(fig, path)
@@ -294,11 +306,11 @@ def success_curves_from_metrics(
             ax.plot(x, m, style, color=color, lw=1.6, label=LABELS.get(name, name))
             if w == std_window and name in stds and name not in dotted:
                 ax.fill_between(x, m - stds[name], m + stds[name], color=color, alpha=0.15, lw=0)
-        band = ", ± std over sets" if w == std_window and stds else ""
+        band = " ± std" if w == std_window and stds else ""
         ax.set_xlabel("trial")
-        ax.set_ylabel(f"success rate ({w}-trial moving average)")
+        ax.set_ylabel(f"success rate, mean over sets{band}")
         ax.set_xlim(1, n)
         ax.grid(alpha=0.3)
-        ax.set_title(f"{title}  {w}-trial moving average, mean over sets{band}".strip())
+        ax.set_title(f"{title}  {w}-trial moving average".strip())
     axes[0][0].legend(loc="lower right", fontsize=8)
     return _save(fig, path)
