@@ -53,7 +53,7 @@ class Dominance(NamedTuple):
     """What :func:`dominance` returns; index ``k - 1`` holds layer k over layer k + 1.
 
     values:  tuple over k = 1..K-1 of float64 [..., cells_k]: D_k in [0, 1] at each layer-k cell
-      (NaN only where a table holds NaN).
+      (undefined where a table holds NaN, which the trainer never lets happen).
     touched: tuple over k = 1..K-1 of bool [..., cells_k]: some table value entering D_k(s_k) is
       nonzero. Tables start at exactly zero, so an untouched cell has learned nothing and its D_k
       (1 there, all values tie) says nothing about attention; maps mask it.
