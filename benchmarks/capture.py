@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import resource
 import subprocess
 import sys
@@ -206,6 +207,64 @@ def jax_success(sets: int, trials: int, seed: int = 0, devices=None) -> tuple[np
     cfg = C.set_field(cfg, "checkpoint.trials", (trials,))
     res = train_capture(cfg, devices=devices)
     return np.asarray(res.success[0]), res.run_names
+
+
+# -- where the time goes ----------------------------------------------------------------------
+
+
+# Events that contain others (runtime, dispatch, the while loops themselves): left out of the sum.
+_WRAPPER = re.compile(
+    r"ThunkExecutor|Pjit|Execute|shard_arg|DevicePut|CopyToMemorySpace|Wait for|^while|"
+    r"ParseArguments|^end: "
+)
+
+
+def profile(runs: int, chunk: int, devices, trace_dir: str | Path, top: int = 30) -> dict:
+    """One timed chunk call under ``jax.profiler`` (perfetto trace), summed per op name.
+
+    Returns the ``top`` ops by total time, per process (host threads; on a GPU also the device
+    stream), with count and time per dependent step (``chunk`` x 25 steps). Python frames are
+    left out, and so are events that contain others (runtime, dispatch, while loops). On the
+    CPU every XLA thunk is an event; on a GPU every kernel is.
+    """
+    import gzip
+
+    b = build(runs, chunk, devices)
+    jax.block_until_ready(b.call(0))
+    t0 = time.perf_counter()
+    with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
+        jax.block_until_ready(b.call(chunk))
+    traced_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(b.call(2 * chunk))
+    untraced_s = time.perf_counter() - t0
+    files = sorted(Path(trace_dir).rglob("perfetto_trace.json.gz"))
+    events = json.load(gzip.open(files[-1]))["traceEvents"]
+    procs = {
+        e["pid"]: e["args"]["name"]
+        for e in events
+        if e.get("ph") == "M" and e.get("name") == "process_name"
+    }
+    total: dict = {}
+    for e in events:
+        if e.get("ph") != "X" or e["name"].startswith("$") or _WRAPPER.search(e["name"]):
+            continue
+        key = (procs.get(e["pid"], str(e["pid"])), e["name"])
+        t, n = total.get(key, (0.0, 0))
+        total[key] = (t + e.get("dur", 0.0), n + 1)
+    steps = chunk * b.n_steps
+    rows = sorted(total.items(), key=lambda kv: -kv[1][0])[:top]
+    return {
+        "runs": b.runs,
+        "chunk_trials": chunk,
+        "dependent_steps": steps,
+        "call_s_traced": traced_s,
+        "call_s_untraced": untraced_s,
+        "ops": [
+            {"process": p, "op": name, "count": n, "total_us": t, "us_per_step": t / steps}
+            for (p, name), (t, n) in rows
+        ],
+    }
 
 
 # -- paper-scale Fig. 3, in a subprocess -------------------------------------------------------

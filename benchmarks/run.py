@@ -29,6 +29,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -63,6 +64,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--python-trials", type=int, help="trials per learner of the Python timing")
     p.add_argument("--arena", type=_ints, metavar="W,...", help="arena worlds (0: skip)")
     p.add_argument("--arena-timeout", type=float, default=300.0)
+    p.add_argument("--profile", type=_ints, metavar="RUNS,TRIALS", help="profile one chunk")
     return p
 
 
@@ -100,6 +102,8 @@ def _settings(args, backend: str) -> dict:
     s["agree"] = tuple(s["agree"]) if s["agree"] and all(s["agree"][:2]) else ()
     s["arena"] = tuple(w for w in s["arena"] if w > 0)
     s["numpy"] = tuple(r for r in s["numpy"] if r > 0)
+    s["runs"] = tuple(r for r in s["runs"] if r > 0)
+    s["single_device_runs"] = tuple(r for r in s["single_device_runs"] if r > 0)
     return s
 
 
@@ -263,12 +267,15 @@ def _goals(result: dict, gpu: bool) -> list[dict]:
     fig3 = result["capture"].get("fig3") or {}
     wall = fig3.get("wall_s")
     scale = (fig3.get("sets"), fig3.get("trials"))
-    paper = scale == (100, 20_000)
-    note = "" if paper else f"not paper scale: {scale[0]} sets x {scale[1]} trials"
-    if gpu:
-        goal("Paper-scale Fig. 3 on one GPU, compile included", 5, wall, "s", "<=", note)
-    else:
-        goal("Paper-scale Fig. 3 on the CPU, compile included", 20, wall, "s", "<=", note)
+    note = ""
+    if wall is not None and scale != (100, 20_000):
+        note = f"not paper scale ({scale[0]} sets x {scale[1]} trials): goal not judged"
+    elif wall is None:
+        note = fig3.get("error", "not run")[:200]
+    name = f"Paper-scale Fig. 3 on {'one GPU' if gpu else 'the CPU'}, compile included"
+    goal(name, 5 if gpu else 20, wall, "s", "<=", note)
+    if note and wall is not None:
+        goals[-1]["met"] = None
     jax300 = _rate(result["capture"]["scaling"], 300)
     np300 = _rate(result["baselines"]["numpy"], 300)
     ratio = jax300 / np300 if jax300 and np300 else None
@@ -278,6 +285,9 @@ def _goals(result: dict, gpu: bool) -> list[dict]:
             1000, ratio, "x", ">=",
             "the issue compares with NumPy on the 2-core CPU: see BENCHMARKS.md",
         )  # fmt: skip
+        best = result["ratios"].get("jax_best / numpy_300_runs")
+        goal("GPU learner steps/s at its best run count / NumPy (this host) at 300 runs",
+             1000, best, "x", ">=", "the generous reading of the goal")  # fmt: skip
         big = [
             r
             for r in result["capture"]["scaling"]
@@ -371,6 +381,19 @@ def table(result: dict) -> str:
             )
     else:
         lines.append(f"arena: {ar.get('skipped') or ar.get('error', '')[:300]}")
+    prof = result.get("profile") or {}
+    if prof.get("ops"):
+        lines.append("")
+        lines.append(
+            f"Profile, {prof['runs']:,} runs x {prof['chunk_trials']} trials: "
+            f"{prof['call_s_untraced'] * 1e6 / prof['dependent_steps']:.1f} us per dependent "
+            f"step untraced, {prof['call_s_traced'] * 1e6 / prof['dependent_steps']:.1f} traced"
+        )
+        for o in prof["ops"][:15]:
+            lines.append(
+                f"  {o['us_per_step']:9.2f} us/step {o['count']:>7} x  {o['op'][:60]}"
+                f"  [{o['process'][:24]}]"
+            )
     lines.append("")
     lines.append("Goals")
     for g in result["goals"]:
@@ -388,6 +411,10 @@ def table(result: dict) -> str:
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     _use_all_cores()
+    # On a GPU: no preallocation, so that the Fig. 3 and arena subprocesses (run first) find the
+    # card free and the 1 M-run tables (44 GB) may use most of it.
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.92")
     load_before = _load()
     t_start = time.perf_counter()
 
@@ -402,9 +429,15 @@ def main(argv: list[str]) -> int:
     backend = jax.default_backend()
     gpu = backend != "cpu"
     s = _settings(args, backend)
+    out = Path(args.out)
 
     def log(msg):
         print(msg, flush=True)
+
+    def save(final: bool = False):
+        result["partial"] = not final
+        result["elapsed_s"] = time.perf_counter() - t_start
+        return write_json(out / "bench.json", _jsonable(result))
 
     log(f"jaxattn bench: {backend}, {len(jax.local_devices())} device(s), load {load_before}")
     devices = jax.local_devices()
@@ -416,18 +449,34 @@ def main(argv: list[str]) -> int:
         "versions": versions(),
         "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in s.items()},
         "load_before": load_before,
+        "capture": {"scaling": [], "single_device": [], "fig3": None},
+        "baselines": {"numpy": [], "python": {}},
     }
 
+    # Subprocesses first: on a GPU they need the card before this process fills it.
+    if s["fig3"]:
+        sets, trials = s["fig3"]
+        log(f"Fig. 3: {sets} sets x {trials} trials, references included (subprocess) ...")
+        result["capture"]["fig3"] = f3 = bc.fig3_paper_scale(sets, trials)
+        log(f"  wall {f3['wall_s']:.1f} s" if "wall_s" in f3 else f"  {f3['error'][-300:]}")
+        save()
+    log(f"arena: worlds {list(s['arena'])}")
+    result["arena"] = _arena(s["arena"], bool(args.quick), args.arena_timeout)
+    log(f"  {str(result['arena'])[:200]}")
+    save()
+
     log("capture scaling, all devices:")
-    scaling = _scaling(jax, bc, s["runs"], devices, s, log)
-    single = []
+    result["capture"]["scaling"] = scaling = _scaling(jax, bc, s["runs"], devices, s, log)
+    save()
     if len(devices) > 1 and s["single_device_runs"]:
         log("capture scaling, one device:")
-        single = _scaling(jax, bc, s["single_device_runs"], devices[:1], s, log)
-    result["capture"] = {"scaling": scaling, "single_device": single}
+        result["capture"]["single_device"] = _scaling(
+            jax, bc, s["single_device_runs"], devices[:1], s, log
+        )
+        save()
 
     log("NumPy baseline:")
-    numpy_rows = []
+    numpy_rows = result["baselines"]["numpy"]
     for r in s["numpy"]:
         sets = max(1, r // 3)
         trials = max(2, int(s["numpy_trials"] * 300 / max(r, 300)))
@@ -435,49 +484,52 @@ def main(argv: list[str]) -> int:
         numpy_rows.append(row)
         log(f"  runs {row['runs']:>6,}: {row['steps_per_s']:,.0f} steps/s ({trials} trials)")
     log("Python baseline:")
-    py = (
-        pb.throughput(s["python_trials"], repeats=1 if args.quick else 3)
-        if s["python_trials"]
-        else {}
-    )
-    if py:
+    py = {}
+    if s["python_trials"]:
+        py = pb.throughput(s["python_trials"], repeats=1 if args.quick else 3)
         log(f"  one run: {py['steps_per_s']:,.0f} steps/s")
-    result["baselines"] = {"numpy": numpy_rows, "python": py}
+    result["baselines"]["python"] = py
     j1, j300, n300 = _rate(scaling, 1), _rate(scaling, 300), _rate(numpy_rows, 300)
+    best = max((r["steps_per_s"] for r in scaling if "steps_per_s" in r), default=None)
+    pys = py.get("steps_per_s")
     result["ratios"] = {
         "jax_300_runs / numpy_300_runs": j300 / n300 if j300 and n300 else None,
-        "jax_1_run / python_1_run": j1 / py["steps_per_s"] if j1 and py else None,
-        "jax_300_runs / python_1_run": j300 / py["steps_per_s"] if j300 and py else None,
-        "numpy_300_runs / python_1_run": n300 / py["steps_per_s"] if n300 and py else None,
+        "jax_best / numpy_300_runs": best / n300 if best and n300 else None,
+        "jax_1_run / python_1_run": j1 / pys if j1 and pys else None,
+        "jax_300_runs / python_1_run": j300 / pys if j300 and pys else None,
+        "numpy_300_runs / python_1_run": n300 / pys if n300 and pys else None,
     }
+    save()
 
+    result["agreement"] = {}
     if s["agree"]:
         sets, trials, py_sets = s["agree"]
         log(f"agreement: JAX and NumPy {sets} sets, Python {py_sets} sets, {trials} trials")
         js, jn = bc.jax_success(sets, trials, seed=11)
         ns, nn, _ = nb.run(sets, trials, seed=12)
-        result["agreement"] = {"numpy": agreement(js, jn, ns, nn, "numpy")}
+        result["agreement"]["numpy"] = agreement(js, jn, ns, nn, "numpy")
         if py_sets:
             ps, pn, _ = pb.run(py_sets, trials, seed=13)
             result["agreement"]["python"] = agreement(js, jn, np.asarray(ps), pn, "python")
         for a in result["agreement"].values():
             log(f"  {a['baseline']}: {'agree' if a['all_agree'] else 'DISAGREE'}")
+        save()
 
-    if s["fig3"]:
-        sets, trials = s["fig3"]
-        log(f"Fig. 3: {sets} sets x {trials} trials (subprocess) ...")
-        result["capture"]["fig3"] = bc.fig3_paper_scale(sets, trials)
-        f3 = result["capture"]["fig3"]
-        log(f"  {f3.get('wall_s', f3.get('error'))}")
+    if args.profile:
+        runs, chunk = args.profile
+        log(f"profile: {runs} runs, {chunk} trials")
+        try:
+            with tempfile.TemporaryDirectory() as trace:
+                result["profile"] = bc.profile(runs, chunk, devices[:1], trace)
+        except Exception as err:
+            result["profile"] = {"error": f"{type(err).__name__}: {str(err)[:500]}"}
 
-    log(f"arena: worlds {list(s['arena'])}")
-    result["arena"] = _arena(s["arena"], bool(args.quick), args.arena_timeout)
     result["load_after"] = _load()
     result["goals"] = _goals(result, gpu)
     result["total_s"] = time.perf_counter() - t_start
-    path = write_json(Path(args.out) / "bench.json", _jsonable(result))
+    path = save(final=True)
     text = table(result)
-    (Path(args.out) / "bench.txt").write_text(text + "\n")
+    (out / "bench.txt").write_text(text + "\n")
     print()
     print(text)
     print(f"\nwrote {path} ({result['total_s']:.0f} s)")

@@ -93,7 +93,7 @@ def test_bench_json_shape(bench_json):
     goals = {g["goal"]: g for g in data["goals"]}
     fig3_goal = goals["Paper-scale Fig. 3 on the CPU, compile included"]
     assert fig3_goal["measured"] == pytest.approx(fig3["wall_s"])
-    assert "not paper scale" in fig3_goal["note"]
+    assert "not paper scale" in fig3_goal["note"] and fig3_goal["met"] is None
     assert goals["Learner steps/s at 300 runs, JAX / NumPy (CPU)"]["met"] is None
 
     assert (out / "bench.txt").read_text().strip() in stdout
