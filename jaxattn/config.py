@@ -113,11 +113,10 @@ def to_dict(cfg) -> dict:
 def from_dict(cls, data: dict):
     """Inverse of :func:`to_dict` (unknown keys are refused)."""
     kwargs = {}
-    names = {f.name: f for f in fields(cls)}
+    names = [f.name for f in fields(cls)]
     for key, value in data.items():
         if key not in names:
             raise ConfigError(key, value, f"unknown field; known: {', '.join(names)}")
-        f = names[key]
         default = getattr(cls(), key)
         if dataclasses.is_dataclass(default):
             kwargs[key] = from_dict(type(default), value)
@@ -125,7 +124,6 @@ def from_dict(cls, data: dict):
             kwargs[key] = tuple(value)
         else:
             kwargs[key] = value
-        del f
     return cls(**kwargs)
 
 
@@ -219,7 +217,11 @@ def apply_sets(cfg, assignments: list[str]):
 
 
 def parse_sweep(cfg, text: str) -> tuple[str, list]:
-    """``FIELD=V1,V2,...`` -> (field, values). Tuple fields take ``;`` between values."""
+    """``FIELD=V1,V2,...`` -> (field, values).
+
+    A per-layer field takes one value per sweep entry (``learner.alpha=0.05,0.08`` sweeps both
+    layers together), or ``;`` between per-layer tuples (``learner.alpha=0.08,0;0,0.08``).
+    """
     name, eq, rest = text.partition("=")
     name = name.strip()
     if not eq:
@@ -231,13 +233,10 @@ def parse_sweep(cfg, text: str) -> tuple[str, list]:
             name, rest, f"not sweepable (static shape); sweepable: {', '.join(sorted(SWEEPABLE))}"
         )
     sep = ";" if isinstance(get_field(cfg, name), tuple) and ";" in rest else ","
-    items = [p for p in rest.split(sep)] if rest.strip() else []
+    items = rest.split(sep) if rest.strip() else []
     if not items or any(not p.strip() for p in items):
         raise ConfigError(name, rest, "a sweep needs one or more comma-separated values")
-    if sep == "," and isinstance(get_field(cfg, name), tuple):
-        values = [parse_value(cfg, name, p) for p in items]
-    else:
-        values = [parse_value(cfg, name, p) for p in items]
+    values = [parse_value(cfg, name, p) for p in items]
     if len(set(map(repr, values))) != len(values):
         raise ConfigError(name, rest, "sweep values must be distinct")
     return name, values
@@ -315,9 +314,8 @@ def validate(cfg: CaptureExperiment) -> CaptureExperiment:
             v,
             f"must have one value per layer ({n_layers})",
         )
-    for i, a in enumerate(lc.alpha):
+    for a in lc.alpha:
         _check(_finite(a) and 0 <= a <= 1, "learner.alpha", lc.alpha, "each must be in [0, 1]")
-        del i
     for lam in lc.lam:
         _check(_finite(lam), "learner.lam", lc.lam, "each must be a finite number")
     _check(_finite(lc.bias), "learner.bias", lc.bias, "must be a finite number")
