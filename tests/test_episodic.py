@@ -1,0 +1,113 @@
+"""The trainer on a toy episodic task whose episodes end early (success / failure) or at the
+time limit, stepped beside a NumPy reference on the trainer's own draws.
+
+The capture task always runs 25 steps; this checks the trainer's done masking, the terminal
+update one step after the end, and the time-limit update, which the guiding task relies on."""
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from reference_numpy import Learner
+
+from jaxattn import learners as L
+from jaxattn import train as T
+from jaxattn.mesh import Mesh
+
+N, START, MAX_STEPS, SLIP = 6, 3, 9, 0.3
+
+
+@struct.dataclass
+class ChainState:
+    x: jnp.ndarray
+    last: jnp.ndarray  # last move, -1, 0 or +1
+
+
+@dataclass(frozen=True)
+class Chain:
+    """Walk on 0..N from START; 0: left, 1: stay, 2: right; a move slips (reverses) with
+    probability SLIP. Reaching N: +1, success; reaching 0: -1. Time limit MAX_STEPS."""
+
+    n_actions = 3
+    max_steps = MAX_STEPS
+    references = {"always_right": staticmethod(lambda s, p: jnp.int32(2))}
+
+    def draw_trial(self, key, params):
+        return jnp.float32(0.0), jax.random.uniform(key, (MAX_STEPS,))
+
+    def reset_from_noise(self, noise, params):
+        return ChainState(x=jnp.int32(START), last=jnp.int32(0))
+
+    def step_from_noise(self, state, action, u, params):
+        move = action - 1
+        move = jnp.where(u < SLIP, -move, move)
+        x = jnp.clip(state.x + move, 0, N)
+        success, fail = x == N, x == 0
+        reward = jnp.where(success, 1.0, jnp.where(fail, -1.0, 0.0)).astype(jnp.float32)
+        return ChainState(x=x, last=move), reward, success | fail, success
+
+    def observe(self, state, params):
+        return jnp.stack([state.x, state.last]).astype(jnp.float32)
+
+
+def _numpy_episode(learner, cells_of, u_choice, u_step, reference):
+    x, last = START, 0
+    c = cells_of(x, last)
+    a = 2 if reference else learner.act(u_choice[0], learner.value(c))
+    for k in range(MAX_STEPS):
+        move = -(a - 1) if u_step[k] < SLIP else a - 1
+        x, last = min(max(x + move, 0), N), move
+        r = 1.0 if x == N else (-1.0 if x == 0 else 0.0)
+        done = x in (0, N)
+        if done or k == MAX_STEPS - 1:  # terminal, or the time limit (treated as terminal)
+            if not reference:
+                learner.update(c, a, np.float32(r - learner.value(c)[a]))
+            return x == N, k + 1
+        c2 = cells_of(x, last)
+        if reference:
+            a2 = 2
+        else:
+            q2 = learner.value(c2)
+            a2 = learner.act(u_choice[k + 1], q2)
+            learner.update(
+                c, a, np.float32(np.float32(r + learner.gamma * q2[a2]) - learner.value(c)[a])
+            )
+        c, a = c2, a2
+    raise AssertionError
+
+
+def test_episodes_of_any_length_match_numpy():
+    task = Chain()
+    mesh = Mesh((-0.5, -1.5), (N + 0.5, 1.5), (N + 1, 3))
+    layers = L.Layers(mesh, (1, 2), 3)
+    pre = L.presets(2, [0.2, 0.3], [1.0, 1.0], 0.2, 0.9, 0.007)
+    lparams = jax.tree.map(lambda x: x[None], T.stack_learners(pre))
+    tparams = {"unused": jnp.zeros((1,))}
+    trials, sets = 80, 2
+    result = T.train(task, layers, tparams, lparams, list(pre), sets=sets, trials=trials, chunk=30)
+    keys = T.set_keys(0, range(sets))
+    sizes = layers.sizes
+    cells_of = lambda x, last: [x, x * 3 + last + 1]  # noqa: E731  row-major nesting
+    lengths = []
+    for s in range(sets):
+        for i, name in enumerate(result.run_names):
+            ref = name == "always_right"
+            j = min(i, 2)
+            lp = jax.tree.map(lambda v, j=j: np.asarray(v[0, j]), lparams)
+            learner = Learner(sizes, 3, lp.alpha, lp.lam, lp.epsilon, lp.gamma, lp.bias)
+            succ = []
+            for t in range(trials):
+                _, u_step = T.task_draws(task, keys[s], t, {"unused": jnp.zeros(())})
+                u_choice = np.asarray(T.choice_uniforms(task, keys[s], j, t))
+                ok, n = _numpy_episode(learner, cells_of, u_choice, np.asarray(u_step), ref)
+                succ.append(ok)
+                lengths.append(n)
+            np.testing.assert_array_equal(result.success[0, s, i], succ, err_msg=name)
+            if not ref:
+                for k in range(2):
+                    np.testing.assert_allclose(result.tables[k][0, s, i], learner.q[k], atol=1e-6)
+    lengths = np.asarray(lengths)
+    # both kinds of ending happened: early ends and time-limit ends
+    assert (lengths < MAX_STEPS).any() and (lengths == MAX_STEPS).any()
