@@ -109,16 +109,21 @@ def _reproduce_capture(args) -> int:
 
 
 def _reproduce_all(args) -> int:
-    from experiments import capture
+    """Every figure at paper scale. Re-running continues each experiment from its train state
+    (a finished one just rewrites its files); a folder holding another config's run is refused
+    unless --force."""
+    from experiments import capture, common
     from jaxattn import config as C
 
-    cfg = C.CaptureExperiment()
+    out = args.out / "capture"
+    resume = not args.force and common.state_path(out).exists()
     capture.run(
-        cfg,
-        args.out / "capture",
+        C.CaptureExperiment(),
+        out,
         ("task.sigma2", [0.15, 0.0225]),
         progress=not args.no_progress,
-        force=args.force,
+        force=not resume,
+        resume=resume,
     )
     print(f"wrote {args.out}")
     return 0
