@@ -1,0 +1,146 @@
+"""Throughput of the MJX guiding arena: physics steps/s and primitive steps/s per world count.
+
+Two measurements per number of worlds W, each compiled once (compile time reported apart) and
+timed over whole calls ended by ``block_until_ready``:
+
+- physics: ``vmap`` of ``mjx.step`` over W worlds inside a ``lax.scan``, both robots driven by
+  fixed random commands (the arena's raw simulation rate; world-seconds/s = steps/s x dt);
+- primitives: ``vmap`` of ``env.step`` over W worlds inside a ``lax.scan``, uniformly random
+  primitives, episodes reset when done. Sensing, both robots' controllers and the guided robot's
+  rules run at the control rate. world-seconds/s counts each world's own primitive durations
+  (a batch runs as long as its longest primitive, so this is below the physics rate).
+
+Run ``python -m benchmarks.arena`` for the table (``--quick`` for a short run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from jaxattn.tasks import guiding
+from jaxattn.tasks.guiding.env import _drive_ctrl, _template
+from jaxattn.tasks.guiding.model import mjx_model
+
+__all__ = ["run"]
+
+
+def _timed(fn, *args, repeats: int):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        out = jax.block_until_ready(fn(*args))
+    return out, compile_s, (time.perf_counter() - t0) / repeats
+
+
+def physics_rate(worlds: int, steps: int, params: guiding.GuidingParams, repeats: int) -> dict:
+    model = mjx_model(params.geometry, params.physics)
+    keys = jax.random.split(jax.random.PRNGKey(0), worlds)
+    states = jax.jit(jax.vmap(lambda k: guiding.reset(k, params)))(keys)
+    cmds = jax.random.uniform(jax.random.PRNGKey(1), (worlds, 5), minval=-1.0, maxval=1.0)
+    cmds = cmds * jnp.array([0.2, 2.0, 1.0, 0.15, 1.5])
+
+    def one_world(data, cmd):
+        def body(d, _):
+            ctrl = _drive_ctrl(d.qpos, cmd[:3], cmd[3:])
+            return mjx.step(model, d.replace(ctrl=ctrl)), None
+
+        return jax.lax.scan(body, data, None, length=steps)[0]
+
+    roll = jax.jit(jax.vmap(one_world))
+    out, compile_s, wall = _timed(roll, states.data, cmds, repeats=repeats)
+    if bool(jnp.isnan(out.qpos).any()):
+        raise FloatingPointError("NaN in the physics benchmark")
+    rate = worlds * steps / wall
+    return {
+        "physics_steps_per_s": rate,
+        "physics_world_seconds_per_s": rate * params.physics.timestep,
+        "physics_compile_s": compile_s,
+    }
+
+
+def primitive_rate(worlds: int, primitives: int, params: guiding.GuidingParams, repeats: int):
+    def episode_step(carry, key):
+        states, sim = carry
+        k_act, k_step, k_reset = jax.random.split(key, 3)
+        actions = jax.random.randint(k_act, (worlds,), 0, guiding.N_ACTIONS)
+        step_keys = jax.random.split(k_step, worlds)
+        states, obs, reward, done, info = jax.vmap(lambda k, s, a: guiding.step(k, s, a, params))(
+            step_keys, states, actions
+        )
+        fresh = jax.vmap(lambda k: guiding.reset(k, params))(jax.random.split(k_reset, worlds))
+        states = jax.tree.map(
+            lambda a, b: jnp.where(done.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fresh, states
+        )
+        return (states, sim + info["duration"].sum()), reward
+
+    @jax.jit
+    def roll(states, key):
+        (states, sim), rewards = jax.lax.scan(
+            episode_step, (states, jnp.zeros(())), jax.random.split(key, primitives)
+        )
+        return states, sim, rewards
+
+    keys = jax.random.split(jax.random.PRNGKey(2), worlds)
+    states = jax.jit(jax.vmap(lambda k: guiding.reset(k, params)))(keys)
+    (out, sim, _), compile_s, wall = _timed(roll, states, jax.random.PRNGKey(3), repeats=repeats)
+    if bool(jnp.isnan(out.data.qpos).any()):
+        raise FloatingPointError("NaN in the primitive benchmark")
+    return {
+        "primitive_steps_per_s": worlds * primitives / wall,
+        "primitive_world_seconds_per_s": float(sim) / wall,
+        "primitive_compile_s": compile_s,
+    }
+
+
+def run(worlds=(1, 64, 1024), seconds: float = 2.0, quick: bool = False, params=None) -> dict:
+    """Measure both rates for each world count; returns ``{W: {name: value}}``.
+
+    ``seconds`` of simulated time per world per timed call for the physics rate; the primitive
+    rate runs ``max(1, round(seconds / 1.75))`` primitives per world per call (1.75 s is the
+    mean duration of a uniformly random primitive). ``quick`` times one call instead of three.
+    """
+    params = guiding.GuidingParams() if params is None else params
+    _template(params.geometry, params.physics)
+    repeats = 1 if quick else 3
+    steps = max(1, round(seconds / params.physics.timestep))
+    primitives = max(1, round(seconds / 1.75))
+    results = {}
+    for w in worlds:
+        row = {"worlds": w}
+        row.update(physics_rate(w, steps, params, repeats))
+        row.update(primitive_rate(w, primitives, params, repeats))
+        results[w] = row
+    return results
+
+
+def _table(results: dict) -> str:
+    head = (
+        f"{'worlds':>7} {'physics steps/s':>16} {'phys world-s/s':>15} {'compile s':>9} "
+        f"{'primitive steps/s':>18} {'prim world-s/s':>15} {'compile s':>9}"
+    )
+    lines = [head]
+    for r in results.values():
+        lines.append(
+            f"{r['worlds']:>7} {r['physics_steps_per_s']:>16,.0f} "
+            f"{r['physics_world_seconds_per_s']:>15,.0f} {r['physics_compile_s']:>9.1f} "
+            f"{r['primitive_steps_per_s']:>18,.1f} {r['primitive_world_seconds_per_s']:>15,.0f} "
+            f"{r['primitive_compile_s']:>9.1f}"
+        )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--worlds", type=int, nargs="+", default=[1, 64, 1024])
+    parser.add_argument("--seconds", type=float, default=2.0)
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args()
+    print(f"jax {jax.__version__}, devices {jax.devices()}")
+    print(_table(run(tuple(args.worlds), args.seconds, args.quick)))
