@@ -7,9 +7,9 @@
 #   gpu.txt      nvidia-smi, jax devices, versions, the carried wheels, the host CPU
 #   bench.json   capture scaling 1 .. 1,000,000 runs, NumPy and Python baselines on this
 #   bench.txt    host's CPU, agreement, paper-scale Fig. 3, a kernel profile at 300 runs
-#   bench.log
-#   cmdbuf.json  Fig. 3 and 300 / 1,000,000 runs again with XLA command buffers that take in
-#   cmdbuf.log   the while loops (one CUDA graph per loop instead of a launch per kernel)
+#   bench.log    (its stdout; the cmdbuf step's tail is appended to the call's own output)
+#   pallas.json  the Pallas prototype: agreement, 300 .. 1 M runs, paper-scale Fig. 3
+#   pallas.log
 #   arena.json   arena physics and primitive steps/s at 4,096 and 16,384 worlds
 #   arena.log
 # The repository is not installed there: PYTHONPATH carries it and the wheels.
@@ -19,14 +19,35 @@ mkdir -p "$OUT"
 START=$(date +%s)
 elapsed() { echo $(( $(date +%s) - START )); }
 left() { echo $(( $1 - $(elapsed) )); }   # seconds until mark $1
+# until MARK CMD...: run CMD with a time limit ending at MARK s, or skip it if under 20 s remain
+# (a zero or negative limit would mean none at all to timeout).
+until_mark() {
+  local t; t=$(left "$1"); shift
+  if [ "$t" -lt 20 ]; then echo "== skipped (only $t s left): $*"; return 124; fi
+  timeout "$t" "$@"
+}
 
 # Never NVLink multicast (KINDS.md); harmless on one GPU.
 export NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false XLA_PYTHON_CLIENT_MEM_FRACTION=0.92
 export PYTHONUNBUFFERED=1
+PY=${PY:-python3}   # the GPU image's python3 holds jax with CUDA
+
+# GPU_SH_SMOKE=1: the same steps at toy sizes (checks this script on a CPU machine).
+MAIN_ARGS="--repeats 3 --arena 0 --profile 300,20"
+ARENA_WORLDS=4096,16384
+CMDBUF_ARGS="--repeats 3 --runs 300"
+if [ "${GPU_SH_SMOKE:-0}" = 1 ]; then
+  MAIN_ARGS="--quick --runs 1,30 --single-device-runs 0 --repeats 1 --target-steps 2e4 \
+    --fig3 6,40 --agree 6,40,2 --numpy 30 --numpy-trials 4 --python-trials 4 --arena 0 \
+    --profile 30,2"
+  ARENA_WORLDS=1
+  CMDBUF_ARGS="--repeats 1 --runs 30 --target-steps 2e4"
+  export PALLAS_SMOKE=1
+fi
 
 if ls .whl/*.whl >/dev/null 2>&1; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+  "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
     --target /tmp/site .whl/*.whl 2>&1 | tail -3
 fi
 export PYTHONPATH=/tmp/site:$PWD
@@ -37,7 +58,7 @@ export PYTHONPATH=/tmp/site:$PWD
   echo "== nvidia-smi -q -d CLOCK,POWER,PERFORMANCE"
   nvidia-smi -q -d CLOCK,POWER,PERFORMANCE | head -80
   echo "== python / jax"
-  python3 - <<'PY'
+  "$PY" - <<'PY'
 import platform, jax, jaxlib, numpy
 print("python", platform.python_version(), "jax", jax.__version__, "jaxlib", jaxlib.__version__,
       "numpy", numpy.__version__)
@@ -55,28 +76,35 @@ PY
 cat "$OUT/gpu.txt"
 
 # 1. The capture bench (no arena): Fig. 3, scaling to 1 M runs, baselines, agreement, profile.
-timeout "$(left 250)" python3 -m benchmarks.run --out "$OUT" --repeats 3 --arena 0 \
-  --profile 300,20 >"$OUT/bench.log" 2>&1
+# shellcheck disable=SC2086
+until_mark 240 "$PY" -m benchmarks.run --out "$OUT" $MAIN_ARGS >"$OUT/bench.log" 2>&1
 echo "== bench exit $? at $(elapsed) s"; tail -45 "$OUT/bench.log"
 
-# 2. The same trainer with while loops inside CUDA graphs (the default list plus WHILE and
-#    CONDITIONAL): does per-step launch overhead decide the Fig. 3 time?
-if [ "$(left 330)" -gt 40 ]; then
-  XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
-    timeout "$(left 330)" python3 -m benchmarks.run --out /tmp/cmdbuf --repeats 3 \
-    --runs 300,1000000 --agree 0,0,0 --numpy 0 --python-trials 0 --arena 0 \
-    >"$OUT/cmdbuf.log" 2>&1
-  echo "== cmdbuf exit $? at $(elapsed) s"; tail -20 "$OUT/cmdbuf.log"
-  cp /tmp/cmdbuf/bench.json "$OUT/cmdbuf.json" 2>/dev/null
-fi
+# 2. The Pallas prototype (benchmarks/pallas_capture.py): a whole chunk of trials as one kernel.
+#    Agreement with the trainer first, then 300 .. 1 M runs and the paper-scale Fig. 3.
+until_mark 330 "$PY" -m benchmarks.pallas_capture "$OUT/pallas.json" \
+  >"$OUT/pallas.log" 2>&1
+echo "== pallas exit $? at $(elapsed) s"; tail -12 "$OUT/pallas.log"
 
-# 3. The arena (MJX), with whatever time is left before 7.5 minutes.
+# 3. The arena (MJX), at most 2 minutes.
 if [ "$(left 450)" -gt 30 ]; then
-  timeout "$(left 455)" python3 -m benchmarks.run --out /tmp/arena --runs 0 --fig3 0,0 \
-    --agree 0,0,0 --numpy 0 --python-trials 0 --arena 4096,16384 \
-    --arena-timeout "$(left 450)" >"$OUT/arena.log" 2>&1
+  until_mark 455 "$PY" -m benchmarks.run --out /tmp/arena --runs 0 --fig3 0,0 \
+    --agree 0,0,0 --numpy 0 --python-trials 0 --arena "$ARENA_WORLDS" \
+    --arena-timeout "$(( $(left 450) < 120 ? $(left 450) : 120 ))" >"$OUT/arena.log" 2>&1
   echo "== arena exit $? at $(elapsed) s"; tail -12 "$OUT/arena.log"
   cp /tmp/arena/bench.json "$OUT/arena.json" 2>/dev/null
+fi
+
+# 4. If time is left: the trainer with while loops inside CUDA graphs (the default command
+#    buffer list plus WHILE and CONDITIONAL), 300 runs only: does launch overhead decide?
+if [ "$(left 465)" -gt 25 ]; then
+  (
+    export XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+    # shellcheck disable=SC2086
+    until_mark 470 "$PY" -m benchmarks.run --out /tmp/cmdbuf $CMDBUF_ARGS --fig3 0,0 \
+      --agree 0,0,0 --numpy 0 --python-trials 0 --arena 0 >/tmp/cmdbuf.log 2>&1
+  )
+  echo "== cmdbuf exit $? at $(elapsed) s"; tail -8 /tmp/cmdbuf.log
 fi
 echo "== gpu.sh done in $(elapsed) s"
 ls -la "$OUT"

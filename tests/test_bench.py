@@ -171,3 +171,17 @@ def test_baseline_updates_by_hand(baseline):
     for q in tables:
         q = np.asarray(q, np.float64).ravel()
         np.testing.assert_allclose(sorted(q[q != 0]), expected, rtol=1e-5)
+
+
+def test_prototypes_agree_with_jax(jax_runs):
+    """The two faster prototypes of benchmarks/ compute the same learners: the lean XLA step
+    (learners only) and the Pallas kernel (run through XLA here, ``interpret=True``)."""
+    from benchmarks import pallas_capture, prototype
+
+    js, jn = jax_runs
+    lean = prototype.success(SETS, TRIALS, seed=7)
+    assert lean.shape == (SETS, 3, TRIALS)
+    _check(agreement(js, jn, lean, prototype.LEARNERS, "lean"))
+    fig = pallas_capture.fig3(SETS, TRIALS, chunk=TRIALS, interpret=True)
+    assert fig["success"].shape == (SETS, 5, TRIALS) and fig["names"] == NAMES
+    _check(agreement(js, jn, fig["success"], fig["names"], "pallas"))
