@@ -9,7 +9,8 @@ a few dozen scalar operations per lane, with no launch between steps.
 Semantics are SPEC §1-2 as in the trainer and the baselines (epsilon-greedy with uniform
 tie-breaking from one uniform, SARSA with one shared TD error over both layers, terminal
 ``delta = r - Q``, references 1 and 2 as runs that never learn, common random numbers within a
-set). Random numbers come from a counter-based hash (lowbias32, Box-Muller for the normals), so
+set). Random numbers come from a counter-based hash (lowbias32 on int32 bit patterns, Box-Muller for
+the normals), so
 agreement with the trainer is statistical (``agreement`` below, and the bench's z-scores).
 
 Tables are one ``[runs, (cells1 + cells2) * A]`` float32 array; the Pallas Triton lowering uses
@@ -37,32 +38,37 @@ _MASK = {"sarsa1": (1.0, 0.0), "sarsa2": (0.0, 1.0), "proposed": (1.0, 1.0)}
 _POLICY = {"reference1": 1.0, "reference2": 2.0}
 
 
-def _u32(x):
-    return jnp.asarray(x, jnp.uint32)
+def _i32(x: int):
+    """A 32-bit constant as int32 (bit pattern kept): int32 products wrap like uint32 ones, and
+    no constant above 2**31 reaches the Triton lowering."""
+    return jnp.int32(x - (1 << 32) if x >= 1 << 31 else x)
+
+
+def _shr(x, n: int):
+    return jax.lax.shift_right_logical(x, jnp.int32(n))
 
 
 def _hash(x):
-    """lowbias32 (C. Wellons): a bijective 32-bit mixer."""
-    x = x ^ (x >> 16)
-    x = x * _u32(0x7FEB352D)
-    x = x ^ (x >> 15)
-    x = x * _u32(0x846CA68B)
-    return x ^ (x >> 16)
+    """lowbias32 (C. Wellons), a bijective 32-bit mixer, on int32 bit patterns."""
+    x = x ^ _shr(x, 16)
+    x = x * _i32(0x7FEB352D)
+    x = x ^ _shr(x, 15)
+    x = x * _i32(0x846CA68B)
+    return x ^ _shr(x, 16)
 
 
 def _uniform(h):
     """[0, 1) from the top 24 bits."""
-    return jax.lax.bitcast_convert_type(h >> 8, jnp.int32).astype(jnp.float32) * (2.0**-24)
+    return _shr(h, 8).astype(jnp.float32) * (2.0**-24)
 
 
 def _normal(h1, h2):
-    u1 = (jax.lax.bitcast_convert_type(h1 >> 8, jnp.int32).astype(jnp.float32) + 0.5) * 2.0**-24
-    u2 = _uniform(h2)
-    return jnp.sqrt(-2.0 * jnp.log(u1)) * jnp.cos((2.0 * math.pi) * u2)
+    u1 = (_shr(h1, 8).astype(jnp.float32) + 0.5) * 2.0**-24
+    return jnp.sqrt(-2.0 * jnp.log(u1)) * jnp.cos((2.0 * math.pi) * _uniform(h2))
 
 
 def _counter(trial, step, stream):
-    return (_u32(trial) * _u32(64) + _u32(step)) * _u32(4) + _u32(stream)
+    return (trial * 64 + step) * 4 + stream
 
 
 def _kernel(trial0_ref, params_ref, table_in_ref, table_ref, succ_ref, *, c):
@@ -74,9 +80,9 @@ def _kernel(trial0_ref, params_ref, table_in_ref, table_ref, succ_ref, *, c):
     l1, l2 = params_ref[2, run], params_ref[3, run]
     policy = params_ref[4, run].astype(jnp.int32)
     set_id = params_ref[5, run].astype(jnp.int32)
-    seed = _hash(_u32(c["seed"]) ^ _u32(0x9E3779B9))
-    key_run = _hash(jax.lax.bitcast_convert_type(run, jnp.uint32) * _u32(0x9E3779B1) + seed)
-    key_set = _hash(jax.lax.bitcast_convert_type(set_id, jnp.uint32) * _u32(0x85EBCA77) + seed)
+    seed = _hash(_i32(c["seed"] & 0xFFFFFFFF) ^ _i32(0x9E3779B9))
+    key_run = _hash(run * _i32(0x9E3779B1) + seed)
+    key_set = _hash(set_id * _i32(0x85EBCA77) + seed)
     trial0 = trial0_ref[0]
     A, T = 3, c["n_steps"]
     zero_f = jnp.zeros((BLOCK,), jnp.float32)
@@ -90,7 +96,7 @@ def _kernel(trial0_ref, params_ref, table_in_ref, table_ref, succ_ref, *, c):
     def trial_body(t, carry):
         trial = trial0 + t
         h_sign = _hash(key_set ^ _hash(_counter(trial, 63, 0)))
-        sign = jnp.where((h_sign >> 31) == 1, -1.0, 1.0) if c["random_sign"] else 1.0
+        sign = jnp.where(h_sign < 0, -1.0, 1.0) if c["random_sign"] else 1.0
         u = sign * c["u0"] + zero_f
 
         def step_body(k, st):
