@@ -77,7 +77,7 @@ class ArenaGeometry:
     cage_half_width: float = 0.22
     cage_front: float = 0.35
     cage_back: float = 0.70
-    wall_radius: float = 0.01
+    wall_radius: float = 0.03
     field_wall_radius: float = 0.05
     # Robot body, Table I (paper): 250 x 120 mm; capsule of radius = half the width.
     hull_radius: float = 0.06
@@ -137,6 +137,7 @@ class PhysicsConfig:
     yaw_armature: float = 0.001
     solref_timeconst: float = 0.1
     solref_dampratio: float = 1.0
+    refsafe: bool = True
     solimp: str = "0.9 0.95 0.001 0.5 2"
 
 
@@ -153,7 +154,7 @@ def _robot(name: str, g: ArenaGeometry, p: PhysicsConfig, neck: bool, rgba: str)
     half = g.hull_half_segment
     # Yaw inertia of the body as a 250 x 120 mm plate plus the head at head_forward.
     izz = g.body_mass * (0.25**2 + 0.12**2) / 12.0
-    head = f'<geom name="{name}_head" type="sphere" size="0.03" pos="0 0 0.03" mass="{g.head_mass}" contype="0" conaffinity="0" rgba="0.9 0.9 0.9 1"/>'  # noqa: E501
+    head = f'<geom name="{name}_head" type="sphere" size="0.03" pos="0 0 0.03" mass="{g.head_mass}" contype="0" conaffinity="0" group="1" rgba="0.9 0.9 0.9 1"/>'  # noqa: E501
     if neck:
         head = (
             f'<body name="{name}_neck" pos="{g.head_forward} 0 0">'
@@ -227,7 +228,9 @@ def arena_mjcf(geometry: ArenaGeometry = GEOMETRY, physics: PhysicsConfig = Phys
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{p.timestep}" integrator="{p.integrator}" solver="{p.solver}"
           iterations="{p.iterations}" ls_iterations="{p.ls_iterations}" gravity="0 0 0"
-          cone="pyramidal" jacobian="dense"/>
+          cone="pyramidal" jacobian="dense">
+    <flag refsafe="{"enable" if p.refsafe else "disable"}"/>
+  </option>
   <default>
     <geom condim="1" solref="{solref}" solimp="{p.solimp}"/>
     <pair condim="1" solref="{solref}" solimp="{p.solimp}"/>

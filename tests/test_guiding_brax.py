@@ -1,0 +1,51 @@
+"""brax's wrappers reset and step the registered 'jaxattn_guiding' environment."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax import envs
+from brax.envs.wrappers import training
+
+import jaxattn.tasks.guiding.brax_env as brax_env
+from jaxattn.tasks import guiding
+
+
+def test_registered():
+    env = envs.get_environment(brax_env.ENV_NAME)
+    assert isinstance(env, brax_env.GuidingBraxEnv)
+    assert env.observation_size == 7 and env.action_size == guiding.N_ACTIONS
+
+
+@pytest.mark.timeout(300)
+def test_vmap_episode_autoreset_wrappers():
+    worlds, length = 4, 3
+    env = envs.create(brax_env.ENV_NAME, episode_length=length, batch_size=worlds)
+    assert isinstance(env, training.AutoResetWrapper)
+    assert isinstance(env.env, training.VmapWrapper)
+    assert isinstance(env.env.env, training.EpisodeWrapper)
+    reset = jax.jit(env.reset)
+    step = jax.jit(env.step)
+    state = reset(jax.random.PRNGKey(0))
+    assert state.obs.shape == (worlds, 7)
+    np.testing.assert_array_equal(np.asarray(state.pipeline_state.time), 0.0)
+    # Integer primitives and score vectors (argmax) are both accepted: A0 lasts 1 s.
+    scores = jax.nn.one_hot(jnp.zeros(worlds, jnp.int32), guiding.N_ACTIONS)
+    for t in range(1, length + 1):
+        action = scores if t % 2 else jnp.zeros(worlds, jnp.int32)
+        state = step(state, action)
+        assert state.obs.shape == (worlds, 7) and state.reward.shape == (worlds,)
+        assert np.isin(np.round(np.asarray(state.reward), 4), [0.0, 0.1, 1.0, 10.0]).all()
+        if t < length:
+            np.testing.assert_allclose(np.asarray(state.pipeline_state.time), float(t))
+    # The episode wrapper ends every world at its length; the auto-reset restores the start.
+    np.testing.assert_array_equal(np.asarray(state.done), 1.0)
+    np.testing.assert_array_equal(np.asarray(state.info["truncation"]), 1.0)
+    np.testing.assert_array_equal(np.asarray(state.pipeline_state.time), 0.0)
+    np.testing.assert_array_equal(
+        np.asarray(state.pipeline_state.data.qpos),
+        np.asarray(state.info["first_pipeline_state"].data.qpos),
+    )
+    state = step(state, jnp.full(worlds, 6, jnp.int32))  # A6 lasts 5 s
+    np.testing.assert_allclose(np.asarray(state.pipeline_state.time), 5.0)
+    assert np.asarray(state.info["steps"]).tolist() == [1.0] * worlds

@@ -1,0 +1,154 @@
+"""The guiding environment at primitive level: durations, rewards, termination, vmapped runs."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxattn.tasks import guiding
+from jaxattn.tasks.guiding.model import GEOMETRY
+
+PARAMS = guiding.GuidingParams()
+REWARDS = {0.0, PARAMS.reward_overlap, PARAMS.reward_toward, PARAMS.reward_success}
+
+
+def _stack(*states):
+    return jax.tree.map(lambda *x: jnp.stack(x), *states)
+
+
+# One compiled program for every two-world check below.
+_step2 = jax.jit(jax.vmap(lambda k, s, a: guiding.step(k, s, a, PARAMS)))
+
+
+def _run2(states, actions, seed=0):
+    keys = jax.random.split(jax.random.PRNGKey(seed), 2)
+    return _step2(keys, _stack(*states), jnp.asarray(actions, jnp.int32))
+
+
+def test_public_api():
+    assert guiding.N_ACTIONS == 8 == len(guiding.PRIMITIVES)
+    assert guiding.DURATIONS == (1.0, 1.0, 2.0, 2.0, 1.0, 1.0, 5.0, 1.0)
+    assert guiding.ticks_per_primitive(PARAMS) == (10, 10, 20, 20, 10, 10, 50, 10)
+    s = guiding.reset(jax.random.PRNGKey(0), PARAMS)
+    obs = guiding.observe(s, PARAMS)
+    assert obs.shape == (guiding.OBSERVATION_SIZE,) and obs.dtype == jnp.float32
+
+
+@pytest.mark.timeout(300)
+def test_each_world_runs_exactly_its_primitive_duration():
+    s = guiding.reset(jax.random.PRNGKey(1), PARAMS)
+    for a, b in ((0, 6), (2, 7), (3, 1), (4, 5)):
+        new, obs, reward, done, info = _run2((s, s), (a, b))
+        sim = np.asarray(new.data.time - _stack(s, s).data.time)
+        np.testing.assert_allclose(sim, [guiding.DURATIONS[a], guiding.DURATIONS[b]], atol=1e-4)
+        np.testing.assert_allclose(np.asarray(info["duration"]), sim, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(new.time), sim, atol=1e-4)
+        assert np.asarray(new.steps).tolist() == [1, 1]
+    assert _step2._cache_size() == 1  # one compile for every action and state
+
+
+def _pose_state(guide_xy, guide_yaw, other_xy, other_yaw):
+    return guiding.state_from_poses(guide_xy, guide_yaw, other_xy, other_yaw, PARAMS)
+
+
+@pytest.mark.timeout(300)
+def test_rewards_in_crafted_states():
+    # Guided robot in front of the cage in the image: A0 (stay) -> 0.1, A1 (toward) -> 1.
+    front = _pose_state((0.0, -0.5), math.pi / 2, (0.0, 0.0), math.pi / 2)
+    assert bool(guiding.camera(front, PARAMS).overlap)
+    new, obs, reward, done, info = _run2((front, front), (0, 1))
+    np.testing.assert_allclose(np.asarray(reward), [0.1, 1.0], atol=1e-6)
+    assert np.asarray(info["moved_toward"]).tolist() == [False, True]
+    assert not np.asarray(done).any()
+    # Guided robot inside the cage, seen through the opening: success, 10, episode over.
+    inside = _pose_state((0.0, -0.1), math.pi / 2, (0.0, 0.5), math.pi / 2)
+    away = _pose_state((0.5, -0.5), 0.0, (0.0, 0.5), math.pi / 2)  # looking away from it
+    new, obs, reward, done, info = _run2((inside, away), (0, 0))
+    np.testing.assert_allclose(np.asarray(reward), [10.0, 0.0], atol=1e-6)
+    assert np.asarray(done).tolist() == [True, False]
+    assert np.asarray(info["success"]).tolist() == [True, False]
+    assert float(obs[0, 1]) == pytest.approx(float(info["target_image_x"][0]))
+    assert float(obs[1, 1]) == -1.0
+
+
+def _key_with_turn_sign(sign):
+    for i in range(100):
+        key = jax.random.PRNGKey(i)
+        if float(guiding.draw_noise(key).turn_sign) == sign:
+            return key
+    raise AssertionError("no key found")
+
+
+@pytest.mark.timeout(300)
+def test_random_turn_enters_through_the_step_key():
+    # Guiding robot across the guided robot's path: both front IR fire, the guided robot turns
+    # in place, left or right by the step's one random draw (GuidingNoise.turn_sign).
+    blocked = _pose_state((0.25, 0.0), math.pi / 2, (0.0, 0.0), 0.0)
+    keys = jnp.stack([_key_with_turn_sign(1.0), _key_with_turn_sign(-1.0)])
+    new, *_ = _step2(keys, _stack(blocked, blocked), jnp.zeros(2, jnp.int32))
+    yaw = np.asarray(new.data.qpos[:, 6])
+    assert yaw[0] > 0.3 and yaw[1] < -0.3  # turned left, turned right
+    xy = np.asarray(new.data.qpos[:, 4:6])
+    assert np.abs(xy).max() < 0.02  # in place
+    assert _step2._cache_size() == 1
+
+
+def test_reset_poses():
+    keys = jax.random.split(jax.random.PRNGKey(5), 256)
+    s = jax.jit(jax.vmap(lambda k: guiding.reset(k, PARAMS)))(keys)
+    q = np.asarray(s.data.qpos)
+    guide, other = q[:, 0:2], q[:, 4:6]
+    assert np.linalg.norm(guide - other, axis=1).min() >= 0.4 - 1e-6
+    assert np.abs(q[:, [0, 1, 4, 5]]).max() <= 0.6 + 1e-6
+    assert other[:, 1].max() <= 0.15 + 1e-6  # outside the cage
+    np.testing.assert_array_equal(np.asarray(s.time), 0.0)
+
+
+@pytest.mark.timeout(420)
+def test_random_primitives_in_vmapped_worlds():
+    worlds, primitives = 8, 125  # 1,000 random primitives
+    params = PARAMS
+
+    def body(states, key):
+        k_a, k_s, k_r = jax.random.split(key, 3)
+        actions = jax.random.randint(k_a, (worlds,), 0, guiding.N_ACTIONS)
+        states, obs, reward, done, info = jax.vmap(lambda k, s, a: guiding.step(k, s, a, params))(
+            jax.random.split(k_s, worlds), states, actions
+        )
+        out = dict(reward=reward, done=done, success=info["success"], time=info["time"],
+                   obs=obs, qpos=states.data.qpos, qvel=states.data.qvel)  # fmt: skip
+        fresh = jax.vmap(lambda k: guiding.reset(k, params))(jax.random.split(k_r, worlds))
+        states = jax.tree.map(
+            lambda f, s: jnp.where(done.reshape((-1,) + (1,) * (s.ndim - 1)), f, s), fresh, states
+        )
+        return states, out
+
+    @jax.jit
+    def rollout(key):
+        k0, k1 = jax.random.split(key)
+        states = jax.vmap(lambda k: guiding.reset(k, params))(jax.random.split(k0, worlds))
+        return jax.lax.scan(body, states, jax.random.split(k1, primitives))[1]
+
+    out = jax.tree.map(np.asarray, rollout(jax.random.PRNGKey(42)))
+    assert out["reward"].shape == (primitives, worlds)
+    for name in ("qpos", "qvel", "obs", "reward"):
+        assert np.isfinite(out[name]).all(), name
+    # Robots inside the walls (hull radius in from each wall, less the contacts' softness).
+    limit = GEOMETRY.field_half - GEOMETRY.hull_radius + 0.03
+    assert np.abs(out["qpos"][..., [0, 1, 4, 5]]).max() < limit
+    assert np.abs(out["qvel"][..., [0, 1, 4, 5]]).max() < 1.0  # commanded at most 0.2 m/s
+    rewards = np.unique(out["reward"])
+    assert all(np.isclose(r, list(REWARDS), atol=1e-6).any() for r in rewards), rewards
+    obs = out["obs"]
+    assert (((obs >= 0) & (obs <= 1)) | (obs == -1)).all()
+    assert (obs[..., 0] >= 0).all()  # the neck is always known
+    # Episodes end exactly on success or on the time limit, and every world saw an end.
+    done, success, time = out["done"], out["success"], out["time"]
+    at_limit = time >= params.time_limit - 1e-4
+    np.testing.assert_array_equal(done, success | at_limit)
+    assert (out["reward"][success] == params.reward_success).all()
+    assert (out["reward"][~success] < params.reward_success).all()
+    assert done.any(axis=0).all()
+    assert time.max() < params.time_limit + max(guiding.DURATIONS)
