@@ -11,6 +11,7 @@ from jaxattn.tasks.guiding.env import (
     state_from_poses,
     step,
     step_with_noise,
+    step_with_trace,
     ticks_per_primitive,
 )
 from jaxattn.tasks.guiding.guided import GuidedParams
@@ -45,5 +46,6 @@ __all__ = [
     "state_from_poses",
     "step",
     "step_with_noise",
+    "step_with_trace",
     "ticks_per_primitive",
 ]

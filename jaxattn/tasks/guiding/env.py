@@ -49,6 +49,7 @@ __all__ = [
     "reset",
     "step",
     "step_with_noise",
+    "step_with_trace",
     "draw_noise",
     "observe",
     "camera",
@@ -208,6 +209,23 @@ def step_with_noise(
     noise: GuidingNoise, state: GuidingState, action: jax.Array, params: GuidingParams
 ) -> tuple[GuidingState, jax.Array, jax.Array, jax.Array, dict[str, Any]]:
     """``step`` with its random draw given (see the module docstring)."""
+    return _primitive(noise, state, action, params, trace=False)[:5]
+
+
+def step_with_trace(
+    key: jax.Array, state: GuidingState, action: jax.Array, params: GuidingParams
+) -> tuple[GuidingState, jax.Array, jax.Array, jax.Array, dict[str, Any], dict[str, jax.Array]]:
+    """``step`` plus the state at every control tick, for pictures and debugging.
+
+    The trace has one row per tick of the longest primitive (``max(ticks_per_primitive)``):
+    ``qpos`` (ticks, 7), ``obs`` (ticks, 7) and ``valid`` (ticks,) marking the ticks that this
+    primitive ran. It runs a ``lax.scan`` over all those ticks, so it is slower than ``step``;
+    the resulting state is the same.
+    """
+    return _primitive(draw_noise(key), state, action, params, trace=True)
+
+
+def _primitive(noise, state, action, params: GuidingParams, trace: bool):
     model = mjx_model(params.geometry, params.physics)
     g = params.geometry
     action = jnp.asarray(action, jnp.int32)
@@ -232,7 +250,25 @@ def step_with_noise(
         data, _ = jax.lax.scan(physics, s.data, None, length=params.control_substeps)
         return i + 1, s.replace(data=data, target_est=target_est, neck_cmd=guide_cmd[2])
 
-    _, new = jax.lax.while_loop(lambda c: c[0] < n_ticks, tick, (jnp.zeros((), jnp.int32), state))
+    start_carry = (jnp.zeros((), jnp.int32), state)
+    if trace:
+
+        def traced(carry, _):
+            i, s = carry
+            active = i < n_ticks
+            _, s_next = tick(carry)
+            s_next = jax.tree.map(lambda a, b: jnp.where(active, a, b), s_next, s)
+            p = sensing.poses_from_qpos(s_next.data.qpos)
+            o = sensing.observation_vector(
+                p, sensing.camera_view(p, g, params.fov_half, params.pixels), g
+            )
+            return (i + 1, s_next), {"qpos": s_next.data.qpos, "obs": o, "valid": active}
+
+        max_ticks = max(ticks_per_primitive(params))
+        (_, new), ticks = jax.lax.scan(traced, start_carry, None, length=max_ticks)
+    else:
+        _, new = jax.lax.while_loop(lambda c: c[0] < n_ticks, tick, start_carry)
+        ticks = None
 
     p1 = sensing.poses_from_qpos(new.data.qpos)
     view1 = sensing.camera_view(p1, g, params.fov_half, params.pixels)
@@ -267,7 +303,7 @@ def step_with_noise(
         "duration": durations[action],
         "time": new.time,
     }
-    return new, obs, reward, done, info
+    return new, obs, reward, done, info, ticks
 
 
 def step(

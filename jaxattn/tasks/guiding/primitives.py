@@ -67,7 +67,7 @@ class GuideParams:
     v_max: float = 0.2  # m/s
     w_max: float = 2.0  # rad/s
     k_turn: float = 4.0  # 1/s, heading gain
-    stop_distance: float = 0.3  # m, A1 stops at this centre distance to the target
+    stop_distance: float = 0.2  # m, A1 stops at this centre distance to the target
     slow_band: float = 0.1  # m, A1 slows linearly over this band before stopping
     v_orbit: float = 0.15  # m/s
     orbit_min_radius: float = 0.3  # m
