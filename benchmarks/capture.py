@@ -231,10 +231,10 @@ def profile(runs: int, chunk: int, devices, trace_dir: str | Path, top: int = 30
 
     b = build(runs, chunk, devices)
     jax.block_until_ready(b.call(0))
-    t0 = time.perf_counter()
     with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
+        t0 = time.perf_counter()
         jax.block_until_ready(b.call(chunk))
-    traced_s = time.perf_counter() - t0
+        traced_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     jax.block_until_ready(b.call(2 * chunk))
     untraced_s = time.perf_counter() - t0

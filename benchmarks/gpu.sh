@@ -34,7 +34,7 @@ export PYTHONUNBUFFERED=1
 PY=${PY:-python3}   # the GPU image's python3 holds jax with CUDA
 
 # GPU_SH_SMOKE=1: the same steps at toy sizes (checks this script on a CPU machine).
-MAIN_ARGS="--repeats 3 --arena 0 --profile 300,20"
+MAIN_ARGS="--repeats 3 --arena 0 --profile 300,20 --agree 60,1000,4"
 ARENA_WORLDS=4096,16384
 CMDBUF_ARGS="--repeats 3 --runs 300"
 if [ "${GPU_SH_SMOKE:-0}" = 1 ]; then

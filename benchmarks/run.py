@@ -84,7 +84,7 @@ def _settings(args, backend: str) -> dict:
         "repeats": 3 if q else 5,
         "target_steps": (2e8 if gpu else (5e5 if q else 2e6)),
         "fig3": (100, 1_000) if q else (100, 20_000),
-        "agree": (40, 300, 6) if q else (100, 500, 10),
+        "agree": (40, 300, 6) if q else (60, 2_000, 6),
         "numpy": (300,) if q else (30, 300, 3_000),
         "numpy_trials": 60 if q else 300,
         "python_trials": 100 if q else 1_000,
