@@ -80,6 +80,48 @@ class CaptureExperiment:
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
 
 
+@dataclass(frozen=True)
+class GuidingConfig:
+    """The guiding learning task (SPEC §3; meshes chosen, see jaxattn.tasks.guiding_task)."""
+
+    time_limit: float = 150.0  # s of simulated time per episode (chosen)
+    # bins over [0, 1] of the 7 Table II features (neck yaw; guided robot's image centre, cos,
+    # sin; cage's image centre, left edge, right edge); each detectable one also gets a bin
+    # of its own for "not detected"
+    feature_bins: tuple[int, ...] = (2, 3, 2, 2, 3, 1, 1)  # (chosen)
+    ydot_bins: int = 3  # bins of the estimator's prediction over [0, 1] (chosen)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    hours: float = 10.0  # simulated hours of random primitives (paper)
+    worlds: int = 64  # vmapped worlds sharing them
+    holdout_steps: int = 40  # primitives per world of the held-out quality check
+    seed: int = 1
+
+
+@dataclass(frozen=True)
+class GuidingRunConfig:
+    sets: int = 100  # (paper)
+    episodes: int = 60  # (chosen: fits 60 minutes on the 2-core CPU, see the README)
+    seed: int = 0
+    chunk: int = 2  # episodes per compiled call (never changes a number)
+
+
+@dataclass(frozen=True)
+class GuidingCheckpointConfig:
+    every: int = 0  # resume checkpoints every this many episodes (0: at most once a minute)
+
+
+@dataclass(frozen=True)
+class GuidingExperiment:
+    task: GuidingConfig = field(default_factory=GuidingConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    run: GuidingRunConfig = field(default_factory=GuidingRunConfig)
+    checkpoint: GuidingCheckpointConfig = field(default_factory=GuidingCheckpointConfig)
+
+
 # Fields whose values are traced arrays (may be swept); all others are static.
 SWEEPABLE = {
     "task.robot_radius",
@@ -260,6 +302,79 @@ def _finite(x) -> bool:
     return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
 
 
+def _validate_learner(lc: LearnerConfig, n_layers: int = 2) -> None:
+    for name in ("alpha", "lam"):
+        v = getattr(lc, name)
+        _check(
+            isinstance(v, tuple) and len(v) == n_layers,
+            f"learner.{name}",
+            v,
+            f"must have one value per layer ({n_layers})",
+        )
+    for a in lc.alpha:
+        _check(_finite(a) and 0 <= a <= 1, "learner.alpha", lc.alpha, "each must be in [0, 1]")
+    for lam in lc.lam:
+        _check(_finite(lam), "learner.lam", lc.lam, "each must be a finite number")
+    _check(_finite(lc.bias), "learner.bias", lc.bias, "must be a finite number")
+    _check(
+        _finite(lc.epsilon) and 0 <= lc.epsilon <= 1,
+        "learner.epsilon",
+        lc.epsilon,
+        "must be in [0, 1]",
+    )
+    _check(_finite(lc.gamma) and 0 <= lc.gamma <= 1, "learner.gamma", lc.gamma, "must be in [0, 1]")
+
+
+def _int_in(v, name: str, lo: int, hi: int) -> None:
+    _check(
+        isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi,
+        name,
+        v,
+        f"must be an integer in [{lo}, {hi}]",
+    )
+
+
+def validate_guiding(cfg: GuidingExperiment) -> GuidingExperiment:
+    """Check every field of the guiding experiment before anything compiles."""
+    t, e, r = cfg.task, cfg.estimator, cfg.run
+    _check(
+        _finite(t.time_limit) and 1 <= t.time_limit <= 3600,
+        "task.time_limit",
+        t.time_limit,
+        "must be a number of seconds in [1, 3600]",
+    )
+    _check(
+        isinstance(t.feature_bins, tuple) and len(t.feature_bins) == 7,
+        "task.feature_bins",
+        t.feature_bins,
+        "must have 7 values, one per Table II feature",
+    )
+    for b in t.feature_bins:
+        _check(
+            isinstance(b, int) and 1 <= b <= 64,
+            "task.feature_bins",
+            t.feature_bins,
+            "each must be an integer in [1, 64]",
+        )
+    _int_in(t.ydot_bins, "task.ydot_bins", 1, 64)
+    _validate_learner(cfg.learner)
+    _check(
+        _finite(e.hours) and 0 < e.hours <= 1000,
+        "estimator.hours",
+        e.hours,
+        "must be a number of hours in (0, 1000]",
+    )
+    _int_in(e.worlds, "estimator.worlds", 1, 1_000_000)
+    _int_in(e.holdout_steps, "estimator.holdout_steps", 1, 1_000_000)
+    _int_in(e.seed, "estimator.seed", 0, 2**32 - 1)
+    _int_in(r.sets, "run.sets", 1, 1_000_000)
+    _int_in(r.episodes, "run.episodes", 1, 10_000_000)
+    _int_in(r.seed, "run.seed", 0, 2**32 - 1)
+    _int_in(r.chunk, "run.chunk", 1, 1_000_000)
+    _int_in(cfg.checkpoint.every, "checkpoint.every", 0, 10_000_000)
+    return cfg
+
+
 def validate(cfg: CaptureExperiment) -> CaptureExperiment:
     """Check every field (types, ranges, combinations) before anything compiles."""
     t, lc, r, c = cfg.task, cfg.learner, cfg.run, cfg.checkpoint
@@ -305,27 +420,7 @@ def validate(cfg: CaptureExperiment) -> CaptureExperiment:
             v,
             "must be an integer in [1, 100000]",
         )
-    n_layers = 2
-    for name in ("alpha", "lam"):
-        v = getattr(lc, name)
-        _check(
-            isinstance(v, tuple) and len(v) == n_layers,
-            f"learner.{name}",
-            v,
-            f"must have one value per layer ({n_layers})",
-        )
-    for a in lc.alpha:
-        _check(_finite(a) and 0 <= a <= 1, "learner.alpha", lc.alpha, "each must be in [0, 1]")
-    for lam in lc.lam:
-        _check(_finite(lam), "learner.lam", lc.lam, "each must be a finite number")
-    _check(_finite(lc.bias), "learner.bias", lc.bias, "must be a finite number")
-    _check(
-        _finite(lc.epsilon) and 0 <= lc.epsilon <= 1,
-        "learner.epsilon",
-        lc.epsilon,
-        "must be in [0, 1]",
-    )
-    _check(_finite(lc.gamma) and 0 <= lc.gamma <= 1, "learner.gamma", lc.gamma, "must be in [0, 1]")
+    _validate_learner(lc)
     _check(
         isinstance(r.sets, int) and 1 <= r.sets <= 10_000_000,
         "run.sets",

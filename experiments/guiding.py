@@ -1,0 +1,202 @@
+"""``jaxattn reproduce guiding``: estimator pre-learning and the guiding experiment (Fig. 8).
+
+1. The estimator: random primitives in vmapped worlds for ``estimator.hours`` simulated hours
+   (paper: 10), one compiled call; the cell averages are saved with orbax under
+   ``DIR/estimator/`` and reused by later runs of the same task and estimator config; its
+   quality on held-out episodes goes to ``DIR/estimator.json``.
+2. Training: ``sarsa1``, ``sarsa2``, ``proposed`` with the capture task's learner parameters
+   (paper) and a ``random`` baseline, all sets in one compiled chunk function — the same trainer
+   as the capture task. ``DIR/metrics.json`` (capture schema, trials = episodes) and
+   ``DIR/fig8.png``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from experiments import common
+from experiments.common import versions, write_json
+from jaxattn import checkpoint as ckpt
+from jaxattn import config as C
+from jaxattn import estimator as E
+from jaxattn import learners as L
+from jaxattn.analysis import success_metrics
+from jaxattn.tasks import guiding as G
+from jaxattn.tasks.guiding_task import (
+    GuidingTask,
+    estimator_quality,
+    fit_estimator,
+    random_primitives,
+    table2_mesh,
+)
+from jaxattn.train import stack_learners, train
+
+MOVING_AVERAGE = 10  # episodes, the window of success_std and of Fig. 8's right panel
+
+
+def build(cfg: C.GuidingExperiment):
+    """``(task, layers, learner params [1, L], names)``."""
+    bins = dict(zip(G.OBSERVATION_NAMES, cfg.task.feature_bins, strict=True))
+    task = GuidingTask(mesh=table2_mesh(bins, cfg.task.ydot_bins), time_limit=cfg.task.time_limit)
+    layers = L.Layers(task.mesh, task.layer_dims, task.n_actions)
+    lc = cfg.learner
+    learners = L.presets(2, lc.alpha, lc.lam, lc.epsilon, lc.gamma, lc.bias)
+    learners["random"] = L.LearnerParams(
+        alpha=jnp.zeros(2, jnp.float32),
+        lam=jnp.zeros(2, jnp.float32),
+        epsilon=jnp.float32(1.0),
+        gamma=jnp.float32(lc.gamma),
+        bias=jnp.float32(0.0),
+    )
+    lparams = jax.tree.map(lambda x: x[None], stack_learners(learners))
+    return task, layers, lparams, tuple(learners)
+
+
+def env_params(cfg: C.GuidingExperiment) -> G.GuidingParams:
+    return G.GuidingParams(time_limit=cfg.task.time_limit)
+
+
+def estimator_steps(cfg: C.GuidingExperiment) -> int:
+    """Primitives per world so that all worlds together run ``hours`` of simulated time."""
+    mean = sum(G.DURATIONS) / len(G.DURATIONS)
+    return math.ceil(cfg.estimator.hours * 3600 / (mean * cfg.estimator.worlds))
+
+
+def estimator_identity(cfg: C.GuidingExperiment) -> dict:
+    d = C.to_dict(cfg)
+    return {"task": d["task"], "estimator": d["estimator"]}
+
+
+def estimator_table(cfg: C.GuidingExperiment, folder: Path):
+    """Load the pre-learned estimator from ``folder`` if it was made by this config, else fill
+    it and save it. Returns ``(table [cells1, A] with NaN where unseen, report dict)``."""
+    task, _, _, _ = build(cfg)
+    ident = estimator_identity(cfg)
+    path = Path(folder) / "estimator"
+    if path.exists():
+        try:
+            saved = ckpt.load(path, expect_config=ident)
+            return saved.arrays["table"], saved.meta["report"]
+        except ckpt.CheckpointError:
+            pass  # another config's (or a damaged) estimator: make a new one
+    env = env_params(cfg)
+    e = cfg.estimator
+    # The fill runs in chunks of holdout_steps primitives (fresh episodes each), so that the
+    # held-out check reuses the one compiled function.
+    chunks = math.ceil(estimator_steps(cfg) / e.holdout_steps)
+    fill = jax.jit(lambda k: random_primitives(task, env, k, e.worlds, e.holdout_steps))
+    key = jax.random.key(e.seed)
+    t0 = time.perf_counter()
+    est = E.init(task.layer1_mesh.size, task.n_actions)
+    hours = 0.0
+    for i in range(chunks):
+        samples = fill(jax.random.fold_in(key, 1 + i))
+        est = E.merge(est, fit_estimator(task, samples))
+        hours += float(np.asarray(samples["duration"]).sum()) / 3600
+    fill_s = time.perf_counter() - t0
+    table = np.asarray(E.means(est, default=np.nan))
+    held_out = fill(jax.random.fold_in(key, 0))  # a key no fill chunk used
+    report = {
+        "simulated_hours": hours,
+        "worlds": e.worlds,
+        "primitives_per_world": chunks * e.holdout_steps,
+        "samples_used": int(np.asarray(est.counts).sum()),
+        "cells_seen": int((np.asarray(est.counts).sum(axis=1) > 0).sum()),
+        "cells": int(table.shape[0]),
+        "cell_actions_seen": int((np.asarray(est.counts) > 0).sum()),
+        "fill_s_compile_included": fill_s,
+        "held_out": estimator_quality(table, held_out),
+    }
+    ckpt.save(
+        path,
+        {"table": table, "counts": np.asarray(est.counts)},
+        {"kind": "estimator", "config": ident, "report": report, "versions": versions()},
+    )
+    return table, report
+
+
+def identity(cfg: C.GuidingExperiment) -> dict:
+    return {"task": "guiding", "config": C.to_dict(cfg), "sweep": None}
+
+
+def run(
+    cfg: C.GuidingExperiment,
+    out: Path,
+    progress: bool = True,
+    force: bool = False,
+    resume: bool = False,
+    estimator_dir: Path | None = None,
+) -> dict:
+    """Pre-learn (or reuse) the estimator, train, then write the files. Returns the metrics."""
+    from jaxattn import plots
+
+    cfg = C.validate_guiding(cfg)
+    out = Path(out)
+    ident = identity(cfg)
+    state = common.prepare_output(out, ident, force=force, resume=resume)
+    task, layers, lparams, names = build(cfg)
+    t0 = time.perf_counter()
+    table, report = estimator_table(cfg, estimator_dir or out)
+    estimator_s = time.perf_counter() - t0
+    write_json(out / "estimator.json", dict(report, config=estimator_identity(cfg)))
+
+    tparams = task.params(table, env_params(cfg))
+    tparams = jax.tree.map(lambda x: jnp.asarray(x)[None], tparams)
+    saver = common.StateSaver(out, ident, cfg.checkpoint.every, state)
+    start = state.trial if state else 0
+
+    def on_chunk(p):
+        bar.update(p.trial - bar.n)
+        saver.maybe_save(p, final=p.trial == cfg.run.episodes)
+
+    with tqdm(
+        total=cfg.run.episodes, initial=start, desc="guiding", unit="episode", disable=not progress
+    ) as bar:
+        result = train(
+            task,
+            layers,
+            tparams,
+            lparams,
+            names,
+            sets=cfg.run.sets,
+            trials=cfg.run.episodes,
+            seed=cfg.run.seed,
+            chunk=cfg.run.chunk,
+            on_chunk=on_chunk,
+            tables=state.tables if state else None,
+            start_trial=start,
+        )
+    success = common.join_success(state, result.success)
+    metrics = {
+        "task": "guiding",
+        "config": C.to_dict(cfg),
+        "sets": cfg.run.sets,
+        "trials": cfg.run.episodes,
+        **success_metrics(success[0], result.run_names, MOVING_AVERAGE),
+        "timing": {
+            "compile_s": result.compile_s,
+            "run_s": result.run_s,
+            "estimator_s": estimator_s,
+            "backend": result.backend,
+            "device": result.device,
+            "resumed_from_trial": start,
+        },
+        "versions": versions(),
+    }
+    write_json(out / "metrics.json", metrics)
+    plots.success_curves(
+        success[0],
+        result.run_names,
+        out / "fig8.png",
+        windows=(MOVING_AVERAGE, 1),
+        title="guiding task (Fig. 8)",
+        xlabel="episode",
+    )
+    return metrics

@@ -1,0 +1,210 @@
+"""The guiding arena as a learning task for the trainer (paper §IV.A, SPEC §3).
+
+:class:`GuidingTask` adapts :mod:`jaxattn.tasks.guiding` (one ``step`` = one primitive of
+Table III) to the trainer's task protocol (see :mod:`jaxattn.train`), and adds the paper's
+layer-2 input:
+
+* **Layer 1** is the 7 features of Table II (neck yaw; the guided robot's image centre and
+  heading (cos, sin); the cage's image centre and its two edges), each in [0, 1] or -1 "not
+  detected". :func:`table2_mesh` gives "not detected" its own bin per feature: a feature with
+  ``n`` bins over [0, 1] gets the range [-1/n, 1] in ``n + 1`` cells, so -1 clips into cell 0
+  and [0, 1] spreads over cells 1..n.
+* **Layer 2** adds Ẏ: the guided robot cannot be measured moving, so (paper §IV.A.2) an estimator
+  pre-learned from random primitives predicts its next image position ỹ. The prediction is read
+  at (layer-1 cell now, the action the guiding robot took last) — what would happen if it kept
+  doing what it did (chosen; the paper's Fig. 1 feeds the estimator the previous action a).
+  Where the estimator never saw that (cell, action), or the guided robot is not in view, Ẏ is
+  the current image centre ("no change").
+
+An episode is one trial; it ends on success (reward 10) or at the arena's time limit. The
+learner acts once per primitive, so ``max_steps`` is the time limit over the shortest primitive.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxattn import estimator as E
+from jaxattn.mesh import Mesh, cell_index
+from jaxattn.tasks import guiding as G
+
+# Bins over [0, 1] of each Table II feature (chosen: coarse, so the tables can be learned from a
+# few hundred episodes; see the README). 0 bins means the feature is always detected.
+FEATURE_BINS = {
+    "neck_yaw": 2,
+    "other_image_x": 3,
+    "other_cos": 2,
+    "other_sin": 2,
+    "cage_image_x": 3,
+    "cage_left_edge_x": 1,
+    "cage_right_edge_x": 1,
+}
+ALWAYS_DETECTED = ("neck_yaw",)
+YDOT_BINS = 3  # bins of the estimator's prediction over [0, 1] (plus "not detected")
+
+
+def feature_range(name: str, bins: int) -> tuple[float, float, int]:
+    """(low, high, cells) of one feature's mesh dimension."""
+    if name in ALWAYS_DETECTED:
+        return 0.0, 1.0, bins
+    return -1.0 / bins, 1.0, bins + 1
+
+
+def table2_mesh(feature_bins: dict[str, int] = FEATURE_BINS, ydot_bins: int = YDOT_BINS) -> Mesh:
+    """The mesh over the 7 Table II features followed by the estimator's prediction."""
+    dims = [feature_range(n, feature_bins[n]) for n in G.OBSERVATION_NAMES]
+    dims.append(feature_range("predicted_image_x", ydot_bins))
+    low, high, cells = zip(*dims, strict=True)
+    return Mesh(tuple(low), tuple(high), tuple(cells), G.OBSERVATION_NAMES + ("predicted_image_x",))
+
+
+@struct.dataclass
+class GuidingTaskParams:
+    """Traced params: the arena's and the estimator's fixed cell outputs [cells1, A] (NaN where
+    the estimator never saw a sample)."""
+
+    env: G.GuidingParams
+    estimator: jnp.ndarray
+
+
+@struct.dataclass
+class GuidingTaskState:
+    env: G.GuidingState
+    prev_action: jnp.ndarray  # int32, A0 (stay) at the start of an episode
+
+
+@dataclass(frozen=True)
+class GuidingTask:
+    """Static configuration of the guiding learning task."""
+
+    mesh: Mesh = table2_mesh()
+    time_limit: float = 150.0  # s, must equal the env params' time_limit (checked in params())
+    name: str = "guiding"
+
+    n_actions = G.N_ACTIONS
+    layer_dims = (len(G.OBSERVATION_NAMES), len(G.OBSERVATION_NAMES) + 1)
+
+    @property
+    def references(self):
+        return {}  # the random baseline is a learner preset (epsilon = 1, alpha = 0)
+
+    @property
+    def max_steps(self) -> int:
+        return math.ceil(self.time_limit / min(G.DURATIONS) - 1e-9)
+
+    @property
+    def layer1_mesh(self) -> Mesh:
+        return self.mesh.prefix(self.layer_dims[0])
+
+    def params(self, estimator_table, env: G.GuidingParams | None = None) -> GuidingTaskParams:
+        env = env or G.GuidingParams(time_limit=self.time_limit)
+        if abs(float(env.time_limit) - self.time_limit) > 1e-6:
+            raise ValueError("GuidingTask.time_limit must equal the env params' time_limit")
+        return GuidingTaskParams(env=env, estimator=jnp.asarray(estimator_table, jnp.float32))
+
+    # -- the trainer's protocol ---------------------------------------------------------------
+
+    def draw_trial(self, key, params: GuidingTaskParams):
+        k_reset, k_steps = jax.random.split(key)
+        signs = jax.vmap(G.draw_noise)(jax.random.split(k_steps, self.max_steps))
+        return jax.random.key_data(k_reset), signs
+
+    def reset_from_noise(self, reset_noise, params: GuidingTaskParams) -> GuidingTaskState:
+        env = G.reset(jax.random.wrap_key_data(reset_noise), params.env)
+        return GuidingTaskState(env=env, prev_action=jnp.int32(0))
+
+    def step_from_noise(self, state: GuidingTaskState, action, noise, params: GuidingTaskParams):
+        env, _, reward, done, info = G.step_with_noise(noise, state.env, action, params.env)
+        new = GuidingTaskState(env=env, prev_action=jnp.asarray(action, jnp.int32))
+        return new, reward, done, info["success"]
+
+    def observe(self, state: GuidingTaskState, params: GuidingTaskParams) -> jnp.ndarray:
+        """The 7 Table II features and the estimator's prediction Ẏ: float32 [8]."""
+        obs = G.observe(state.env, params.env)
+        cell = cell_index(self.layer1_mesh, obs)
+        current = obs[1]  # the guided robot's image centre (-1 when not in view)
+        predicted = E.predict(params.estimator, cell, state.prev_action, current)
+        ydot = jnp.where(current < 0, current, predicted)
+        return jnp.concatenate([obs, ydot[None]]).astype(jnp.float32)
+
+
+# -- estimator pre-learning (paper §IV.A.2) -----------------------------------------------------
+
+
+def _tree_where(c, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
+
+
+def random_primitives(task: GuidingTask, env: G.GuidingParams, key, worlds: int, steps: int):
+    """Random primitives in ``worlds`` vmapped worlds for ``steps`` primitives each (episodes
+    restart when they end), as one ``lax.scan``.
+
+    Returns per-step arrays ``[steps, worlds]``: ``cell`` (layer-1 cell before the primitive),
+    ``action``, ``before`` / ``after`` (the guided robot's image centre, -1 if not in view) and
+    ``duration`` (simulated seconds).
+    """
+    k0, k_run = jax.random.split(key)
+    state = jax.vmap(G.reset, (0, None))(jax.random.split(k0, worlds), env)
+    mesh1 = task.layer1_mesh
+
+    def one(state, key):
+        k_act, k_noise, k_reset = jax.random.split(key, 3)
+        obs = G.observe(state, env)
+        action = jax.random.randint(k_act, (), 0, task.n_actions)
+        new, obs1, _, done, info = G.step_with_noise(G.draw_noise(k_noise), state, action, env)
+        new = _tree_where(done, G.reset(k_reset, env), new)
+        sample = {
+            "cell": cell_index(mesh1, obs),
+            "action": action,
+            "before": obs[1],
+            "after": obs1[1],
+            "duration": info["duration"],
+        }
+        return new, sample
+
+    def body(state, key):
+        return jax.vmap(one)(state, jax.random.split(key, worlds))
+
+    _, samples = jax.lax.scan(body, state, jax.random.split(k_run, steps))
+    return samples
+
+
+def fit_estimator(task: GuidingTask, samples) -> E.Estimator:
+    """Cell averages of the next image position over the samples where the guided robot was in
+    view after the primitive."""
+    flat = jax.tree.map(lambda x: x.reshape(-1), samples)
+    est = E.init(task.layer1_mesh.size, task.n_actions)
+    return E.add(est, flat["cell"], flat["action"], flat["after"], flat["after"] >= 0)
+
+
+def estimator_quality(table, samples) -> dict:
+    """Mean absolute error of the estimator's prediction of the next image position against the
+    "no change" prediction, over held-out samples where the guided robot was in view before and
+    after the primitive (and, for ``covered_mae``, the estimator had seen the cell and action)."""
+    import numpy as np
+
+    s = {k: np.asarray(v).reshape(-1) for k, v in samples.items()}
+    table = np.asarray(table)
+    keep = (s["before"] >= 0) & (s["after"] >= 0)
+    pred = table[s["cell"], s["action"]]
+    covered = keep & ~np.isnan(pred)
+    pred = np.where(np.isnan(pred), s["before"], pred)
+    err_est = np.abs(pred - s["after"])[keep]
+    err_none = np.abs(s["before"] - s["after"])[keep]
+    return {
+        "samples": int(keep.sum()),
+        "estimator_mae": float(err_est.mean()) if keep.any() else None,
+        "no_change_mae": float(err_none.mean()) if keep.any() else None,
+        "covered_fraction": float(covered.sum() / max(keep.sum(), 1)),
+        "covered_estimator_mae": float(np.abs(pred - s["after"])[covered].mean())
+        if covered.any()
+        else None,
+        "covered_no_change_mae": float(np.abs(s["before"] - s["after"])[covered].mean())
+        if covered.any()
+        else None,
+    }
