@@ -4,39 +4,49 @@ Everything that both the physics and the exact 2-D sensing (``sensing.py``) need
 :class:`ArenaGeometry`, so the walls that the robots bump into are the walls that the camera and
 the IR rays see. The MJCF is generated from it by :func:`arena_mjcf`.
 
-Why the model is built this way (each choice was measured with ``benchmarks/arena.py`` on the
-2-core CPU at 1,024 worlds; see ``docs/guiding.md`` for the figures):
+Why the model is built this way (each choice was measured on the 2-core CPU with MJX 3.17 /
+jax 0.10.2, mostly at 1,024 worlds; ``docs/guiding.md`` has the figures):
 
 * **Planar robots, no floor.** Each robot is slide x + slide y + hinge yaw. Nothing touches a
-  floor, so there are no floor contacts at all (contacts were 85-90 % of an MJX step in the
-  project's probe). Gravity is off: no joint moves along it.
-* **Capsule hulls, plane walls, capsule cage.** A robot's 250 x 120 mm body is a horizontal
-  capsule of radius 60 mm and total length 250 mm. The field walls are four planes and the cage
-  walls are thin capsules, so every contact is capsule-plane or capsule-capsule, the two cheapest
-  collision functions in MJX (boxes were about half as fast, and ``mjx.ray`` misses cylinders).
+  floor, so there are no floor contacts (contacts were 85-90 % of an MJX step in the project's
+  probe; with no contacts at all the step ran about 2.5x faster). Gravity is off: no joint moves
+  along it.
+* **Capsules only.** A robot's 250 x 120 mm body is a horizontal capsule of radius 60 mm and
+  total length 250 mm; the four field walls and the three cage walls are capsules too, so every
+  contact is capsule-capsule, one contact point per pair in MJX. Boxes were about half as fast
+  and ``mjx.ray`` misses cylinders (PERFORMANCE.md). Planes as field walls were tried: a
+  plane-capsule pair gives two contact points, and a hull lying along a wall then got two equal
+  constraints.
 * **Explicit contact pairs only.** Every geom has ``contype = conaffinity = 0`` and the 15 pairs
-  that can touch are listed: robot-robot, each robot with the 4 field walls and the 3 cage walls.
-  The cage walls cannot touch each other or the field walls (they are static), the head spheres
-  never leave the hull's footprint.
-* **Frictionless contacts (condim 1).** The robots' traction comes from their velocity
-  actuators; the hull sliding along a smooth wall needs no friction cone. One constraint row per
-  contact instead of four keeps the solver small.
-* **Velocity actuators, implicitfast.** Differential drive (forward speed v, turn rate w) is
-  imposed by velocity servos on slide x, slide y and yaw with targets (v cos(yaw), v sin(yaw), w):
-  the lateral target is 0, so the tracks do not slip sideways. Their force limits (4 N, 0.25 N m)
-  are the traction of a 0.85 kg tracked robot at friction 0.5. ``implicitfast`` integrates the
-  servos' damping implicitly, so the gains stay stable at any of the time steps we tried (the
-  Euler integrator went NaN with stiff servos).
-* **Newton solver, few iterations.** With at most a handful of active frictionless contacts the
-  Newton solver converges in 1-2 iterations; ``iterations=2, ls_iterations=4`` (measured: more
-  changes the trajectory by < 1e-4 m).
-* **float32** everywhere (JAX's default; MJX runs float32 unless x64 is enabled).
-* **Time step.** ``PhysicsConfig.timestep`` defaults to 0.05 s, chosen by measurement: the robots
-  move at most 0.2 m/s (10 mm a step, less than the 10 mm cage-wall radius plus the 60 mm hull
-  radius, so nothing tunnels), the servos have a 50 ms time constant handled implicitly, and the
-  MJX trajectory stays within the CPU-MuJoCo tolerance of ``tests/test_guiding_physics.py``.
-  Contact solref is clamped by MuJoCo to 2 time steps (0.1 s), i.e. soft contacts: a robot
-  pushing a wall with its full 4 N sinks in by a few millimetres, which is harmless here.
+  that can touch are listed: robot-robot and each robot with the 4 field walls and the 3 cage
+  walls. Static walls never touch each other and the head spheres stay inside the hull's
+  footprint. ``max_contact_points = 4`` hands only the 4 deepest of the 15 candidate contacts to
+  the solver (at most 3-4 are ever active together: a robot in a corner plus a robot-robot
+  contact); measured 1.4x faster than all 15 at 1,024 worlds.
+* **Frictionless contacts (condim 1).** Traction comes from the velocity actuators; a hull
+  sliding along a smooth wall needs no friction cone. One constraint row per contact instead of
+  four: condim 3 was 1.8x slower.
+* **Velocity actuators.** Differential drive (forward speed v, turn rate w) is imposed by
+  velocity servos on slide x, slide y and yaw with targets (v cos(yaw), v sin(yaw), w) recomputed
+  every physics step: the lateral target is 0, so the tracks do not slip sideways. The gains give
+  a 50 ms time constant; the force limits (4 N, 0.25 N m) are the traction of a 0.85 kg tracked
+  robot at friction 0.5. The neck is a position servo.
+* **implicitfast, Newton, 3 iterations, 2 line-search steps.** Measured in a stress test (1,024
+  worlds driven into walls, corners and each other for 8 s with random commands): one or two
+  Newton iterations left the solver unconverged in contact and robots bounced off walls at up to
+  10x their commanded speed (C MuJoCo did the same with one iteration); three iterations
+  brought that to 4 of 1,024 worlds briefly above 0.5 m/s, none above 2 m/s and none through a
+  wall. The Euler integrator needed as many iterations in MJX and was not faster.
+* **float32** everywhere (JAX's default; MJX runs float32 unless x64 is enabled). MJX stays
+  within micrometres of C MuJoCo (float64) over 4 s with contacts
+  (``tests/test_guiding_physics.py``).
+* **Time step 0.05 s** (``PhysicsConfig.timestep``). The robots move at most 0.2 m/s, 10 mm a
+  step, far less than the 60 mm hull radius and the 30 mm cage-wall radius, so nothing tunnels.
+  Against a reference at 1 ms, 0.05 s kept the trajectories of a wall-pushing and a robot-pushing
+  scenario within 5-8 mm over 5 s; 0.1 s forced contacts so soft (MuJoCo keeps the contact time
+  constant at least 2 time steps) that a pushing robot sank 3.4 cm into a wall. With the contact
+  time constant at its floor of 0.1 s a robot pushing a wall with its full 4 N sinks in by about
+  2.4 cm, so the cage walls are 60 mm thick: a hull never reaches a wall's centre line.
 """
 
 from __future__ import annotations

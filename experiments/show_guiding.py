@@ -1,0 +1,239 @@
+"""``jaxattn show guiding``: pictures of the MJX guiding arena.
+
+``main(out_dir)`` writes three PNGs and returns their paths:
+
+- ``force_field.png``: the guided robot's two force fields, as the paper's Fig. 7: the flow to
+  the field centre (guiding robot far) and the flee flow when the guiding robot comes within
+  0.15 m from below (the same relative position everywhere; the flow differs by place);
+- ``episode.png``: top-down trajectories of both robots, with the walls and the cage, for one
+  episode of uniformly random primitives and one scripted "good" episode;
+- ``camera.png``: the guiding robot's 7 observation features (Table II) over the scripted
+  episode's time, with the primitives and rewards.
+
+The scripted policy sees the true poses (a demonstration, not a learner): search when the
+guided robot is out of sight, orbit it until the guiding robot is on its far side from the
+cage, then move toward it.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Rectangle  # noqa: E402
+
+from jaxattn.tasks import guiding  # noqa: E402
+from jaxattn.tasks.guiding import guided  # noqa: E402
+
+__all__ = ["main", "scripted_action", "run_episode"]
+
+FEATURE_LABELS = (
+    "neck yaw",
+    "guided: image x",
+    "guided: (cos θ+1)/2",
+    "guided: (sin θ+1)/2",
+    "cage: image x",
+    "cage: left edge x",
+    "cage: right edge x",
+)
+
+
+def _draw_arena(ax, params: guiding.GuidingParams) -> None:
+    g = params.geometry
+    h = g.field_half
+    ax.add_patch(Rectangle((-h, -h), 2 * h, 2 * h, fill=False, lw=3, color="0.3"))
+    for a, b in g.cage_walls:
+        ax.plot([a[0], b[0]], [a[1], b[1]], color="saddlebrown", lw=2 * g.wall_radius * 200,
+                solid_capstyle="round")  # fmt: skip
+    x0, x1, y0, y1 = g.cage_interior
+    ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color="gold", alpha=0.2, lw=0))
+    ax.set_xlim(-h - 0.05, h + 0.05)
+    ax.set_ylim(-h - 0.05, h + 0.05)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+
+
+def _hull(ax, xy, yaw, color, alpha=1.0):
+    g = guiding.GuidingParams().geometry
+    c, s = math.cos(yaw), math.sin(yaw)
+    half, r = g.hull_half_segment, g.hull_radius
+    ax.plot([xy[0] - half * c, xy[0] + half * c], [xy[1] - half * s, xy[1] + half * s],
+            color=color, lw=r * 2 * 200, alpha=alpha * 0.5, solid_capstyle="round")  # fmt: skip
+    ax.annotate("", xy=(xy[0] + 0.12 * c, xy[1] + 0.12 * s), xytext=(xy[0], xy[1]),
+                arrowprops={"arrowstyle": "->", "color": color, "alpha": alpha})  # fmt: skip
+
+
+def force_field_figure(params: guiding.GuidingParams, path: Path) -> Path:
+    gp = params.guided
+    h = params.geometry.field_half - 0.05
+    xs = np.linspace(-h, h, 17)
+    px, py = np.meshgrid(xs, xs)
+    points = jnp.asarray(np.stack([px.ravel(), py.ravel()], 1), jnp.float32)
+    offset = jnp.array([0.0, -0.25])  # guiding robot 0.25 m below: "approaching from below"
+    far = jax.vmap(lambda p: guided.force_field(p, p + offset, jnp.bool_(False), gp))(points)
+    near = jax.vmap(lambda p: guided.force_field(p, p + offset, jnp.bool_(True), gp))(points)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 6))
+    titles = (
+        f"guiding robot farther than {gp.near_radius} m: flow to the centre",
+        f"guiding robot within {gp.near_radius} m, below: flee flow",
+    )
+    for ax, field, title in zip(axes, (far, near), titles, strict=True):
+        _draw_arena(ax, params)
+        f = np.asarray(field)
+        speed = np.linalg.norm(f, axis=1)
+        ax.quiver(px.ravel(), py.ravel(), f[:, 0], f[:, 1], speed, cmap="viridis",
+                  scale=2.5, width=0.004)  # fmt: skip
+        ax.set_title(title, fontsize=10)
+    for x, y in ((-0.4, -0.3), (0.4, -0.3)):  # the same relative position in two places
+        axes[1].plot([x, x], [y, y - 0.25], "r:", lw=1)
+        axes[1].plot(x, y - 0.25, "rs", ms=6)
+    axes[1].text(0.0, -0.72, "red squares: guiding robot 0.25 m below (two examples)",
+                 ha="center", fontsize=8, color="r")  # fmt: skip
+    fig.suptitle(
+        "Guided robot's force field, F = v_home (c-p)/max(|c-p|, ρ) far; "
+        f"v_flee R(φ(p)) (p-q)/|p-q| near, φ = {gp.flee_max_angle:.2f}·clip(x/{gp.flee_angle_scale}, ±1)",  # noqa: E501
+        fontsize=10,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def scripted_action(state: guiding.GuidingState, params: guiding.GuidingParams) -> int:
+    """A hand-written guiding policy on the true poses (see the module docstring)."""
+    view = guiding.camera(state, params)
+    if not bool(view.other_visible):
+        return 5  # search for the target
+    q = np.asarray(state.data.qpos)
+    guide, other = q[0:2], q[4:6]
+    cage = np.asarray(params.geometry.cage_centre)
+    a_guide = math.atan2(guide[1] - other[1], guide[0] - other[0])
+    a_behind = math.atan2(other[1] - cage[1], other[0] - cage[0])
+    diff = (a_behind - a_guide + math.pi) % (2 * math.pi) - math.pi
+    if abs(diff) > 0.6:
+        return 3 if diff > 0 else 2  # orbit counter-clockwise / clockwise
+    return 1  # toward the target
+
+
+def run_episode(params, key, policy, max_primitives: int) -> dict:
+    """One episode with the per-tick trace; ``policy(state, key) -> int``."""
+    step = jax.jit(lambda k, s, a: guiding.step_with_trace(k, s, a, params))
+    k_reset, key = jax.random.split(key)
+    state = guiding.reset(k_reset, params)
+    qpos, obs = [np.asarray(state.data.qpos)], [np.asarray(guiding.observe(state, params))]
+    times, actions, rewards = [0.0], [], []
+    dt = params.control_dt
+    success = False
+    for _ in range(max_primitives):
+        key, k_act, k_step = jax.random.split(key, 3)
+        a = policy(state, k_act)
+        t0 = float(state.time)
+        state, _, reward, done, info, trace = step(k_step, state, a)
+        valid = np.asarray(trace["valid"])
+        qpos.extend(np.asarray(trace["qpos"])[valid])
+        obs.extend(np.asarray(trace["obs"])[valid])
+        times.extend(t0 + dt * (1 + np.arange(valid.sum())))
+        actions.append((t0, a))
+        rewards.append((float(state.time), float(reward)))
+        success = bool(info["success"])
+        if bool(done):
+            break
+    return {
+        "qpos": np.array(qpos),
+        "obs": np.array(obs),
+        "time": np.array(times),
+        "actions": actions,
+        "rewards": rewards,
+        "success": success,
+    }
+
+
+def episode_figure(params, episodes: dict, path: Path) -> Path:
+    fig, axes = plt.subplots(1, len(episodes), figsize=(6 * len(episodes), 6))
+    for ax, (name, ep) in zip(np.atleast_1d(axes), episodes.items(), strict=True):
+        _draw_arena(ax, params)
+        q = ep["qpos"]
+        ax.plot(q[:, 0], q[:, 1], color="tab:blue", lw=1.2, label="guiding robot")
+        ax.plot(q[:, 4], q[:, 5], color="tab:red", lw=1.2, label="guided robot")
+        for k, alpha in ((0, 0.4), (-1, 1.0)):
+            _hull(ax, q[k, 0:2], q[k, 2], "tab:blue", alpha)
+            _hull(ax, q[k, 4:6], q[k, 6], "tab:red", alpha)
+        ret = sum(r for _, r in ep["rewards"])
+        outcome = "success" if ep["success"] else "no success"
+        ax.set_title(f"{name}: {len(ep['actions'])} primitives, {ep['time'][-1]:.0f} s, "
+                     f"return {ret:.1f}, {outcome}", fontsize=10)  # fmt: skip
+        ax.legend(loc="lower left", fontsize=8)
+    fig.suptitle("Top-down trajectories (faint hull: start, solid: end; arrow = heading)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def camera_figure(params, ep: dict, path: Path) -> Path:
+    fig, axes = plt.subplots(8, 1, figsize=(11, 11), sharex=True)
+    t = ep["time"]
+    for k, ax in enumerate(axes[:7]):
+        v = ep["obs"][:, k].astype(float)
+        seen = np.where(v >= 0, v, np.nan)
+        ax.plot(t, seen, color="tab:blue", lw=1.2)
+        ax.fill_between(t, 0, 1, where=v < 0, color="0.85", step="mid", lw=0)
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_ylabel(FEATURE_LABELS[k], rotation=0, ha="right", fontsize=8)
+    axes[0].set_title("Observation features (Table II) over the scripted episode; grey: not "
+                      "detected (-1)", fontsize=10)  # fmt: skip
+    ax = axes[7]
+    for t0, a in ep["actions"]:
+        for a_ax in axes:
+            a_ax.axvline(t0, color="0.7", lw=0.5)
+        ax.text(t0 + 0.1, 0.5, f"A{a}", fontsize=7, va="center")
+    for t1, r in ep["rewards"]:
+        if r > 0:
+            ax.plot(t1, 0.15, "v", color="tab:green" if r < 10 else "tab:orange")
+            ax.text(t1, 0.0, f"{r:g}", fontsize=7, ha="center", va="top")
+    ax.set_ylim(-0.3, 1.0)
+    ax.set_yticks([])
+    ax.set_ylabel("primitive,\nreward", rotation=0, ha="right", fontsize=8)
+    ax.set_xlabel("simulated time [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main(out_dir: Path, seed: int = 0) -> list[Path]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    params = guiding.GuidingParams()
+    key_random, key_good = jax.random.split(jax.random.PRNGKey(seed))
+
+    def random_policy(state, key):
+        return int(jax.random.randint(key, (), 0, guiding.N_ACTIONS))
+
+    episodes = {
+        "random primitives": run_episode(params, key_random, random_policy, max_primitives=40),
+        "scripted guiding": run_episode(
+            params, key_good, lambda s, k: scripted_action(s, params), max_primitives=80
+        ),
+    }
+    return [
+        force_field_figure(params, out_dir / "force_field.png"),
+        episode_figure(params, episodes, out_dir / "episode.png"),
+        camera_figure(params, episodes["scripted guiding"], out_dir / "camera.png"),
+    ]
+
+
+if __name__ == "__main__":
+    import sys
+
+    for p in main(Path(sys.argv[1] if len(sys.argv) > 1 else "results/show_guiding")):
+        print(p)
