@@ -88,7 +88,7 @@ def _settings(args, backend: str) -> dict:
         "numpy": (300,) if q else (30, 300, 3_000),
         "numpy_trials": 60 if q else 300,
         "python_trials": 100 if q else 1_000,
-        "arena": ((1, 64) if q else ((4_096, 16_384) if gpu else (1, 64, 1_024))),
+        "arena": ((64,) if q else ((4_096, 16_384) if gpu else (1, 64, 1_024))),
     }
     for key in s:
         v = getattr(args, key, None)
@@ -399,7 +399,11 @@ def table(result: dict) -> str:
     for g in result["goals"]:
         v = g["measured"]
         shown = "-" if v is None else (f"{v:,.3g}" if v < 1e4 else f"{v:,.3e}")
-        mark = {True: "met", False: "NOT met", None: "not measured"}[g["met"]]
+        mark = {
+            True: "met",
+            False: "NOT met",
+            None: "not judged" if v is not None else "not measured",
+        }[g["met"]]
         lines.append(f"  {g['goal']}: {shown} {g['unit']} (target {g['target']}): {mark}"
                      + (f" [{g['note']}]" if g["note"] else ""))  # fmt: skip
     return "\n".join(lines)
