@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pl_triton
 
 from jaxattn import config as C
 
@@ -138,7 +139,7 @@ def _kernel(trial0_ref, params_ref, table_in_ref, table_ref, succ_ref, *, c):
             )
             disp = u + c["sigma"] * z
             p = p + disp
-            u = jnp.where((k + 1) % c["flip_every"] == 0, -u, u)
+            u = jnp.where(jax.lax.rem(k + 1, jnp.int32(c["flip_every"])) == 0, -u, u)
             return p, xr, u, disp / c["dt"], n1, n2, q_sa
 
         p, xr, _, _, pi1, pi2, pq = jax.lax.fori_loop(
@@ -216,6 +217,8 @@ def _call(padded: int, width: int, chunk: int, cfg: C.CaptureExperiment, interpr
             ),
             input_output_aliases={2: 0},
             interpret=interpret,
+            # The Triton backend, one lane per thread: 128 runs = 4 warps.
+            compiler_params=pl_triton.CompilerParams(num_warps=BLOCK // 32, num_stages=1),
         ),
         donate_argnums=2,
     )

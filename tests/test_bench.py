@@ -185,3 +185,24 @@ def test_prototypes_agree_with_jax(jax_runs):
     fig = pallas_capture.fig3(SETS, TRIALS, chunk=TRIALS, interpret=True)
     assert fig["success"].shape == (SETS, 5, TRIALS) and fig["names"] == NAMES
     _check(agreement(js, jn, fig["success"], fig["names"], "pallas"))
+
+
+def test_pallas_kernel_lowers_to_triton():
+    """The Pallas prototype lowers for CUDA (Triton IR) on a machine without a GPU, at 300 runs
+    and at a million (whose table passes 4 GiB, so the lowering must use 64-bit offsets)."""
+    import jax
+    import jax.numpy as jnp
+    from jax import export
+
+    from benchmarks import pallas_capture
+
+    check = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+    for padded in (384, 1_000_064):
+        fn = pallas_capture._call(padded, 11025, 4, CaptureExperiment(), False)
+        args = (
+            jax.ShapeDtypeStruct((1,), jnp.int32),
+            jax.ShapeDtypeStruct((8, padded), jnp.float32),
+            jax.ShapeDtypeStruct((padded, 11025), jnp.float32),
+        )
+        text = export.export(fn, platforms=["cuda"], disabled_checks=check)(*args).mlir_module()
+        assert "__gpu$xla.gpu.triton" in text and "num_warps = 4" in text
