@@ -1,7 +1,7 @@
 """``jaxattn``: reproduce the paper's figures, show the arena, benchmark.
 
     jaxattn reproduce capture [--sets N] [--trials T] [--out DIR] [--set F=V ...] [--sweep F=V1,V2]
-    jaxattn reproduce guiding [--sets N] [--episodes E] [--out DIR] [--set F=V ...]
+    jaxattn reproduce guiding [--sets N] [--episodes E] [--out DIR] [--set F=V ...] [--resume DIR]
     jaxattn reproduce all [--out DIR]
     jaxattn show guiding [--out DIR]
     jaxattn bench [--quick] [--out DIR]
@@ -57,6 +57,14 @@ def _parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="continue the interrupted run in DIR (its saved config, or the same flags)",
     )
+    gd = rsub.add_parser("guiding", help="Fig. 8: the guiding task, estimator pre-learning")
+    gd.add_argument("--sets", type=int, help="sets (seeds) per learner (default 100)")
+    gd.add_argument("--episodes", type=int, help="episodes per set (default 60)")
+    gd.add_argument("--out", type=Path, default=Path("results/guiding"))
+    gd.add_argument("--set", dest="sets_", action="append", default=[], metavar="FIELD=VALUE")
+    gd.add_argument("--no-progress", action="store_true")
+    gd.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
+    gd.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR")
     show = sub.add_parser("show", help="pictures of a task")
     ssub = show.add_subparsers(dest="what", required=True, parser_class=_Parser)
     sg = ssub.add_parser("guiding", help="force field, episodes and camera features of the arena")
@@ -108,6 +116,32 @@ def _reproduce_capture(args) -> int:
     return 0
 
 
+def _reproduce_guiding(args) -> int:
+    from experiments import common, guiding
+    from jaxattn import checkpoint
+    from jaxattn import config as C
+
+    out = args.resume or args.out
+    if args.resume and args.force:
+        raise UsageError("jaxattn: --resume and --force exclude each other")
+    cfg = C.GuidingExperiment()
+    if args.resume:  # the saved config; flags given too must not change it
+        state = common.state_path(out)
+        if not state.exists():
+            raise common.OutputError(f"{out}: nothing to resume (no {'/'.join(common.STATE_DIR)})")
+        saved = checkpoint.load(state).meta["identity"]["config"]
+        cfg = C.from_dict(C.GuidingExperiment, saved)
+    cfg = C.apply_sets(cfg, args.sets_)
+    if args.sets is not None:
+        cfg = C.set_field(cfg, "run.sets", args.sets)
+    if args.episodes is not None:
+        cfg = C.set_field(cfg, "run.episodes", args.episodes)
+    C.validate_guiding(cfg)
+    guiding.run(cfg, out, progress=not args.no_progress, force=args.force, resume=bool(args.resume))
+    print(f"wrote {out}")
+    return 0
+
+
 def _reproduce_all(args) -> int:
     """Every figure at paper scale. Re-running continues each experiment from its train state
     (a finished one just rewrites its files); a folder holding another config's run is refused
@@ -130,21 +164,23 @@ def _reproduce_all(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["bench"]:  # the benchmark runner sets its own flags before jax starts
+        from benchmarks import run as bench_run
+
+        return bench_run.main(argv[1:])
     _use_all_cores()
     from experiments.common import OutputError
     from jaxattn.checkpoint import CheckpointError
     from jaxattn.config import ConfigError
     from jaxattn.train import NonFiniteError
 
-    argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        if argv[:1] == ["bench"]:  # the benchmark runner parses its own flags
-            from benchmarks import run as bench_run
-
-            return bench_run.main(argv[1:])
         args = _parser().parse_args(argv)
         if args.command == "reproduce" and args.experiment == "capture":
             return _reproduce_capture(args)
+        if args.command == "reproduce" and args.experiment == "guiding":
+            return _reproduce_guiding(args)
         if args.command == "reproduce" and args.experiment == "all":
             return _reproduce_all(args)
         if args.command == "show" and args.what == "guiding":

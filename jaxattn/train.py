@@ -275,14 +275,6 @@ class TrainResult:
     device: str
 
 
-def init_tables(layers: Layers, n_sweep: int, n_sets: int, n_learners: int):
-    """Zero tables, layer k shaped [W, S, L, cells_k, n_actions] (paper: tables start at zero)."""
-    return tuple(
-        np.zeros((n_sweep, n_sets, n_learners, n, layers.n_actions), np.float32)
-        for n in layers.sizes
-    )
-
-
 def set_keys(seed: int, set_ids: Sequence[int]):
     root = jax.random.key(seed)
     return jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.asarray(set_ids, jnp.uint32))
@@ -348,9 +340,6 @@ def train(
 
     # Device layout: layer k is [S*W*R, cells_k * A], sets outermost so that each device holds a
     # contiguous block of whole sets. References are runs that never learn: all-zero params.
-    if tables is None:
-        tables = init_tables(layers, n_sweep, n_sets, n_learners)
-
     def to_device(t):
         t = np.asarray(t, np.float32)
         t = np.concatenate([t, np.zeros(t.shape[:2] + (n_refs,) + t.shape[3:], np.float32)], 2)
@@ -388,10 +377,17 @@ def train(
             check_vma=False,
         )
         shard = jax.sharding.NamedSharding(mesh, P("sets"))
-        put = lambda x: jax.device_put(x, shard)  # noqa: E731
     else:
-        put = lambda x: jax.device_put(x, devices[0])  # noqa: E731
-    dev_tables = tuple(put(to_device(t)) for t in tables)
+        shard = jax.sharding.SingleDeviceSharding(devices[0])
+    put = lambda x: jax.device_put(x, shard)  # noqa: E731
+    if tables is None:  # zeros made on the device(s): a million runs need not fit the host
+        rows = padded * n_sweep * n_runs
+        dev_tables = tuple(
+            jax.jit(lambda w=w: jnp.zeros((rows, w), jnp.float32), out_shardings=shard)()
+            for w in (size * n_actions for size in layers.sizes)
+        )
+    else:
+        dev_tables = tuple(put(to_device(t)) for t in tables)
     keys, lp = put(keys), jax.tree.map(put, lp)
 
     t0 = time.perf_counter()
