@@ -77,27 +77,28 @@ cat "$OUT/gpu.txt"
 
 # 1. The capture bench (no arena): Fig. 3, scaling to 1 M runs, baselines, agreement, profile.
 # shellcheck disable=SC2086
-until_mark 240 "$PY" -m benchmarks.run --out "$OUT" $MAIN_ARGS >"$OUT/bench.log" 2>&1
+until_mark "${MARK_BENCH:-240}" "$PY" -m benchmarks.run --out "$OUT" $MAIN_ARGS >"$OUT/bench.log" 2>&1
 echo "== bench exit $? at $(elapsed) s"; tail -45 "$OUT/bench.log"
 
 # 2. The Pallas prototype (benchmarks/pallas_capture.py): a whole chunk of trials as one kernel.
 #    Agreement with the trainer first, then 300 .. 1 M runs and the paper-scale Fig. 3.
-until_mark 330 "$PY" -m benchmarks.pallas_capture "$OUT/pallas.json" \
+until_mark "${MARK_PALLAS:-330}" "$PY" -m benchmarks.pallas_capture "$OUT/pallas.json" \
   >"$OUT/pallas.log" 2>&1
 echo "== pallas exit $? at $(elapsed) s"; tail -12 "$OUT/pallas.log"
 
 # 3. The arena (MJX), at most 2 minutes.
-if [ "$(left 450)" -gt 30 ]; then
-  until_mark 455 "$PY" -m benchmarks.run --out /tmp/arena --runs 0 --fig3 0,0 \
+MA=${MARK_ARENA:-450}
+if [ "$(left "$MA")" -gt 30 ]; then
+  until_mark $((MA + 5)) "$PY" -m benchmarks.run --out /tmp/arena --runs 0 --fig3 0,0 \
     --agree 0,0,0 --numpy 0 --python-trials 0 --arena "$ARENA_WORLDS" \
-    --arena-timeout "$(( $(left 450) < 120 ? $(left 450) : 120 ))" >"$OUT/arena.log" 2>&1
+    --arena-timeout "$(( $(left "$MA") < 120 ? $(left "$MA") : 120 ))" >"$OUT/arena.log" 2>&1
   echo "== arena exit $? at $(elapsed) s"; tail -12 "$OUT/arena.log"
   cp /tmp/arena/bench.json "$OUT/arena.json" 2>/dev/null
 fi
 
 # 4. If time is left: the trainer with while loops inside CUDA graphs (the default command
 #    buffer list plus WHILE and CONDITIONAL), 300 runs only: does launch overhead decide?
-if [ "$(left 465)" -gt 25 ]; then
+if [ "${SKIP_CMDBUF:-0}" != 1 ] && [ "$(left 465)" -gt 25 ]; then
   (
     export XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
     # shellcheck disable=SC2086
@@ -105,6 +106,16 @@ if [ "$(left 465)" -gt 25 ]; then
       --agree 0,0,0 --numpy 0 --python-trials 0 --arena 0 >/tmp/cmdbuf.log 2>&1
   )
   echo "== cmdbuf exit $? at $(elapsed) s"; tail -8 /tmp/cmdbuf.log
+fi
+# 5. GUIDING_UNTIL=<s>: the guiding experiment at paper scale (100 sets, estimator included)
+#    until that mark; its progress lines say how many episodes ran in how long.
+if [ -n "${GUIDING_UNTIL:-}" ]; then
+  until_mark "$GUIDING_UNTIL" "$PY" -m jaxattn.cli reproduce guiding --out /tmp/guiding \
+    --force --set run.chunk=1 ${GUIDING_ARGS:-} >"$OUT/guiding.log" 2>&1
+  echo "== guiding exit $? at $(elapsed) s"; tr '\r' '\n' <"$OUT/guiding.log" | grep -v warp | tail -8
+  cp /tmp/guiding/metrics.json "$OUT/guiding_metrics.json" 2>/dev/null
+  cp /tmp/guiding/estimator.json "$OUT/guiding_estimator.json" 2>/dev/null
+  rm -f "$OUT/pallas.log" "$OUT/bench.log"  # stay within the 8 files that come back
 fi
 echo "== gpu.sh done in $(elapsed) s"
 ls -la "$OUT"
