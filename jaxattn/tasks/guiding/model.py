@@ -134,7 +134,7 @@ class PhysicsConfig:
     timestep: float = 0.05
     iterations: int = 3
     ls_iterations: int = 2
-    max_contact_points: int = 4
+    max_contact_points: int = 4  # <= 0: all 15 contact candidates go to the solver
     solver: str = "Newton"
     integrator: str = "implicitfast"
     drive_kv: float = 17.0  # N/(m/s): 0.85 kg / 17 = 50 ms time constant
@@ -234,6 +234,14 @@ def arena_mjcf(geometry: ArenaGeometry = GEOMETRY, physics: PhysicsConfig = Phys
                 f'kv="{p.neck_kv}" ctrlrange="{-g.neck_limit} {g.neck_limit}"/>'
             )
     solref = f"{p.solref_timeconst} {p.solref_dampratio}"
+    custom = ""
+    if p.max_contact_points > 0:
+        # MJX only (C MuJoCo ignores it): the solver gets the deepest contacts of the 15.
+        custom = (
+            "  <custom>\n"
+            f'    <numeric name="max_contact_points" data="{p.max_contact_points}"/>\n'
+            "  </custom>\n"
+        )
     return f"""<mujoco model="jaxattn_guiding">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{p.timestep}" integrator="{p.integrator}" solver="{p.solver}"
@@ -245,12 +253,7 @@ def arena_mjcf(geometry: ArenaGeometry = GEOMETRY, physics: PhysicsConfig = Phys
     <geom condim="1" solref="{solref}" solimp="{p.solimp}"/>
     <pair condim="1" solref="{solref}" solimp="{p.solimp}"/>
   </default>
-  <custom>
-    <!-- MJX only (C MuJoCo ignores it): keep the max_contact_points most penetrating contacts
-         of the 23 candidate points for the solver. -->
-    <numeric name="max_contact_points" data="{p.max_contact_points}"/>
-  </custom>
-  <asset>
+{custom}  <asset>
     <!-- mjx.ray fails on a model without any material (PERFORMANCE.md): keep one. -->
     <material name="wall" rgba="0.5 0.4 0.3 1"/>
   </asset>
