@@ -29,12 +29,17 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _use_all_cores() -> None:
-    """Expose every CPU core as a JAX device (the trainer spreads sets over devices); must run
-    before jax is imported. A user's own XLA_FLAGS setting wins."""
+    """Expose every CPU core as a JAX device (the trainer spreads sets over devices), and turn
+    off XLA CPU's concurrency-optimised scheduler, under which vmapped MJX rollouts of 2,048 or
+    more worlds hung after compiling with jax 0.10.2 (docs/guiding.md); must run before jax is
+    imported. A user's own XLA_FLAGS settings win."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n or 1}".strip()
+        flags = f"{flags} --xla_force_host_platform_device_count={n or 1}"
+    if "xla_cpu_enable_concurrency_optimized_scheduler" not in flags:
+        flags = f"{flags} --xla_cpu_enable_concurrency_optimized_scheduler=false"
+    os.environ["XLA_FLAGS"] = flags.strip()
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -35,12 +35,18 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 from flax import struct
-from mujoco import mjx
 
 from jaxattn.tasks.guiding import guided as guided_lib
 from jaxattn.tasks.guiding import primitives as prim
 from jaxattn.tasks.guiding import sensing
-from jaxattn.tasks.guiding.model import GEOMETRY, QPOS, ArenaGeometry, PhysicsConfig, mjx_model
+from jaxattn.tasks.guiding.model import (
+    GEOMETRY,
+    QPOS,
+    ArenaGeometry,
+    PhysicsConfig,
+    mjx,  # imported there without its Warp notice
+    mjx_model,
+)
 
 __all__ = [
     "GuidingParams",

@@ -51,13 +51,19 @@ jax 0.10.2, mostly at 1,024 worlds; ``docs/guiding.md`` has the figures):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import io
 import math
 
 import jax
 import mujoco
-from mujoco import mjx
+
+# mujoco.mjx prints "Failed to import warp" to stdout when the optional NVIDIA Warp backend is
+# absent; the library never prints, so that one import runs with stdout captured.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx
 
 __all__ = [
     "ArenaGeometry",
