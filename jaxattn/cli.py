@@ -151,15 +151,27 @@ def _reproduce_all(args) -> int:
     """Every figure at paper scale. Re-running continues each experiment from its train state
     (a finished one just rewrites its files); a folder holding another config's run is refused
     unless --force."""
-    from experiments import capture, common
+    from experiments import capture, common, guiding
     from jaxattn import config as C
 
+    def resuming(out):  # a train state to continue, else start afresh (nothing finished is lost)
+        return not args.force and common.state_path(out).exists()
+
     out = args.out / "capture"
-    resume = not args.force and common.state_path(out).exists()
+    resume = resuming(out)
     capture.run(
         C.CaptureExperiment(),
         out,
         ("task.sigma2", [0.15, 0.0225]),
+        progress=not args.no_progress,
+        force=not resume,
+        resume=resume,
+    )
+    out = args.out / "guiding"
+    resume = resuming(out)
+    guiding.run(
+        C.GuidingExperiment(),
+        out,
         progress=not args.no_progress,
         force=not resume,
         resume=resume,
