@@ -31,7 +31,7 @@ import numpy as np
 from jaxattn import config as C
 from jaxattn.runs import build_capture, capture_task, train_capture
 from jaxattn.tasks.capture import CaptureTask
-from jaxattn.train import Trainer, set_keys
+from jaxattn.train import Trainer, set_keys, sharded_chunk_fn
 
 LEARNERS = ("sarsa1", "sarsa2", "proposed")
 ROOT = Path(__file__).resolve().parent.parent
@@ -104,21 +104,7 @@ def build(runs: int, chunk: int, devices, cfg: C.CaptureExperiment | None = None
         lambda x: jnp.broadcast_to(x[:, pick][None], (sets, 1, n_learners) + x.shape[2:]), lparams
     )
     keys = set_keys(cfg.run.seed, range(sets))
-    fn = trainer.chunk_fn
-    n_out = len(jax.eval_shape(fn, *_shape_args(layers, sets * n_learners, keys, lp, tparams)))
-    if n_dev > 1:
-        mesh = jax.sharding.Mesh(np.array(devices), ("sets",))
-        P = jax.sharding.PartitionSpec
-        fn = jax.shard_map(
-            fn,
-            mesh=mesh,
-            in_specs=(P("sets"), P("sets"), P(), P(), P("sets"), P()),
-            out_specs=(P("sets"),) * n_out,
-            check_vma=False,
-        )
-        shard = jax.sharding.NamedSharding(mesh, P("sets"))
-    else:
-        shard = jax.sharding.SingleDeviceSharding(devices[0])
+    fn, shard = sharded_chunk_fn(trainer, devices)
     n = sets * n_learners
     shapes = [(n, size * layers.n_actions) for size in layers.sizes]
     tables = tuple(
@@ -145,13 +131,6 @@ def build(runs: int, chunk: int, devices, cfg: C.CaptureExperiment | None = None
         compile_s=compile_s,
         table_bytes=int(sum(np.prod(s) for s in shapes) * 4),
     )
-
-
-def _shape_args(layers, n, keys, lp, tparams):
-    tables = tuple(
-        jax.ShapeDtypeStruct((n, k * layers.n_actions), jnp.float32) for k in layers.sizes
-    )
-    return (tables, keys, jnp.int32(0), jnp.int32(0), lp, tparams)
 
 
 def chunk_for(runs: int, target_steps: float, max_chunk: int = 1000, n_steps: int = 25) -> int:

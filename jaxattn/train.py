@@ -275,6 +275,23 @@ class TrainResult:
     device: str
 
 
+def sharded_chunk_fn(trainer: Trainer, devices: Sequence[Any]):
+    """``trainer.chunk_fn`` spread over ``devices`` by sets (``shard_map``; each device runs
+    whole sets, no communication), and the sharding of its set-major arrays."""
+    if len(devices) == 1:
+        return trainer.chunk_fn, jax.sharding.SingleDeviceSharding(devices[0])
+    mesh = jax.sharding.Mesh(np.array(devices), ("sets",))
+    P = jax.sharding.PartitionSpec
+    fn = jax.shard_map(
+        trainer.chunk_fn,
+        mesh=mesh,
+        in_specs=(P("sets"), P("sets"), P(), P(), P("sets"), P()),
+        out_specs=(P("sets"), P("sets"), P("sets")),
+        check_vma=False,
+    )
+    return fn, jax.sharding.NamedSharding(mesh, P("sets"))
+
+
 def set_keys(seed: int, set_ids: Sequence[int]):
     root = jax.random.key(seed)
     return jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.asarray(set_ids, jnp.uint32))
@@ -365,20 +382,7 @@ def train(
     )
     keys = set_keys(seed, pad_ids)
     run_names = tuple(learner_names) + trainer.reference_names
-    fn = trainer.chunk_fn
-    if n_dev > 1:
-        mesh = jax.sharding.Mesh(np.array(devices), ("sets",))
-        P = jax.sharding.PartitionSpec
-        fn = jax.shard_map(
-            fn,
-            mesh=mesh,
-            in_specs=(P("sets"), P("sets"), P(), P(), P("sets"), P()),
-            out_specs=(P("sets"), P("sets"), P("sets")),
-            check_vma=False,
-        )
-        shard = jax.sharding.NamedSharding(mesh, P("sets"))
-    else:
-        shard = jax.sharding.SingleDeviceSharding(devices[0])
+    fn, shard = sharded_chunk_fn(trainer, devices)
     put = lambda x: jax.device_put(x, shard)  # noqa: E731
     if tables is None:  # zeros made on the device(s): a million runs need not fit the host
         rows = padded * n_sweep * n_runs
