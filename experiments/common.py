@@ -88,7 +88,7 @@ def prepare_output(out: Path, ident: dict, force: bool, resume: bool) -> SavedSt
             raise OutputError(f"{out}: nothing to resume (no {'/'.join(STATE_DIR)})")
         saved = ckpt.load(path)
         if saved.meta.get("identity") != ident:
-            diff = ckpt._first_difference(saved.meta.get("identity"), ident)
+            diff = ckpt.first_difference(saved.meta.get("identity"), ident)
             raise OutputError(f"{out}: cannot resume with a different config ({diff})")
         bits = saved.arrays["success_bits"]
         shape = tuple(saved.meta["success_shape"])

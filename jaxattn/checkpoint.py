@@ -135,7 +135,7 @@ def load(path, expect_config: dict | None = None) -> Checkpoint:
         if _digest(v) != digests[k]:
             raise CheckpointError(f"{path}: array {k} is corrupt (digest mismatch)")
     if expect_config is not None and meta.get("config") != expect_config:
-        diff = _first_difference(meta.get("config"), expect_config)
+        diff = first_difference(meta.get("config"), expect_config)
         raise CheckpointError(f"{path}: written by another config ({diff})")
     return Checkpoint(arrays=arrays, meta=meta)
 
@@ -146,11 +146,12 @@ def _to_numpy(tree):
     return np.asarray(tree)
 
 
-def _first_difference(a, b, prefix="") -> str:
+def first_difference(a, b, prefix="") -> str:
+    """``"path.to.field: saved X, expected Y"`` for the first differing leaf of two JSON trees."""
     if isinstance(a, dict) and isinstance(b, dict):
         for k in sorted(set(a) | set(b)):
             if a.get(k) != b.get(k):
-                return _first_difference(a.get(k), b.get(k), f"{prefix}{k}.")
+                return first_difference(a.get(k), b.get(k), f"{prefix}{k}.")
     return f"{prefix.rstrip('.')}: saved {a!r}, expected {b!r}"
 
 
