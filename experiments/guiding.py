@@ -38,7 +38,13 @@ from jaxattn.tasks.guiding_task import (
 )
 from jaxattn.train import stack_learners, train
 
-MOVING_AVERAGE = 10  # episodes, the window of success_std and of Fig. 8's right panel
+MOVING_AVERAGE = 10  # episodes, the window of success_std and of Fig. 8's left panel
+LABELS = {
+    "sarsa1": "SARSA1 (layer 1: Table II)",
+    "sarsa2": "SARSA2 (layer 2: Table II + estimated Ẏ)",
+    "proposed": "proposed (layers 1 + 2)",
+    "random": "random primitives",
+}
 
 
 def build(cfg: C.GuidingExperiment):
@@ -198,5 +204,6 @@ def run(
         windows=(MOVING_AVERAGE, 1),
         title="guiding task (Fig. 8)",
         xlabel="episode",
+        labels=LABELS,
     )
     return metrics

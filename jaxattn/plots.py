@@ -51,6 +51,7 @@ def success_curves(
     title: str = "",
     xlabel: str = "trial",
     dotted=("reference1", "reference2", "random"),
+    labels: dict[str, str] | None = None,
 ) -> Path:
     """The paper's Fig. 3 (and Fig. 8): one panel per moving-average window, mean ± std across
     sets; references dotted. ``success``: [sets, runs, trials] (0/1)."""
@@ -65,7 +66,8 @@ def success_curves(
             m, s = ma[:, i].mean(0), ma[:, i].std(0)
             style = ":" if name in dotted else "-"
             color = COLORS.get(name)
-            ax.plot(x, m, style, color=color, lw=1.6, label=LABELS.get(name, name))
+            label = (labels or LABELS).get(name, name)
+            ax.plot(x, m, style, color=color, lw=1.6, label=label)
             if name not in dotted:
                 ax.fill_between(x, m - s, m + s, color=color, alpha=0.15, lw=0)
         ax.set_xlabel(xlabel)
