@@ -77,16 +77,27 @@ def state_path(out: Path) -> Path:
     return Path(out).joinpath(*STATE_DIR)
 
 
+def _existing_state(out: Path) -> Path:
+    path = state_path(out)
+    if not path.exists():
+        raise OutputError(f"{out}: nothing to resume (no {'/'.join(STATE_DIR)})")
+    return path
+
+
+def saved_identity(out: Path) -> dict:
+    """The identity (config, sweep) of the run whose train state is in ``out``."""
+    from jaxattn import checkpoint as ckpt
+
+    return ckpt.read_meta(_existing_state(out))["identity"]
+
+
 def prepare_output(out: Path, ident: dict, force: bool, resume: bool) -> SavedState | None:
     """Refuse to clobber a results folder; with ``resume`` load its train state."""
     from jaxattn import checkpoint as ckpt
 
     out = Path(out)
     if resume:
-        path = state_path(out)
-        if not path.exists():
-            raise OutputError(f"{out}: nothing to resume (no {'/'.join(STATE_DIR)})")
-        saved = ckpt.load(path)
+        saved = ckpt.load(_existing_state(out))
         if saved.meta.get("identity") != ident:
             diff = ckpt.first_difference(saved.meta.get("identity"), ident)
             raise OutputError(f"{out}: cannot resume with a different config ({diff})")

@@ -140,6 +140,22 @@ def load(path, expect_config: dict | None = None) -> Checkpoint:
     return Checkpoint(arrays=arrays, meta=meta)
 
 
+def read_meta(path) -> dict:
+    """The JSON item of a checkpoint alone (no arrays are read or verified)."""
+    import orbax.checkpoint as ocp
+
+    path = Path(path).absolute()
+    if not path.is_dir():
+        raise CheckpointError(f"{path}: no checkpoint folder")
+    try:
+        meta = _checkpointer().restore(path, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+        return meta["meta"]
+    except Exception as err:  # orbax raises many kinds; all mean "cannot be read"
+        raise CheckpointError(
+            f"{path}: unreadable checkpoint ({type(err).__name__}: {err})"
+        ) from None
+
+
 def _to_numpy(tree):
     if isinstance(tree, dict):
         return {k: _to_numpy(v) for k, v in tree.items()}

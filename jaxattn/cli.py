@@ -107,12 +107,7 @@ def _reproduce_capture(args) -> int:
         raise UsageError("jaxattn: --resume and --force exclude each other")
     base = base_sweep = None
     if args.resume:  # the saved config; flags given too must not change it
-        state = common.state_path(out)
-        if not state.exists():
-            raise common.OutputError(f"{out}: nothing to resume (no {'/'.join(common.STATE_DIR)})")
-        from jaxattn import checkpoint
-
-        base, base_sweep = capture.config_from_identity(checkpoint.load(state).meta["identity"])
+        base, base_sweep = capture.config_from_identity(common.saved_identity(out))
     cfg, sweep = _capture_config(args, base, base_sweep)
     capture.run(
         cfg, out, sweep, progress=not args.no_progress, force=args.force, resume=bool(args.resume)
@@ -123,7 +118,6 @@ def _reproduce_capture(args) -> int:
 
 def _reproduce_guiding(args) -> int:
     from experiments import common, guiding
-    from jaxattn import checkpoint
     from jaxattn import config as C
 
     out = args.resume or args.out
@@ -131,11 +125,7 @@ def _reproduce_guiding(args) -> int:
         raise UsageError("jaxattn: --resume and --force exclude each other")
     cfg = C.GuidingExperiment()
     if args.resume:  # the saved config; flags given too must not change it
-        state = common.state_path(out)
-        if not state.exists():
-            raise common.OutputError(f"{out}: nothing to resume (no {'/'.join(common.STATE_DIR)})")
-        saved = checkpoint.load(state).meta["identity"]["config"]
-        cfg = C.from_dict(C.GuidingExperiment, saved)
+        cfg = C.from_dict(C.GuidingExperiment, common.saved_identity(out)["config"])
     cfg = C.apply_sets(cfg, args.sets_)
     if args.sets is not None:
         cfg = C.set_field(cfg, "run.sets", args.sets)
