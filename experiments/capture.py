@@ -15,7 +15,6 @@ from experiments import common
 from experiments.common import format_value, versions, write_json
 from jaxattn import checkpoint as ckpt
 from jaxattn import config as C
-from jaxattn.analysis import success_metrics
 from jaxattn.runs import build_capture, sweep_configs, train_capture
 
 MOVING_AVERAGE = 2000  # trials, the window of success_std (paper Fig. 3 left)
@@ -106,21 +105,10 @@ def run(
     for w, c in enumerate(cfgs):
         folder = sweep_folder(out, sweep, w)
         folder.mkdir(parents=True, exist_ok=True)
-        metrics = {
-            "task": "capture",
-            "config": C.to_dict(c),
-            "sets": c.run.sets,
-            "trials": c.run.trials,
-            **success_metrics(success[w], result.run_names, MOVING_AVERAGE),
-            "timing": {
-                "compile_s": result.compile_s,
-                "run_s": result.run_s,
-                "backend": result.backend,
-                "device": result.device,
-                "resumed_from_trial": start,
-            },
-            "versions": versions(),
-        }
+        metrics = common.metrics_record(
+            "capture", C.to_dict(c), c.run.sets, c.run.trials, success[w], result,
+            MOVING_AVERAGE, start,
+        )  # fmt: skip
         write_json(folder / "metrics.json", metrics)
         plots.success_curves(
             success[w], result.run_names, folder / "fig3.png", title=f"σ² = {c.task.sigma2:g}"

@@ -31,6 +31,35 @@ def write_json(path: Path, data) -> Path:
     return path
 
 
+def metrics_record(
+    task: str, config: dict, sets: int, trials: int, success, result, window: int,
+    start: int, **timing,
+) -> dict:  # fmt: skip
+    """``metrics.json`` of one config: the schema shared by every experiment.
+
+    ``success`` bool [sets, runs, trials]; ``result`` the :class:`jaxattn.train.TrainResult`;
+    ``timing`` extra timings (seconds) listed after ``run_s``.
+    """
+    from jaxattn.analysis import success_metrics
+
+    return {
+        "task": task,
+        "config": config,
+        "sets": sets,
+        "trials": trials,
+        **success_metrics(success, result.run_names, window),
+        "timing": {
+            "compile_s": result.compile_s,
+            "run_s": result.run_s,
+            **timing,
+            "backend": result.backend,
+            "device": result.device,
+            "resumed_from_trial": start,
+        },
+        "versions": versions(),
+    }
+
+
 def versions() -> dict:
     import jax
     import jaxlib

@@ -27,7 +27,6 @@ from jaxattn import checkpoint as ckpt
 from jaxattn import config as C
 from jaxattn import estimator as E
 from jaxattn import learners as L
-from jaxattn.analysis import success_metrics
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding_task import (
     GuidingTask,
@@ -180,22 +179,10 @@ def run(
             start_trial=start,
         )
     success = common.join_success(state, result.success)
-    metrics = {
-        "task": "guiding",
-        "config": C.to_dict(cfg),
-        "sets": cfg.run.sets,
-        "trials": cfg.run.episodes,
-        **success_metrics(success[0], result.run_names, MOVING_AVERAGE),
-        "timing": {
-            "compile_s": result.compile_s,
-            "run_s": result.run_s,
-            "estimator_s": estimator_s,
-            "backend": result.backend,
-            "device": result.device,
-            "resumed_from_trial": start,
-        },
-        "versions": versions(),
-    }
+    metrics = common.metrics_record(
+        "guiding", C.to_dict(cfg), cfg.run.sets, cfg.run.episodes, success[0], result,
+        MOVING_AVERAGE, start, estimator_s=estimator_s,
+    )  # fmt: skip
     write_json(out / "metrics.json", metrics)
     plots.success_curves(
         success[0],
