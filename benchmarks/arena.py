@@ -1,14 +1,21 @@
 """Throughput of the MJX guiding arena: physics steps/s and primitive steps/s per world count.
 
-Two measurements per number of worlds W, each compiled once (compile time reported apart) and
-timed over whole calls ended by ``block_until_ready``:
+Three measurements per number of worlds W (a fourth with several local devices), each compiled
+once (compile time reported apart) and timed over whole calls ended by ``block_until_ready``:
 
 - physics: ``vmap`` of ``mjx.step`` over W worlds inside a ``lax.scan``, both robots driven by
   fixed random commands (the arena's raw simulation rate; world-seconds/s = steps/s x dt);
 - primitives: ``vmap`` of ``env.step`` over W worlds inside a ``lax.scan``, uniformly random
   primitives, episodes reset when done. Sensing, both robots' controllers and the guided robot's
   rules run at the control rate. world-seconds/s counts each world's own primitive durations
-  (a batch runs as long as its longest primitive, so this is below the physics rate).
+  (a batch runs as long as its longest primitive, so this is below the physics rate);
+- asynchronous primitives: ``vmap`` over W worlds of a ``lax.scan`` of ``env.async_step`` (one
+  segment, 1 s, per call): every world runs its own random primitive and takes a new one
+  when it ends, so no world waits for the batch's longest primitive. world-seconds/s counts
+  W x segments x 1 s, all of it primitive time; primitive steps/s counts the primitives that
+  ended. With several local devices (the CLI's XLA flags give the 2-core CPU two host devices),
+  it is measured once more with the worlds split over all of them by ``shard_map``, as the
+  trainer splits its sets.
 
 Run ``python -m benchmarks.arena`` for the table (``--quick`` for a short run).
 """
@@ -20,11 +27,13 @@ import time
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
 
 from jaxattn.tasks import guiding
 from jaxattn.tasks.guiding.env import _drive_ctrl, _template
-from jaxattn.tasks.guiding.model import mjx_model
+from jaxattn.tasks.guiding.model import (
+    mjx,  # imported there without its Warp notice
+    mjx_model,
+)
 
 __all__ = ["run"]
 
@@ -99,6 +108,49 @@ def primitive_rate(worlds: int, primitives: int, params: guiding.GuidingParams, 
     }
 
 
+def async_rate(worlds: int, segments: int, params: guiding.GuidingParams, repeats: int, devices=1):
+    """Asynchronous primitives; the worlds are split over the first ``devices`` local devices
+    with ``shard_map`` (the 2-core CPU shows 2 host devices under the CLI's XLA flags)."""
+    import numpy as np
+
+    def one_world(state, key):
+        def segment(carry, key):
+            state, ended = carry
+            k_act, k_step, k_reset = jax.random.split(key, 3)
+            action = jax.random.randint(k_act, (), 0, guiding.N_ACTIONS)
+            state, obs, reward, done, info = guiding.async_step(k_step, state, action, params)
+            fresh = guiding.async_reset(k_reset, params)
+            state = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, state)
+            return (state, ended + info["ended"]), reward
+
+        (state, ended), _ = jax.lax.scan(
+            segment, (state, jnp.zeros((), jnp.int32)), jax.random.split(key, segments)
+        )
+        return state, ended
+
+    devs = jax.local_devices()[:devices]
+    mesh = jax.sharding.Mesh(np.array(devs), ("worlds",))
+    spec = jax.sharding.PartitionSpec("worlds")
+    shard = jax.sharding.NamedSharding(mesh, spec)
+    roll = jax.jit(
+        jax.shard_map(
+            jax.vmap(one_world), mesh=mesh, in_specs=(spec, spec), out_specs=spec, check_vma=False
+        )
+    )
+    init = jax.jit(jax.vmap(lambda k: guiding.async_reset(k, params)), out_shardings=shard)
+    states = init(jax.random.split(jax.random.PRNGKey(2), worlds))
+    keys = jax.device_put(jax.random.split(jax.random.PRNGKey(3), worlds), shard)
+    (out, ended), compile_s, wall = _timed(roll, states, keys, repeats=repeats)
+    if bool(jnp.isnan(out.env.data.qpos).any()):
+        raise FloatingPointError("NaN in the asynchronous primitive benchmark")
+    return {
+        "async_primitive_steps_per_s": int(ended.sum()) / wall,
+        "async_world_seconds_per_s": worlds * segments * guiding.segment_seconds(params) / wall,
+        "async_compile_s": compile_s,
+        "async_devices": len(devs),
+    }
+
+
 def run(worlds=(1, 64, 1024), seconds: float = 2.0, quick: bool = False, params=None) -> dict:
     """Measure both rates for each world count; returns ``{W: {name: value}}``.
 
@@ -111,11 +163,17 @@ def run(worlds=(1, 64, 1024), seconds: float = 2.0, quick: bool = False, params=
     repeats = 1 if quick else 3
     steps = max(1, round(seconds / params.physics.timestep))
     primitives = max(1, round(seconds / 1.75))
+    segments = max(1, round(seconds / guiding.segment_seconds(params)))
     results = {}
     for w in worlds:
         row = {"worlds": w}
         row.update(physics_rate(w, steps, params, repeats))
         row.update(primitive_rate(w, primitives, params, repeats))
+        row.update(async_rate(w, segments, params, repeats))
+        n_dev = len(jax.local_devices())
+        if n_dev > 1 and w % n_dev == 0:
+            sharded = async_rate(w, segments, params, repeats, devices=n_dev)
+            row.update({k.replace("async_", "async_sharded_"): v for k, v in sharded.items()})
         results[w] = row
     return results
 
@@ -123,7 +181,9 @@ def run(worlds=(1, 64, 1024), seconds: float = 2.0, quick: bool = False, params=
 def _table(results: dict) -> str:
     head = (
         f"{'worlds':>7} {'physics steps/s':>16} {'phys world-s/s':>15} {'compile s':>9} "
-        f"{'primitive steps/s':>18} {'prim world-s/s':>15} {'compile s':>9}"
+        f"{'primitive steps/s':>18} {'prim world-s/s':>15} {'compile s':>9} "
+        f"{'async prim steps/s':>18} {'async world-s/s':>15} {'compile s':>9} "
+        f"{'devices':>7} {'sharded world-s/s':>17}"
     )
     lines = [head]
     for r in results.values():
@@ -131,7 +191,10 @@ def _table(results: dict) -> str:
             f"{r['worlds']:>7} {r['physics_steps_per_s']:>16,.0f} "
             f"{r['physics_world_seconds_per_s']:>15,.0f} {r['physics_compile_s']:>9.1f} "
             f"{r['primitive_steps_per_s']:>18,.1f} {r['primitive_world_seconds_per_s']:>15,.0f} "
-            f"{r['primitive_compile_s']:>9.1f}"
+            f"{r['primitive_compile_s']:>9.1f} "
+            f"{r['async_primitive_steps_per_s']:>18,.1f} {r['async_world_seconds_per_s']:>15,.0f} "
+            f"{r['async_compile_s']:>9.1f} {r.get('async_sharded_devices', 1):>7} "
+            f"{r.get('async_sharded_world_seconds_per_s', float('nan')):>17,.0f}"
         )
     return "\n".join(lines)
 

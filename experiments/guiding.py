@@ -68,10 +68,10 @@ def env_params(cfg: C.GuidingExperiment) -> G.GuidingParams:
     return G.GuidingParams(time_limit=cfg.task.time_limit)
 
 
-def estimator_steps(cfg: C.GuidingExperiment) -> int:
-    """Primitives per world so that all worlds together run ``hours`` of simulated time."""
-    mean = sum(G.DURATIONS) / len(G.DURATIONS)
-    return math.ceil(cfg.estimator.hours * 3600 / (mean * cfg.estimator.worlds))
+def estimator_segments(cfg: C.GuidingExperiment) -> int:
+    """Segments (1 s) per world so that all worlds together run ``hours`` of simulated time."""
+    seconds = G.segment_seconds(env_params(cfg))
+    return math.ceil(cfg.estimator.hours * 3600 / (seconds * cfg.estimator.worlds) - 1e-9)
 
 
 def estimator_identity(cfg: C.GuidingExperiment) -> dict:
@@ -93,25 +93,26 @@ def estimator_table(cfg: C.GuidingExperiment, folder: Path):
             pass  # another config's (or a damaged) estimator: make a new one
     env = env_params(cfg)
     e = cfg.estimator
-    # The fill runs in chunks of holdout_steps primitives (fresh episodes each), so that the
+    # The fill runs in chunks of holdout_steps segments (fresh episodes each), so that the
     # held-out check reuses the one compiled function.
-    chunks = math.ceil(estimator_steps(cfg) / e.holdout_steps)
+    chunks = math.ceil(estimator_segments(cfg) / e.holdout_steps)
     fill = jax.jit(lambda k: random_primitives(task, env, k, e.worlds, e.holdout_steps))
     key = jax.random.key(e.seed)
     t0 = time.perf_counter()
     est = E.init(task.layer1_mesh.size, task.n_actions)
-    hours = 0.0
+    primitives = 0
     for i in range(chunks):
         samples = fill(jax.random.fold_in(key, 1 + i))
         est = E.merge(est, fit_estimator(task, samples))
-        hours += float(np.asarray(samples["duration"]).sum()) / 3600
+        primitives += int(np.asarray(samples["valid"]).sum())  # those that ended in the chunk
     fill_s = time.perf_counter() - t0
     table = np.asarray(E.means(est, default=np.nan))
     held_out = fill(jax.random.fold_in(key, 0))  # a key no fill chunk used
     report = {
-        "simulated_hours": hours,
+        "simulated_hours": e.worlds * chunks * e.holdout_steps * G.segment_seconds(env) / 3600,
         "worlds": e.worlds,
-        "primitives_per_world": chunks * e.holdout_steps,
+        "seconds_per_world": chunks * e.holdout_steps * G.segment_seconds(env),
+        "primitives": primitives,
         "samples_used": int(np.asarray(est.counts).sum()),
         "cells_seen": int((np.asarray(est.counts).sum(axis=1) > 0).sum()),
         "cells": int(table.shape[0]),

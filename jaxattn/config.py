@@ -95,8 +95,8 @@ class GuidingConfig:
 @dataclass(frozen=True)
 class EstimatorConfig:
     hours: float = 10.0  # simulated hours of random primitives (paper)
-    worlds: int = 64  # vmapped worlds sharing them
-    holdout_steps: int = 40  # primitives per world of the held-out quality check
+    worlds: int = 256  # vmapped worlds sharing them
+    holdout_steps: int = 48  # segments (1 s) per world of a fill chunk and of the held-out check
     seed: int = 1
 
 

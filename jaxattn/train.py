@@ -20,7 +20,15 @@ The trainer knows nothing about a task beyond this protocol (see :mod:`jaxattn.t
 ``n_actions``, ``max_steps``, ``draw_trial(key, params) -> (reset_noise, step_noise[max_steps])``,
 ``reset_from_noise``, ``step_from_noise(state, action, noise_k, params) -> (state, reward, done,
 success)``, ``observe(state, params) -> obs`` and ``references``: name -> policy(state, params).
-An episode ends when ``done`` or after ``max_steps`` decisions (time limit, treated as terminal).
+An episode ends when ``done`` or after ``max_steps`` steps (time limit, treated as terminal).
+
+Actions that last several steps (the guiding task's primitives, stepped one segment at a time
+so that no run waits for another's longer primitive) are an optional method
+``decides(state, params) -> bool``: where it is False the run takes no decision and no TD
+update; its running action is passed to ``step_from_noise`` again and the rewards add up into
+the pending transition, which is updated at the next decision (one semi-Markov step: the
+rewards of one action are summed undiscounted, gamma applies once per decision). A choice
+uniform is drawn for every step and used only where the run decides.
 """
 
 from __future__ import annotations
@@ -173,23 +181,37 @@ class Trainer:
                 )
             return tuple(t.at[run_ids, cols[:, k]].add(inc[:, k]) for k, t in enumerate(tables))
 
-        def choose(rows, state, u, lp, tp, pol, pend):
+        # A task with ``decides`` (actions that last several steps) acts only where it decides;
+        # elsewhere the running action goes on and the pending transition collects the rewards.
+        # Tasks without it decide at every step, and compile to the same program as before.
+        decides = getattr(task, "decides", None)
+
+        def choose(rows, state, u, lp, tp, pol, pend, dec):
             a = L.act(u, L.total_value(rows, lp), lp.epsilon)
             for p, fn in enumerate(refs):
                 a = jnp.where(pol == p + 1, fn(state, tp), a)
+            if decides is not None:
+                a = jnp.where(dec, a, pend.action)
             vals = rows[:, a]
             q_sa = L.total_value(pend.vals, lp)
             delta = L.td_error(q_sa, pend.reward, L.total_value(vals, lp), pend.term, lp.gamma)
-            inc = lp.alpha * jnp.where(pend.has & valid, delta, 0.0)
+            update = pend.has & valid if decides is None else pend.has & valid & dec
+            inc = lp.alpha * jnp.where(update, delta, 0.0)
             return a, vals, inc
 
-        def advance(state, alive, succ, a, z, tp, cells, vals, inc, pend):
+        def advance(state, alive, succ, a, z, tp, cells, vals, inc, pend, dec):
             same = (cells == pend.cells) & (a == pend.action) & pend.has
             vals = jnp.where(same, vals + inc, vals)  # = re-reading the updated tables
             new_state, r, done, success = task.step_from_noise(state, a, z, tp)
             state = _where(alive, new_state, state)
-            pend = Pending(has=alive, term=done, cells=cells, action=a, reward=r, vals=vals)
-            return state, alive & ~done, succ | (alive & success), pend
+            fresh = Pending(has=alive, term=done, cells=cells, action=a, reward=r, vals=vals)
+            if decides is not None:  # go on: the same transition, its rewards summed
+                going = pend._replace(
+                    term=jnp.where(alive, done, pend.term),
+                    reward=pend.reward + jnp.where(alive, r, 0.0),
+                )
+                fresh = _where(dec, fresh, going)
+            return state, alive & ~done, succ | (alive & success), fresh
 
         cells_of = jax.vmap(lambda s, tp: L.layer_cells(layers, task.observe(s, tp)))
 
@@ -198,11 +220,15 @@ class Trainer:
             u, z = xs
             cells = cells_of(state, tp_runs)
             rows = gather(tables, cells)
-            a, vals, inc = jax.vmap(choose)(rows, state, u, lp_runs, tp_runs, policy, pend)
+            if decides is None:
+                dec = jnp.ones(n, bool)  # unused
+            else:  # an ended episode decides at once: its terminal update is due
+                dec = jax.vmap(decides)(state, tp_runs) | ~alive
+            a, vals, inc = jax.vmap(choose)(rows, state, u, lp_runs, tp_runs, policy, pend, dec)
             tables = scatter(tables, pend, inc)
             finite = finite & jnp.all(jnp.isfinite(inc), axis=1)
             state, alive, succ, pend = jax.vmap(advance)(
-                state, alive, succ, a, z, tp_runs, cells, vals, inc, pend
+                state, alive, succ, a, z, tp_runs, cells, vals, inc, pend, dec
             )
             return (tables, state, alive, succ, finite, pend), None
 

@@ -152,3 +152,52 @@ def test_random_primitives_in_vmapped_worlds():
     assert (out["reward"][~success] < params.reward_success).all()
     assert done.any(axis=0).all()
     assert time.max() < params.time_limit + max(guiding.DURATIONS)
+
+
+@pytest.mark.timeout(420)
+def test_asynchronous_segments_equal_whole_primitives():
+    """Each world runs its own primitives segment by segment (1 s), starting the next when its
+    last one ends: the same states, rewards, ends and times as ``step`` on the same draws."""
+    worlds, n = 4, 5
+    params = guiding.GuidingParams(time_limit=9.0)  # some worlds reach the limit mid-sequence
+    assert guiding.segment_ticks(params) == 10 and guiding.segment_seconds(params) == 1.0
+    assert guiding.max_segments(params) == 8 + 5  # last start at 8 s, then A6's 5 s
+    rng = np.random.default_rng(3)
+    actions = rng.integers(0, guiding.N_ACTIONS, (worlds, n))
+    actions[0] = [6, 0, 2, 6, 1]  # long and short primitives side by side
+    actions[1] = [0, 1, 4, 5, 7]
+    signs = np.where(rng.random((worlds, n)) < 0.5, 1.0, -1.0).astype(np.float32)
+    s0 = jax.vmap(lambda k: guiding.reset(k, params))(jax.random.split(jax.random.PRNGKey(9), 4))
+
+    step = jax.jit(jax.vmap(lambda z, s, a: guiding.step_with_noise(guiding.GuidingNoise(z), s, a,
+                                                                    params)))  # fmt: skip
+    want, s = [], s0
+    for i in range(n):
+        s, obs, r, d, info = step(signs[:, i], s, actions[:, i])
+        want.append(jax.tree.map(np.asarray, (s.data.qpos, obs, r, d, s.time, info["success"])))
+
+    astep = jax.jit(jax.vmap(lambda z, s, a: guiding.async_step_with_noise(
+        guiding.GuidingNoise(z), s, a, params)))  # fmt: skip
+    a = jax.vmap(lambda s: guiding.as_async(s, params))(s0)
+    assert np.asarray(jax.vmap(guiding.decides)(a)).all()
+    k = np.zeros(worlds, int)
+    got = [[] for _ in range(worlds)]
+    longest = max(sum(guiding.DURATIONS[x] for x in row) for row in actions)
+    for _ in range(int(longest)):
+        idx = np.minimum(k, n - 1)
+        dec = np.asarray(jax.vmap(guiding.decides)(a))
+        a, obs, r, d, info = astep(signs[range(worlds), idx], a, actions[range(worlds), idx])
+        ended = np.asarray(info["ended"])
+        np.testing.assert_array_equal(np.asarray(info["decided"]), dec)
+        assert (np.asarray(r)[~ended] == 0).all() and not np.asarray(d)[~ended].any()
+        for w in np.nonzero(ended)[0]:
+            if k[w] < n:
+                got[w].append(jax.tree.map(lambda x, w=w: np.asarray(x)[w], (
+                    a.env.data.qpos, obs, r, d, a.env.time, info["success"])))  # fmt: skip
+            k[w] += 1
+    assert (k >= n).all()
+    for w in range(worlds):
+        for i in range(n):
+            for g, x in zip(got[w][i], want[i], strict=True):
+                np.testing.assert_array_equal(g, x[w], err_msg=f"world {w}, primitive {i}")
+    assert np.asarray([x[3] for x in want]).any()  # the time limit was reached

@@ -17,12 +17,14 @@ layer-2 input:
   the current image centre ("no change").
 
 An episode is one trial; it ends on success (reward 10) or at the arena's time limit. The
-learner acts once per primitive, so ``max_steps`` is the time limit over the shortest primitive.
+learner acts once per primitive. The trainer steps every run by one segment (1 s) of the arena's
+asynchronous API (:func:`jaxattn.tasks.guiding.async_step_with_noise`), so each run takes its next
+decision when its own primitive ends (the trainer's ``decides``) instead of every run waiting
+for the batch's longest primitive; ``max_steps`` is the most segments an episode can last.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import jax
@@ -75,7 +77,8 @@ class GuidingTaskParams:
 @struct.dataclass
 class GuidingTaskState:
     env: G.GuidingState
-    prev_action: jnp.ndarray  # int32, A0 (stay) at the start of an episode
+    prev_action: jnp.ndarray  # int32, the last primitive started; A0 (stay) at the start
+    run: G.env.Running | None = None  # the running primitive (None only in hand-built states)
 
 
 @dataclass(frozen=True)
@@ -95,7 +98,7 @@ class GuidingTask:
 
     @property
     def max_steps(self) -> int:
-        return math.ceil(self.time_limit / min(G.DURATIONS) - 1e-9)
+        return G.max_segments(G.GuidingParams(time_limit=self.time_limit))
 
     @property
     def layer1_mesh(self) -> Mesh:
@@ -105,6 +108,8 @@ class GuidingTask:
         env = env or G.GuidingParams(time_limit=self.time_limit)
         if abs(float(env.time_limit) - self.time_limit) > 1e-6:
             raise ValueError("GuidingTask.time_limit must equal the env params' time_limit")
+        if G.max_segments(env) != self.max_steps:
+            raise ValueError("the env params' durations or control period change the segments")
         return GuidingTaskParams(env=env, estimator=jnp.asarray(estimator_table, jnp.float32))
 
     # -- the trainer's protocol ---------------------------------------------------------------
@@ -115,13 +120,19 @@ class GuidingTask:
         return jax.random.key_data(k_reset), signs
 
     def reset_from_noise(self, reset_noise, params: GuidingTaskParams) -> GuidingTaskState:
-        env = G.reset(jax.random.wrap_key_data(reset_noise), params.env)
-        return GuidingTaskState(env=env, prev_action=jnp.int32(0))
+        a = G.async_reset(jax.random.wrap_key_data(reset_noise), params.env)
+        return GuidingTaskState(env=a.env, prev_action=jnp.int32(0), run=a.run)
+
+    def decides(self, state: GuidingTaskState, params: GuidingTaskParams) -> jnp.ndarray:
+        return G.decides(G.AsyncState(env=state.env, run=state.run))
 
     def step_from_noise(self, state: GuidingTaskState, action, noise, params: GuidingTaskParams):
-        env, _, reward, done, info = G.step_with_noise(noise, state.env, action, params.env)
-        new = GuidingTaskState(env=env, prev_action=jnp.asarray(action, jnp.int32))
-        return new, reward, done, info["success"]
+        a, _, reward, done, info = G.async_step_with_noise(
+            noise, G.AsyncState(env=state.env, run=state.run), action, params.env
+        )
+        prev = jnp.where(info["decided"], jnp.asarray(action, jnp.int32), state.prev_action)
+        new = GuidingTaskState(env=a.env, prev_action=prev, run=a.run)
+        return new, reward, done, info["success"] & info["ended"]
 
     def observe(self, state: GuidingTaskState, params: GuidingTaskParams) -> jnp.ndarray:
         """The 7 Table II features and the estimator's prediction Ẏ: float32 [8]."""
@@ -140,57 +151,68 @@ def _tree_where(c, a, b):
     return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
 
 
-def random_primitives(task: GuidingTask, env: G.GuidingParams, key, worlds: int, steps: int):
-    """Random primitives in ``worlds`` vmapped worlds for ``steps`` primitives each (episodes
-    restart when they end), as one ``lax.scan``.
+def random_primitives(task: GuidingTask, env: G.GuidingParams, key, worlds: int, segments: int):
+    """Uniformly random primitives in ``worlds`` vmapped worlds for ``segments`` segments (1 s
+    each) of the asynchronous API, as one ``lax.scan``; each world starts its next primitive
+    when its last one ends, and a new episode when an episode ends.
 
-    Returns per-step arrays ``[steps, worlds]``: ``cell`` (layer-1 cell before the primitive),
-    ``action``, ``before`` / ``after`` (the guided robot's image centre, -1 if not in view) and
-    ``duration`` (simulated seconds).
+    Returns per-segment arrays ``[segments, worlds]``; ``valid`` marks the segments in which a
+    primitive ended, and there ``cell`` (layer-1 cell when it started), ``action``, ``before`` /
+    ``after`` (the guided robot's image centre when it started and ended, -1 if not in view) and
+    ``duration`` (simulated seconds) describe it.
     """
     k0, k_run = jax.random.split(key)
-    state = jax.vmap(G.reset, (0, None))(jax.random.split(k0, worlds), env)
+    state = jax.vmap(G.async_reset, (0, None))(jax.random.split(k0, worlds), env)
     mesh1 = task.layer1_mesh
 
-    def one(state, key):
+    def one(carry, key):
+        state, cell, before = carry
         k_act, k_noise, k_reset = jax.random.split(key, 3)
-        obs = G.observe(state, env)
+        obs = G.observe(state.env, env)
+        starts = G.decides(state)
+        cell = jnp.where(starts, cell_index(mesh1, obs), cell)
+        before = jnp.where(starts, obs[1], before)
         action = jax.random.randint(k_act, (), 0, task.n_actions)
-        new, obs1, _, done, info = G.step_with_noise(G.draw_noise(k_noise), state, action, env)
-        new = _tree_where(done, G.reset(k_reset, env), new)
+        noise = G.draw_noise(k_noise)
+        new, obs1, _, done, info = G.async_step_with_noise(noise, state, action, env)
         sample = {
-            "cell": cell_index(mesh1, obs),
-            "action": action,
-            "before": obs[1],
+            "valid": info["ended"],
+            "cell": cell,
+            "action": new.run.action,
+            "before": before,
             "after": obs1[1],
-            "duration": info["duration"],
+            "duration": jnp.where(info["ended"], info["duration"], 0.0),
         }
-        return new, sample
+        new = _tree_where(done, G.async_reset(k_reset, env), new)
+        return (new, cell, before), sample
 
-    def body(state, key):
-        return jax.vmap(one)(state, jax.random.split(key, worlds))
+    def body(carry, key):
+        return jax.vmap(one)(carry, jax.random.split(key, worlds))
 
-    _, samples = jax.lax.scan(body, state, jax.random.split(k_run, steps))
+    carry = (state, jnp.zeros(worlds, jnp.int32), jnp.zeros(worlds, jnp.float32))
+    _, samples = jax.lax.scan(body, carry, jax.random.split(k_run, segments))
     return samples
 
 
 def fit_estimator(task: GuidingTask, samples) -> E.Estimator:
-    """Cell averages of the next image position over the samples where the guided robot was in
-    view after the primitive."""
+    """Cell averages of the next image position over the primitives (``valid`` samples) after
+    which the guided robot was in view."""
     flat = jax.tree.map(lambda x: x.reshape(-1), samples)
     est = E.init(task.layer1_mesh.size, task.n_actions)
-    return E.add(est, flat["cell"], flat["action"], flat["after"], flat["after"] >= 0)
+    keep = flat["valid"] & (flat["after"] >= 0)
+    return E.add(est, flat["cell"], flat["action"], flat["after"], keep)
 
 
 def estimator_quality(table, samples) -> dict:
     """Mean absolute error of the estimator's prediction of the next image position against the
-    "no change" prediction, over held-out samples where the guided robot was in view before and
-    after the primitive (and, for ``covered_mae``, the estimator had seen the cell and action)."""
+    "no change" prediction, over held-out primitives (``valid`` samples) where the guided robot
+    was in view before and after (and, for ``covered_*``, the estimator had seen the cell and
+    action)."""
     import numpy as np
 
     s = {k: np.asarray(v).reshape(-1) for k, v in samples.items()}
     table = np.asarray(table)
-    keep = (s["before"] >= 0) & (s["after"] >= 0)
+    keep = s["valid"] & (s["before"] >= 0) & (s["after"] >= 0)
     pred = table[s["cell"], s["action"]]
     covered = keep & ~np.isnan(pred)
     pred = np.where(np.isnan(pred), s["before"], pred)

@@ -1,13 +1,22 @@
 """The simplified MJX guiding arena (SPEC §3, paper §IV) as pure jittable step functions."""
 
 from jaxattn.tasks.guiding.env import (
+    AsyncState,
     GuidingNoise,
     GuidingParams,
     GuidingState,
+    as_async,
+    async_reset,
+    async_step,
+    async_step_with_noise,
     camera,
+    decides,
     draw_noise,
+    max_segments,
     observe,
     reset,
+    segment_seconds,
+    segment_ticks,
     state_from_poses,
     step,
     step_with_noise,
@@ -29,6 +38,15 @@ OBSERVATION_NAMES = (
 OBSERVATION_SIZE = len(OBSERVATION_NAMES)
 
 __all__ = [
+    "AsyncState",
+    "as_async",
+    "async_reset",
+    "async_step",
+    "async_step_with_noise",
+    "decides",
+    "max_segments",
+    "segment_seconds",
+    "segment_ticks",
     "DURATIONS",
     "N_ACTIONS",
     "OBSERVATION_NAMES",

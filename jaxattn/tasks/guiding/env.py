@@ -61,6 +61,16 @@ __all__ = [
     "camera",
     "ticks_per_primitive",
     "state_from_poses",
+    "AsyncState",
+    "Running",
+    "as_async",
+    "async_reset",
+    "async_step",
+    "async_step_with_noise",
+    "decides",
+    "segment_ticks",
+    "segment_seconds",
+    "max_segments",
 ]
 
 
@@ -231,69 +241,75 @@ def step_with_trace(
     return _primitive(draw_noise(key), state, action, params, trace=True)
 
 
-def _primitive(noise, state, action, params: GuidingParams, trace: bool):
-    model = mjx_model(params.geometry, params.physics)
+class Running(NamedTuple):
+    """The primitive a world is running: what it fixed when it started. Shapes: ()."""
+
+    action: jax.Array  # int32
+    ticks_left: jax.Array  # int32 control ticks still to run; 0: idle, a new action is due
+    start: prim.PrimitiveStart
+    turn_sign: jax.Array  # float32, the primitive's draw (GuidingNoise.turn_sign)
+    time0: jax.Array  # float32, simulated time when it started
+    guide_xy0: jax.Array  # (2,) where both robots were when it started (for the reward)
+    other_xy0: jax.Array
+    overlap0: jax.Array  # bool, guided robot and cage overlapped in the image at the start
+
+
+def _begin(noise: GuidingNoise, state: GuidingState, action, params: GuidingParams) -> Running:
     g = params.geometry
     action = jnp.asarray(action, jnp.int32)
-    n_ticks = jnp.asarray(ticks_per_primitive(params), jnp.int32)[action]
-    durations = jnp.asarray(params.durations, jnp.float32)
-
     p0 = sensing.poses_from_qpos(state.data.qpos)
     view0 = sensing.camera_view(p0, g, params.fov_half, params.pixels)
     est0 = jnp.where(view0.other_visible, p0.other_xy, state.target_est)
     cage_xy = jnp.asarray(g.cage_centre, jnp.float32)
-    start = prim.primitive_start(p0, est0, cage_xy, params.guide)
+    return Running(
+        action=action,
+        ticks_left=jnp.asarray(ticks_per_primitive(params), jnp.int32)[action],
+        start=prim.primitive_start(p0, est0, cage_xy, params.guide),
+        turn_sign=jnp.asarray(noise.turn_sign, jnp.float32),
+        time0=state.time,
+        guide_xy0=p0.guide_xy,
+        other_xy0=p0.other_xy,
+        overlap0=view0.overlap,
+    )
 
-    def tick(carry):
-        i, s = carry
-        target_est, guide_cmd, other_cmd = _commands(s, action, start, noise, params)
 
-        def physics(data, _):
-            # The command is held over the tick; the world-frame servo targets follow the yaw.
-            ctrl = _drive_ctrl(data.qpos, guide_cmd, other_cmd)
-            return mjx.step(model, data.replace(ctrl=ctrl)), None
+def _tick(s: GuidingState, run: Running, params: GuidingParams) -> GuidingState:
+    """One control tick of the running primitive: sense, command, ``control_substeps`` physics
+    steps with the command held (the world-frame servo targets follow the yaw)."""
+    model = mjx_model(params.geometry, params.physics)
+    noise = GuidingNoise(turn_sign=run.turn_sign)
+    target_est, guide_cmd, other_cmd = _commands(s, run.action, run.start, noise, params)
 
-        data, _ = jax.lax.scan(physics, s.data, None, length=params.control_substeps)
-        return i + 1, s.replace(data=data, target_est=target_est, neck_cmd=guide_cmd[2])
+    def physics(data, _):
+        ctrl = _drive_ctrl(data.qpos, guide_cmd, other_cmd)
+        return mjx.step(model, data.replace(ctrl=ctrl)), None
 
-    start_carry = (jnp.zeros((), jnp.int32), state)
-    if trace:
+    data, _ = jax.lax.scan(physics, s.data, None, length=params.control_substeps)
+    return s.replace(data=data, target_est=target_est, neck_cmd=guide_cmd[2])
 
-        def traced(carry, _):
-            i, s = carry
-            active = i < n_ticks
-            _, s_next = tick(carry)
-            s_next = jax.tree.map(lambda a, b: jnp.where(active, a, b), s_next, s)
-            p = sensing.poses_from_qpos(s_next.data.qpos)
-            o = sensing.observation_vector(
-                p, sensing.camera_view(p, g, params.fov_half, params.pixels), g
-            )
-            return (i + 1, s_next), {"qpos": s_next.data.qpos, "obs": o, "valid": active}
 
-        max_ticks = max(ticks_per_primitive(params))
-        (_, new), ticks = jax.lax.scan(traced, start_carry, None, length=max_ticks)
-    else:
-        _, new = jax.lax.while_loop(lambda c: c[0] < n_ticks, tick, start_carry)
-        ticks = None
-
+def _finish(run: Running, new: GuidingState, params: GuidingParams):
+    """The primitive is over: its observation, reward, end of episode and info."""
+    g = params.geometry
+    durations = jnp.asarray(params.durations, jnp.float32)
     p1 = sensing.poses_from_qpos(new.data.qpos)
     view1 = sensing.camera_view(p1, g, params.fov_half, params.pixels)
     obs = sensing.observation_vector(p1, view1, g)
     new = new.replace(
         target_est=jnp.where(view1.other_visible, p1.other_xy, new.target_est),
-        time=state.time + durations[action],
-        steps=state.steps + 1,
+        time=run.time0 + durations[run.action],
+        steps=new.steps + 1,
     )
 
-    line = p0.other_xy - p0.guide_xy
+    line = run.other_xy0 - run.guide_xy0
     line = line / jnp.maximum(jnp.linalg.norm(line), 1e-6)
-    moved_toward = jnp.dot(p1.guide_xy - p0.guide_xy, line) > params.toward_threshold
+    moved_toward = jnp.dot(p1.guide_xy - run.guide_xy0, line) > params.toward_threshold
     success = view1.success_seen
     reward = jnp.where(
         success,
         params.reward_success,
         jnp.where(
-            view0.overlap & moved_toward,
+            run.overlap0 & moved_toward,
             params.reward_toward,
             jnp.where(view1.overlap, params.reward_overlap, 0.0),
         ),
@@ -306,10 +322,40 @@ def _primitive(noise, state, action, params: GuidingParams, trace: bool):
         "truncated": timeout & ~success,
         "overlap": view1.overlap,
         "moved_toward": moved_toward,
-        "duration": durations[action],
+        "duration": durations[run.action],
         "time": new.time,
     }
-    return new, obs, reward, done, info, ticks
+    return new, obs, reward, done, info
+
+
+def _primitive(noise, state, action, params: GuidingParams, trace: bool):
+    g = params.geometry
+    run = _begin(noise, state, action, params)
+
+    def tick(carry):
+        i, s = carry
+        return i + 1, _tick(s, run, params)
+
+    start_carry = (jnp.zeros((), jnp.int32), state)
+    if trace:
+
+        def traced(carry, _):
+            i, s = carry
+            active = i < run.ticks_left
+            _, s_next = tick(carry)
+            s_next = jax.tree.map(lambda a, b: jnp.where(active, a, b), s_next, s)
+            p = sensing.poses_from_qpos(s_next.data.qpos)
+            o = sensing.observation_vector(
+                p, sensing.camera_view(p, g, params.fov_half, params.pixels), g
+            )
+            return (i + 1, s_next), {"qpos": s_next.data.qpos, "obs": o, "valid": active}
+
+        max_ticks = max(ticks_per_primitive(params))
+        (_, new), ticks = jax.lax.scan(traced, start_carry, None, length=max_ticks)
+    else:
+        _, new = jax.lax.while_loop(lambda c: c[0] < run.ticks_left, tick, start_carry)
+        ticks = None
+    return (*_finish(run, new, params), ticks)
 
 
 def step(
@@ -317,3 +363,90 @@ def step(
 ) -> tuple[GuidingState, jax.Array, jax.Array, jax.Array, dict[str, Any]]:
     """Run primitive ``action`` (int in [0, 8)) to its end; see the module docstring."""
     return step_with_noise(draw_noise(key), state, action, params)
+
+
+# -- asynchronous stepping: every world runs its own primitive ----------------------------------
+#
+# Under ``vmap``, ``step`` runs until the longest primitive of the batch is over (A6 lasts 5 s,
+# a uniformly random primitive 1.75 s on average), so most worlds wait most of the time. The
+# asynchronous API steps every world by one *segment* instead: the greatest common divisor of
+# the primitives' durations (1 s with the paper's durations and the 0.1 s control period).
+# Every primitive lasts a whole number of segments, so no world ever waits. A world whose
+# primitive is over takes a new action at the start of the next segment; the others ignore the
+# action they are given and go on. A primitive run segment by segment is the same computation,
+# tick for tick, as ``step`` (tested), with the same reward, end of episode and time limit.
+
+
+class AsyncState(NamedTuple):
+    """One world of the asynchronous API: its arena state and the primitive it is running."""
+
+    env: GuidingState
+    run: Running
+
+
+def segment_ticks(params: GuidingParams) -> int:
+    """Control ticks of one segment of the asynchronous API: the GCD of the primitives' ticks."""
+    return math.gcd(*ticks_per_primitive(params))
+
+
+def segment_seconds(params: GuidingParams) -> float:
+    return segment_ticks(params) * params.control_dt
+
+
+def max_segments(params: GuidingParams) -> int:
+    """The most segments an episode can last: the last primitive starts before the time limit
+    and may be the longest."""
+    seg = segment_ticks(params)
+    starts = math.ceil(params.time_limit / (seg * params.control_dt) - 1e-6)
+    return starts - 1 + max(ticks_per_primitive(params)) // seg
+
+
+def as_async(state: GuidingState, params: GuidingParams) -> AsyncState:
+    """``state`` with no primitive running: the next segment takes an action."""
+    run = _begin(GuidingNoise(turn_sign=jnp.float32(1.0)), state, 0, params)
+    return AsyncState(env=state, run=run._replace(ticks_left=jnp.int32(0)))
+
+
+def async_reset(key: jax.Array, params: GuidingParams) -> AsyncState:
+    """``reset``, with no primitive running (the first segment takes an action)."""
+    return as_async(reset(key, params), params)
+
+
+def decides(state: AsyncState) -> jax.Array:
+    """Whether the world's primitive is over, so that the action given to the next
+    ``async_step_with_noise`` starts a new one (bool ())."""
+    return state.run.ticks_left == 0
+
+
+def async_step_with_noise(
+    noise: GuidingNoise, state: AsyncState, action: jax.Array, params: GuidingParams
+) -> tuple[AsyncState, jax.Array, jax.Array, jax.Array, dict[str, Any]]:
+    """Advance one world by one segment (see above).
+
+    If the world ``decides``, primitive ``action`` starts with ``noise``'s draw; otherwise both
+    are ignored and the running primitive goes on. Returns ``(state, obs, reward, done, info)``:
+    ``reward`` and ``done`` are the primitive's (as ``step`` gives them) in the segment where it
+    ends and 0 / False before; ``info["ended"]`` marks that segment, ``info["decided"]`` the
+    segment where a primitive started; the other entries are ``step``'s, valid where ended.
+    """
+    seg = segment_ticks(params)
+    new_primitive = decides(state)
+    fresh = _begin(noise, state.env, action, params)
+    run = jax.tree.map(lambda a, b: jnp.where(new_primitive, a, b), fresh, state.run)
+    s, _ = jax.lax.scan(lambda s, _: (_tick(s, run, params), None), state.env, None, length=seg)
+    ticks_left = run.ticks_left - seg
+    ended = ticks_left <= 0
+    total = jnp.asarray(ticks_per_primitive(params), jnp.int32)[run.action]
+    s = s.replace(time=run.time0 + (total - ticks_left).astype(jnp.float32) * params.control_dt)
+    finished, obs, reward, done, info = _finish(run, s, params)
+    env = jax.tree.map(lambda a, b: jnp.where(ended, a, b), finished, s)
+    info = dict(info, ended=ended, decided=new_primitive)
+    new = AsyncState(env=env, run=run._replace(ticks_left=jnp.maximum(ticks_left, 0)))
+    return new, obs, jnp.where(ended, reward, 0.0), ended & done, info
+
+
+def async_step(
+    key: jax.Array, state: AsyncState, action: jax.Array, params: GuidingParams
+) -> tuple[AsyncState, jax.Array, jax.Array, jax.Array, dict[str, Any]]:
+    """``async_step_with_noise`` with the draw made from ``key`` (used only if it decides)."""
+    return async_step_with_noise(draw_noise(key), state, action, params)
