@@ -3,7 +3,8 @@
 #
 #   bash benchmarks/gpu.sh      (.whl/ holding the mujoco, mujoco-mjx and brax wheels)
 #
-# Writes into $OUT (8 files, all under 8 minutes; each step has its own time limit):
+# Writes into $OUT (at most 8 files, all under 8 minutes; each step has its own time limit;
+# SKIP_BENCH=1, SKIP_PALLAS=1 and SKIP_CMDBUF=1 leave out steps 1, 2 and 4):
 #   gpu.txt      nvidia-smi, jax devices, versions, the carried wheels, the host CPU
 #   bench.json   capture scaling 1 .. 1,000,000 runs, NumPy and Python baselines on this
 #   bench.txt    host's CPU, agreement, paper-scale Fig. 3, a kernel profile at 300 runs
@@ -12,6 +13,8 @@
 #   pallas.log
 #   arena.json   arena physics and primitive steps/s at 4,096 and 16,384 worlds
 #   arena.log
+#   guiding.log, guiding_metrics.json, guiding_estimator.json, guiding_fig8.png
+#                with GUIDING_UNTIL (step 0)
 # The repository is not installed there: PYTHONPATH carries it and the wheels.
 set -u
 OUT=${OUT:-/tmp/bench-out}
@@ -75,23 +78,40 @@ PY
 } >"$OUT/gpu.txt" 2>&1
 cat "$OUT/gpu.txt"
 
+# 0. GUIDING_UNTIL=<s>: first, the guiding experiment at paper scale (100 sets, 60 episodes,
+#    estimator included) until that mark; its progress lines say how many episodes ran in how
+#    long, and its metrics.json the compile, estimator and run times.
+if [ -n "${GUIDING_UNTIL:-}" ]; then
+  until_mark "$GUIDING_UNTIL" "$PY" -m jaxattn.cli reproduce guiding --out /tmp/guiding \
+    --force ${GUIDING_ARGS:-} >"$OUT/guiding.log" 2>&1
+  echo "== guiding exit $? at $(elapsed) s"; tr '\r' '\n' <"$OUT/guiding.log" | grep -v warp | tail -8
+  cp /tmp/guiding/metrics.json "$OUT/guiding_metrics.json" 2>/dev/null
+  cp /tmp/guiding/estimator.json "$OUT/guiding_estimator.json" 2>/dev/null
+  cp /tmp/guiding/fig8.png "$OUT/guiding_fig8.png" 2>/dev/null
+fi
+
 # 1. The capture bench (no arena): Fig. 3, scaling to 1 M runs, baselines, agreement, profile.
 # shellcheck disable=SC2086
-until_mark "${MARK_BENCH:-240}" "$PY" -m benchmarks.run --out "$OUT" $MAIN_ARGS >"$OUT/bench.log" 2>&1
-echo "== bench exit $? at $(elapsed) s"; tail -45 "$OUT/bench.log"
+if [ "${SKIP_BENCH:-0}" != 1 ]; then
+  until_mark "${MARK_BENCH:-240}" "$PY" -m benchmarks.run --out "$OUT" $MAIN_ARGS >"$OUT/bench.log" 2>&1
+  echo "== bench exit $? at $(elapsed) s"; tail -45 "$OUT/bench.log"
+fi
 
 # 2. The Pallas prototype (benchmarks/pallas_capture.py): a whole chunk of trials as one kernel.
 #    Agreement with the trainer first, then 300 .. 1 M runs and the paper-scale Fig. 3.
-until_mark "${MARK_PALLAS:-330}" "$PY" -m benchmarks.pallas_capture "$OUT/pallas.json" \
-  >"$OUT/pallas.log" 2>&1
-echo "== pallas exit $? at $(elapsed) s"; tail -12 "$OUT/pallas.log"
+if [ "${SKIP_PALLAS:-0}" != 1 ]; then
+  until_mark "${MARK_PALLAS:-330}" "$PY" -m benchmarks.pallas_capture "$OUT/pallas.json" \
+    >"$OUT/pallas.log" 2>&1
+  echo "== pallas exit $? at $(elapsed) s"; tail -12 "$OUT/pallas.log"
+fi
 
 # 3. The arena (MJX), at most 2 minutes.
 MA=${MARK_ARENA:-450}
 if [ "$(left "$MA")" -gt 30 ]; then
   until_mark $((MA + 5)) "$PY" -m benchmarks.run --out /tmp/arena --runs 0 --fig3 0,0 \
     --agree 0,0,0 --numpy 0 --python-trials 0 --arena "$ARENA_WORLDS" \
-    --arena-timeout "$(( $(left "$MA") < 120 ? $(left "$MA") : 120 ))" >"$OUT/arena.log" 2>&1
+    --arena-timeout "$(( $(left "$MA") < ${ARENA_TIMEOUT:-120} ? $(left "$MA") : ${ARENA_TIMEOUT:-120} ))" \
+    >"$OUT/arena.log" 2>&1
   echo "== arena exit $? at $(elapsed) s"; tail -12 "$OUT/arena.log"
   cp /tmp/arena/bench.json "$OUT/arena.json" 2>/dev/null
 fi
@@ -106,16 +126,6 @@ if [ "${SKIP_CMDBUF:-0}" != 1 ] && [ "$(left 465)" -gt 25 ]; then
       --agree 0,0,0 --numpy 0 --python-trials 0 --arena 0 >/tmp/cmdbuf.log 2>&1
   )
   echo "== cmdbuf exit $? at $(elapsed) s"; tail -8 /tmp/cmdbuf.log
-fi
-# 5. GUIDING_UNTIL=<s>: the guiding experiment at paper scale (100 sets, estimator included)
-#    until that mark; its progress lines say how many episodes ran in how long.
-if [ -n "${GUIDING_UNTIL:-}" ]; then
-  until_mark "$GUIDING_UNTIL" "$PY" -m jaxattn.cli reproduce guiding --out /tmp/guiding \
-    --force --set run.chunk=1 ${GUIDING_ARGS:-} >"$OUT/guiding.log" 2>&1
-  echo "== guiding exit $? at $(elapsed) s"; tr '\r' '\n' <"$OUT/guiding.log" | grep -v warp | tail -8
-  cp /tmp/guiding/metrics.json "$OUT/guiding_metrics.json" 2>/dev/null
-  cp /tmp/guiding/estimator.json "$OUT/guiding_estimator.json" 2>/dev/null
-  rm -f "$OUT/pallas.log" "$OUT/bench.log"  # stay within the 8 files that come back
 fi
 echo "== gpu.sh done in $(elapsed) s"
 ls -la "$OUT"
