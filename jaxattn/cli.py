@@ -31,8 +31,8 @@ class _Parser(argparse.ArgumentParser):
 def _use_all_cores() -> None:
     """Expose every CPU core as a JAX device (the trainer spreads sets over devices), and turn
     off XLA CPU's concurrency-optimised scheduler, under which vmapped MJX rollouts of 2,048 or
-    more worlds hung after compiling with jax 0.10.2 (docs/guiding.md); must run before jax is
-    imported. A user's own XLA_FLAGS settings win."""
+    more worlds hung after compiling with jax 0.10.2 (README, "The jax 0.10.2 hang"); must run
+    before jax is imported. A user's own XLA_FLAGS settings win."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()

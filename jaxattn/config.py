@@ -103,7 +103,7 @@ class EstimatorConfig:
 @dataclass(frozen=True)
 class GuidingRunConfig:
     sets: int = 100  # (paper)
-    episodes: int = 60  # (chosen: fits 60 minutes on the 2-core CPU, see the README)
+    episodes: int = 100  # (chosen: fits 60 min on the 2-core CPU and 10 on one H100, README)
     seed: int = 0
     chunk: int = 2  # episodes per compiled call (never changes a number)
 

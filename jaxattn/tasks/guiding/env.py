@@ -8,6 +8,11 @@ of physics, not the 5 s of the longest one. Under ``vmap`` the loop runs until t
 primitive of the batch is over while the worlds that are done keep their state (the batched
 while loop selects), so every world still simulates exactly its own primitive's duration.
 
+For many worlds, the asynchronous API at the end of this module (``async_reset``,
+``async_step``, ``decides``) advances every world by one 1 s segment at a time instead, each
+world running its own primitive and starting the next one when it ends, so that no world waits
+for another's longer primitive; it is what the trainer and the estimator fill use.
+
 Randomness. ``step`` uses its key for one draw only: the sign of the guided robot's random turn
 when both front IR sensors fire (Table IV), one sign per primitive. ``draw_noise(key)`` makes
 that draw and ``step_with_noise(noise, state, action, params)`` is ``step`` with the draw given,

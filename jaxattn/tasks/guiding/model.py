@@ -5,7 +5,7 @@ Everything that both the physics and the exact 2-D sensing (``sensing.py``) need
 the IR rays see. The MJCF is generated from it by :func:`arena_mjcf`.
 
 Why the model is built this way (each choice was measured on the 2-core CPU with MJX 3.17 /
-jax 0.10.2, mostly at 1,024 worlds; ``docs/guiding.md`` has the figures):
+jax 0.10.2, mostly at 1,024 worlds; the README's guiding-arena section has the figures):
 
 * **Planar robots, no floor.** Each robot is slide x + slide y + hinge yaw. Nothing touches a
   floor, so there are no floor contacts (contacts were 85-90 % of an MJX step in the project's
