@@ -373,11 +373,16 @@ def table(result: dict) -> str:
     ar = result.get("arena", {})
     lines.append("")
     if "worlds" in ar:
-        lines.append(f"{'worlds':>8} {'physics steps/s':>16} {'primitive steps/s':>18}")
+        lines.append(
+            f"{'worlds':>8} {'physics steps/s':>16} {'primitive steps/s':>18} "
+            f"{'async primitives/s':>18} {'async world-s/s':>16}"
+        )
         for w, r in ar["worlds"].items():
             lines.append(
                 f"{int(w):>8,} {r.get('physics_steps_per_s', float('nan')):>16,.0f} "
-                f"{r.get('primitive_steps_per_s', float('nan')):>18,.1f}"
+                f"{r.get('primitive_steps_per_s', float('nan')):>18,.1f} "
+                f"{r.get('async_primitive_steps_per_s', float('nan')):>18,.1f} "
+                f"{r.get('async_world_seconds_per_s', float('nan')):>16,.0f}"
             )
     else:
         lines.append(f"arena: {ar.get('skipped') or ar.get('error', '')[:300]}")

@@ -43,14 +43,17 @@ def _use_all_cores() -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from jaxattn.config import GuidingRunConfig, RunConfig  # plain dataclasses: no jax import
+
+    cap_run, gd_run = RunConfig(), GuidingRunConfig()
     p = _Parser(prog="jaxattn", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     rep = sub.add_parser("reproduce", help="train and write a figure's files")
     rsub = rep.add_subparsers(dest="experiment", required=True, parser_class=_Parser)
     cap = rsub.add_parser("capture", help="Fig. 3 (and Fig. 4) of the paper")
-    cap.add_argument("--sets", type=int, help="sets (seeds) per learner (default 100)")
-    cap.add_argument("--trials", type=int, help="trials per set (default 20000)")
+    cap.add_argument("--sets", type=int, help=f"sets (seeds) per learner (default {cap_run.sets})")
+    cap.add_argument("--trials", type=int, help=f"trials per set (default {cap_run.trials})")
     cap.add_argument("--out", type=Path, default=Path("results/capture"))
     cap.add_argument("--set", dest="sets_", action="append", default=[], metavar="FIELD=VALUE")
     cap.add_argument("--sweep", action="append", default=[], metavar="FIELD=V1,V2,...")
@@ -63,8 +66,8 @@ def _parser() -> argparse.ArgumentParser:
         help="continue the interrupted run in DIR (its saved config, or the same flags)",
     )
     gd = rsub.add_parser("guiding", help="Fig. 8: the guiding task, estimator pre-learning")
-    gd.add_argument("--sets", type=int, help="sets (seeds) per learner (default 100)")
-    gd.add_argument("--episodes", type=int, help="episodes per set (default 60)")
+    gd.add_argument("--sets", type=int, help=f"sets (seeds) per learner (default {gd_run.sets})")
+    gd.add_argument("--episodes", type=int, help=f"episodes per set (default {gd_run.episodes})")
     gd.add_argument("--out", type=Path, default=Path("results/guiding"))
     gd.add_argument("--set", dest="sets_", action="append", default=[], metavar="FIELD=VALUE")
     gd.add_argument("--no-progress", action="store_true")
