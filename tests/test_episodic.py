@@ -131,8 +131,6 @@ class HopState:
 class Hop(Chain):
     """Chain whose action 2 lasts 3 steps (one slip draw per step); each step costs STEP_COST."""
 
-    references = {"always_right": staticmethod(lambda s, p: jnp.int32(2))}
-
     def reset_from_noise(self, noise, params):
         return HopState(x=jnp.int32(START), last=jnp.int32(0), action=jnp.int32(0),
                         left=jnp.int32(0))  # fmt: skip
