@@ -108,10 +108,11 @@ def estimator_table(cfg: C.GuidingExperiment, folder: Path):
     fill_s = time.perf_counter() - t0
     table = np.asarray(E.means(est, default=np.nan))
     held_out = fill(jax.random.fold_in(key, 0))  # a key no fill chunk used
+    seconds_per_world = chunks * e.holdout_steps * G.segment_seconds(env)
     report = {
-        "simulated_hours": e.worlds * chunks * e.holdout_steps * G.segment_seconds(env) / 3600,
+        "simulated_hours": e.worlds * seconds_per_world / 3600,
         "worlds": e.worlds,
-        "seconds_per_world": chunks * e.holdout_steps * G.segment_seconds(env),
+        "seconds_per_world": seconds_per_world,
         "primitives": primitives,
         "samples_used": int(np.asarray(est.counts).sum()),
         "cells_seen": int((np.asarray(est.counts).sum(axis=1) > 0).sum()),

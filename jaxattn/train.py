@@ -220,10 +220,8 @@ class Trainer:
             u, z = xs
             cells = cells_of(state, tp_runs)
             rows = gather(tables, cells)
-            if decides is None:
-                dec = jnp.ones(n, bool)  # unused
-            else:  # an ended episode decides at once: its terminal update is due
-                dec = jax.vmap(decides)(state, tp_runs) | ~alive
+            # An ended episode decides at once: its terminal update is due.
+            dec = None if decides is None else jax.vmap(decides)(state, tp_runs) | ~alive
             a, vals, inc = jax.vmap(choose)(rows, state, u, lp_runs, tp_runs, policy, pend, dec)
             tables = scatter(tables, pend, inc)
             finite = finite & jnp.all(jnp.isfinite(inc), axis=1)

@@ -78,37 +78,45 @@ def _numpy_episode(learner, cells_of, u_choice, u_step, reference):
     raise AssertionError
 
 
-def test_episodes_of_any_length_match_numpy():
-    task = Chain()
+def _train_beside_numpy(task, epsilon, trials, chunk, episode):
+    """Train the three learners and the reference on ``task`` (2 sets), step a NumPy learner of
+    every run on the trainer's own draws with ``episode(learner, cells_of, u_choice, u_step,
+    reference) -> (success, *extra)``, and check that successes are identical and the tables
+    equal to float32 rounding. Returns every episode's ``extra``."""
     mesh = Mesh((-0.5, -1.5), (N + 0.5, 1.5), (N + 1, 3))
     layers = L.Layers(mesh, (1, 2), 3)
-    pre = L.presets(2, [0.2, 0.3], [1.0, 1.0], 0.2, 0.9, 0.007)
+    pre = L.presets(2, [0.2, 0.3], [1.0, 1.0], epsilon, 0.9, 0.007)
     lparams = jax.tree.map(lambda x: x[None], T.stack_learners(pre))
     tparams = {"unused": jnp.zeros((1,))}
-    trials, sets = 80, 2
-    result = T.train(task, layers, tparams, lparams, list(pre), sets=sets, trials=trials, chunk=30)
+    sets = 2
+    result = T.train(task, layers, tparams, lparams, list(pre), sets=sets, trials=trials,
+                     chunk=chunk)  # fmt: skip
     keys = T.set_keys(0, range(sets))
-    sizes = layers.sizes
     cells_of = lambda x, last: [x, x * 3 + last + 1]  # noqa: E731  row-major nesting
-    lengths = []
+    extras = []
     for s in range(sets):
         for i, name in enumerate(result.run_names):
             ref = name == "always_right"
             j = min(i, 2)
             lp = jax.tree.map(lambda v, j=j: np.asarray(v[0, j]), lparams)
-            learner = Learner(sizes, 3, lp.alpha, lp.lam, lp.epsilon, lp.gamma, lp.bias)
+            learner = Learner(layers.sizes, 3, lp.alpha, lp.lam, lp.epsilon, lp.gamma, lp.bias)
             succ = []
             for t in range(trials):
                 _, u_step = T.task_draws(task, keys[s], t, {"unused": jnp.zeros(())})
                 u_choice = np.asarray(T.choice_uniforms(task, keys[s], j, t))
-                ok, n = _numpy_episode(learner, cells_of, u_choice, np.asarray(u_step), ref)
+                ok, *extra = episode(learner, cells_of, u_choice, np.asarray(u_step), ref)
                 succ.append(ok)
-                lengths.append(n)
+                extras.append(extra)
             np.testing.assert_array_equal(result.success[0, s, i], succ, err_msg=name)
             if not ref:
                 for k in range(2):
                     np.testing.assert_allclose(result.tables[k][0, s, i], learner.q[k], atol=1e-6)
-    lengths = np.asarray(lengths)
+    return extras
+
+
+def test_episodes_of_any_length_match_numpy():
+    extras = _train_beside_numpy(Chain(), 0.2, trials=80, chunk=30, episode=_numpy_episode)
+    lengths = np.asarray([n for (n,) in extras])
     # both kinds of ending happened: early ends and time-limit ends
     assert (lengths < MAX_STEPS).any() and (lengths == MAX_STEPS).any()
 
@@ -181,35 +189,8 @@ def _numpy_hop_episode(learner, cells_of, u_choice, u_step, reference):
 def test_actions_lasting_several_steps_match_numpy():
     """Decisions only where the task ``decides``; rewards summed over the running action (one
     semi-Markov TD update per decision); uniforms indexed by the step of the decision."""
-    task = Hop()
-    mesh = Mesh((-0.5, -1.5), (N + 0.5, 1.5), (N + 1, 3))
-    layers = L.Layers(mesh, (1, 2), 3)
-    pre = L.presets(2, [0.2, 0.3], [1.0, 1.0], 0.3, 0.9, 0.007)
-    lparams = jax.tree.map(lambda x: x[None], T.stack_learners(pre))
-    tparams = {"unused": jnp.zeros((1,))}
-    trials, sets = 60, 2
-    result = T.train(task, layers, tparams, lparams, list(pre), sets=sets, trials=trials, chunk=25)
-    keys = T.set_keys(0, range(sets))
-    cells_of = lambda x, last: [x, x * 3 + last + 1]  # noqa: E731
-    cut, decisions = 0, []
-    for s in range(sets):
-        for i, name in enumerate(result.run_names):
-            ref = name == "always_right"
-            j = min(i, 2)
-            lp = jax.tree.map(lambda v, j=j: np.asarray(v[0, j]), lparams)
-            learner = Learner(layers.sizes, 3, lp.alpha, lp.lam, lp.epsilon, lp.gamma, lp.bias)
-            succ = []
-            for t in range(trials):
-                _, u_step = T.task_draws(task, keys[s], t, {"unused": jnp.zeros(())})
-                u_choice = np.asarray(T.choice_uniforms(task, keys[s], j, t))
-                u_step = np.asarray(u_step)
-                ok, n, mid = _numpy_hop_episode(learner, cells_of, u_choice, u_step, ref)
-                succ.append(ok)
-                decisions.append(n)
-                cut += mid
-            np.testing.assert_array_equal(result.success[0, s, i], succ, err_msg=name)
-            if not ref:
-                for k in range(2):
-                    np.testing.assert_allclose(result.tables[k][0, s, i], learner.q[k], atol=1e-6)
+    extras = _train_beside_numpy(Hop(), 0.3, trials=60, chunk=25, episode=_numpy_hop_episode)
+    decisions = np.asarray([n for n, _ in extras])
+    cut = sum(mid for _, mid in extras)
     # episodes ended in the middle of a 3-step action, and decisions were fewer than steps
-    assert cut > 0 and min(decisions) < MAX_STEPS and np.mean(decisions) < MAX_STEPS - 1
+    assert cut > 0 and decisions.min() < MAX_STEPS and decisions.mean() < MAX_STEPS - 1

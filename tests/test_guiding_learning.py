@@ -57,9 +57,10 @@ def test_observe_uses_the_estimator_at_the_previous_action():
     params = task.params(table, env)
     from jaxattn.tasks.guiding_task import GuidingTaskState
 
-    seen = task.observe(GuidingTaskState(env=state, prev_action=jnp.int32(3)), params)
+    astate = G.as_async(state, env)
+    seen = task.observe(GuidingTaskState(env=astate, prev_action=jnp.int32(3)), params)
     assert float(seen[7]) == 0.8125
-    unseen = task.observe(GuidingTaskState(env=state, prev_action=jnp.int32(2)), params)
+    unseen = task.observe(GuidingTaskState(env=astate, prev_action=jnp.int32(2)), params)
     assert float(unseen[7]) == pytest.approx(float(obs7[1]))  # "no change" where never seen
     np.testing.assert_array_equal(np.asarray(seen[:7]), obs7)
 

@@ -76,9 +76,8 @@ class GuidingTaskParams:
 
 @struct.dataclass
 class GuidingTaskState:
-    env: G.GuidingState
+    env: G.AsyncState  # the arena and the primitive it is running
     prev_action: jnp.ndarray  # int32, the last primitive started; A0 (stay) at the start
-    run: G.env.Running | None = None  # the running primitive (None only in hand-built states)
 
 
 @dataclass(frozen=True)
@@ -120,23 +119,21 @@ class GuidingTask:
         return jax.random.key_data(k_reset), signs
 
     def reset_from_noise(self, reset_noise, params: GuidingTaskParams) -> GuidingTaskState:
-        a = G.async_reset(jax.random.wrap_key_data(reset_noise), params.env)
-        return GuidingTaskState(env=a.env, prev_action=jnp.int32(0), run=a.run)
+        env = G.async_reset(jax.random.wrap_key_data(reset_noise), params.env)
+        return GuidingTaskState(env=env, prev_action=jnp.int32(0))
 
     def decides(self, state: GuidingTaskState, params: GuidingTaskParams) -> jnp.ndarray:
-        return G.decides(G.AsyncState(env=state.env, run=state.run))
+        return G.decides(state.env)
 
     def step_from_noise(self, state: GuidingTaskState, action, noise, params: GuidingTaskParams):
-        a, _, reward, done, info = G.async_step_with_noise(
-            noise, G.AsyncState(env=state.env, run=state.run), action, params.env
-        )
+        env, _, reward, done, info = G.async_step_with_noise(noise, state.env, action, params.env)
         prev = jnp.where(info["decided"], jnp.asarray(action, jnp.int32), state.prev_action)
-        new = GuidingTaskState(env=a.env, prev_action=prev, run=a.run)
+        new = GuidingTaskState(env=env, prev_action=prev)
         return new, reward, done, info["success"] & info["ended"]
 
     def observe(self, state: GuidingTaskState, params: GuidingTaskParams) -> jnp.ndarray:
         """The 7 Table II features and the estimator's prediction Ẏ: float32 [8]."""
-        obs = G.observe(state.env, params.env)
+        obs = G.observe(state.env.env, params.env)
         cell = cell_index(self.layer1_mesh, obs)
         current = obs[1]  # the guided robot's image centre (-1 when not in view)
         predicted = E.predict(params.estimator, cell, state.prev_action, current)
@@ -157,9 +154,9 @@ def random_primitives(task: GuidingTask, env: G.GuidingParams, key, worlds: int,
     when its last one ends, and a new episode when an episode ends.
 
     Returns per-segment arrays ``[segments, worlds]``; ``valid`` marks the segments in which a
-    primitive ended, and there ``cell`` (layer-1 cell when it started), ``action``, ``before`` /
-    ``after`` (the guided robot's image centre when it started and ended, -1 if not in view) and
-    ``duration`` (simulated seconds) describe it.
+    primitive ended, and there ``cell`` (layer-1 cell when it started), ``action`` and
+    ``before`` / ``after`` (the guided robot's image centre when it started and ended, -1 if not
+    in view) describe it.
     """
     k0, k_run = jax.random.split(key)
     state = jax.vmap(G.async_reset, (0, None))(jax.random.split(k0, worlds), env)
@@ -181,7 +178,6 @@ def random_primitives(task: GuidingTask, env: G.GuidingParams, key, worlds: int,
             "action": new.run.action,
             "before": before,
             "after": obs1[1],
-            "duration": jnp.where(info["ended"], info["duration"], 0.0),
         }
         new = _tree_where(done, G.async_reset(k_reset, env), new)
         return (new, cell, before), sample
