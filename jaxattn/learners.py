@@ -138,13 +138,14 @@ def layer_rows(tables: Tables, cells: jnp.ndarray) -> jnp.ndarray:
 
 
 def total_value(rows: jnp.ndarray, params: LearnerParams) -> jnp.ndarray:
-    """``Q = sum_k lam_k * Q_k + b`` from per-layer values ``rows[K, ...]``.
+    """``Q = sum_k lam_k * Q_k + b`` from per-layer values ``rows[K, ...]`` (an array, or a
+    sequence of K arrays: the fused kernel passes one vector of runs per layer).
 
     The sum runs layer by layer in a fixed order so that the same values give the same float
     whichever code path computes them.
     """
     q = params.lam[0] * rows[0]
-    for k in range(1, rows.shape[0]):
+    for k in range(1, len(rows)):
         q = q + params.lam[k] * rows[k]
     return q + params.bias
 
@@ -161,18 +162,36 @@ def act(u: jnp.ndarray, q: jnp.ndarray, epsilon: jnp.ndarray) -> jnp.ndarray:
     uniform over the greedy set ``argmax Q``. The one uniform is reused: given ``u < eps``,
     ``u / eps`` is again uniform on [0, 1), and given ``u >= eps``, ``(u - eps) / (1 - eps)`` is.
     The chosen candidate is the ``floor(v * m)``-th of the ``m`` candidates in index order.
+
+    ``q`` is float32 ``[..., n_actions]``; :func:`act_columns` is the same rule over a sequence
+    of per-action values (the form the fused GPU kernel uses, one vector of runs per action).
     """
+    return act_columns(u, [q[..., a] for a in range(q.shape[-1])], epsilon)
+
+
+def act_columns(u: jnp.ndarray, q_columns, epsilon: jnp.ndarray) -> jnp.ndarray:
+    """:func:`act` with the action values given as a sequence ``q_columns[a]`` of arrays."""
     explore = u < epsilon
     v = jnp.where(
         explore,
         u / jnp.maximum(epsilon, 1e-30),
         (u - epsilon) / jnp.maximum(1.0 - epsilon, 1e-30),
     )
-    candidates = explore | (q == jnp.max(q, axis=-1, keepdims=True))
-    m = jnp.sum(candidates, axis=-1, dtype=jnp.int32)
-    j = jnp.minimum(jnp.floor(v * m).astype(jnp.int32), m - 1)
-    rank = jnp.cumsum(candidates, axis=-1, dtype=jnp.int32) - 1
-    return jnp.argmax(candidates & (rank == j[..., None]), axis=-1).astype(jnp.int32)
+    best = q_columns[0]
+    for q in q_columns[1:]:
+        best = jnp.maximum(best, q)
+    candidates = [explore | (q == best) for q in q_columns]
+    m = candidates[0].astype(jnp.int32)
+    for c in candidates[1:]:
+        m = m + c.astype(jnp.int32)
+    j = jnp.minimum(jnp.floor(v * m.astype(jnp.float32)).astype(jnp.int32), m - 1)
+    # the j-th candidate in index order: count candidates before each action
+    action = jnp.zeros_like(m)
+    seen = jnp.zeros_like(m)
+    for a, c in enumerate(candidates):
+        action = jnp.where(c & (seen == j), jnp.int32(a), action)
+        seen = seen + c.astype(jnp.int32)
+    return action
 
 
 def td_error(q_sa, reward, q_next, terminal, gamma):

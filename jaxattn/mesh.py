@@ -100,6 +100,28 @@ def cell_index(mesh: Mesh, obs: jnp.ndarray) -> jnp.ndarray:
     return flat
 
 
+def feature_bin(mesh: Mesh, dim: int, x: jnp.ndarray) -> jnp.ndarray:
+    """:func:`bin_index` of one dimension, elementwise over ``x`` (any shape): the form the
+    fused GPU kernel uses, with the same float32 arithmetic."""
+    lo, hi = jnp.float32(mesh.low[dim]), jnp.float32(mesh.high[dim])
+    x = jnp.asarray(x, jnp.float32)
+    x = jnp.where(jnp.isnan(x), lo, jnp.clip(x, lo, hi))
+    idx = jnp.floor((x - lo) * jnp.float32(mesh.scale[dim])).astype(jnp.int32)
+    return jnp.clip(idx, 0, mesh.cells[dim] - 1)
+
+
+def prefix_cells(mesh: Mesh, features, dims) -> tuple:
+    """Flat cell of each prefix mesh ``mesh.prefix(d)``, d in ``dims`` (increasing), from the
+    per-dimension values ``features[d]`` (elementwise arrays): equals :func:`cell_index`."""
+    out, flat = [], None
+    for d in range(dims[-1]):
+        b = feature_bin(mesh, d, features[d])
+        flat = b if flat is None else flat * mesh.cells[d] + b
+        if d + 1 in dims:
+            out.append(flat)
+    return tuple(out)
+
+
 def parent_cell(mesh: Mesh, cell: jnp.ndarray, ndim: int) -> jnp.ndarray:
     """The cell of the ``ndim``-dimensional prefix mesh that contains ``cell`` of ``mesh``."""
     return cell // math.prod(mesh.cells[ndim:])

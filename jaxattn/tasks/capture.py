@@ -131,17 +131,22 @@ class CaptureTask:
         disp = state.u + jnp.sqrt(params.sigma2) * z
         p = state.p + disp
         k = state.k + 1
-        u = jnp.where(k % params.flip_every == 0, -state.u, state.u)
+        u = jnp.where(jax.lax.rem(k, params.flip_every) == 0, -state.u, state.u)  # k >= 1
         done = k >= self.n_steps
         success = done & (jnp.abs(p - x_r) <= params.robot_radius)
         reward = jnp.where(done, jnp.where(success, 1.0, -1.0), 0.0).astype(jnp.float32)
         new = CaptureState(p=p, x_r=x_r, u=u, ydot=disp * (1.0 / self.dt), k=k)
         return new, reward, done, success
 
-    def observe(self, state: CaptureState, params: CaptureParams) -> jnp.ndarray:
-        """``(dx, dy, ydot)`` as float32 [3]."""
+    def features(self, state: CaptureState, params: CaptureParams) -> tuple:
+        """The observation as a tuple of float32 scalars ``(dx, dy, ydot)``: elementwise, so
+        the fused GPU kernel (:mod:`jaxattn.chunk_pallas`) evaluates it on a vector of runs."""
         dy = self.start_gap - state.k.astype(jnp.float32) * self.step_gap
-        return jnp.stack([state.p - state.x_r, dy, state.ydot]).astype(jnp.float32)
+        return tuple(jnp.asarray(x, jnp.float32) for x in (state.p - state.x_r, dy, state.ydot))
+
+    def observe(self, state: CaptureState, params: CaptureParams) -> jnp.ndarray:
+        """``(dx, dy, ydot)`` as float32 [3]: the stacked :meth:`features`."""
+        return jnp.stack(self.features(state, params))
 
     def draw_trial(self, key, params: CaptureParams):
         """All randomness of one trial: ``(reset_noise [], step_noise [n_steps])``."""
