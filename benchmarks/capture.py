@@ -28,10 +28,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxattn import chunk_pallas
 from jaxattn import config as C
+from jaxattn.draws import set_keys
 from jaxattn.runs import build_capture, capture_task, train_capture
 from jaxattn.tasks.capture import CaptureTask
-from jaxattn.train import Trainer, set_keys, sharded_chunk_fn
+from jaxattn.train import chunk_runner, sharded_chunk_fn
 
 LEARNERS = ("sarsa1", "sarsa2", "proposed")
 ROOT = Path(__file__).resolve().parent.parent
@@ -87,15 +89,27 @@ class Batch:
         return out[1:]
 
 
-def build(runs: int, chunk: int, devices, cfg: C.CaptureExperiment | None = None) -> Batch:
-    """Lay out ``runs`` learner runs for ``chunk`` trials per call and compile ahead of time."""
+def build(
+    runs: int,
+    chunk: int,
+    devices,
+    cfg: C.CaptureExperiment | None = None,
+    backend: str = "xla",
+    block: int = chunk_pallas.BLOCK,
+) -> Batch:
+    """Lay out ``runs`` learner runs for ``chunk`` trials per call and compile ahead of time,
+    for the chunk ``backend`` (``xla`` or ``pallas``: the library's own chunk objects)."""
     cfg = cfg or C.CaptureExperiment()
     sets, names = runs_layout(runs)
     task0, layers, tparams, lparams, all_names = build_capture(cfg)
     pick = jnp.asarray([all_names.index(n) for n in names])
     task = learners_only(capture_task(cfg.task))
-    trainer = Trainer(task=task, layers=layers, chunk=chunk)
     devices = list(devices)[: max(1, min(len(devices), sets))]
+    trainer = chunk_runner(task, layers, chunk, backend, platform=devices[0].platform)
+    if backend == "pallas" and block != chunk_pallas.BLOCK:
+        trainer = chunk_pallas.PallasChunk(
+            task=task, layers=layers, chunk=chunk, interpret=trainer.interpret, block=block
+        )
     n_dev = len(devices)
     if sets % n_dev:
         devices, n_dev = devices[:1], 1
@@ -146,11 +160,13 @@ def throughput(
     repeats: int = 5,
     max_chunk: int = 1000,
     cfg: C.CaptureExperiment | None = None,
+    backend: str = "xla",
+    block: int = chunk_pallas.BLOCK,
 ) -> dict:
     """Learner steps/s of ``runs`` parallel learner runs: compile time apart, median of
     ``repeats`` timed calls after one warm-up call, each call ``chunk`` trials of every run."""
     chunk = chunk_for(runs, target_steps, max_chunk)
-    b = build(runs, chunk, devices, cfg)
+    b = build(runs, chunk, devices, cfg, backend, block)
     trial = 0
     jax.block_until_ready(b.call(trial))  # warm-up (first-call allocation, thread start-up)
     trial += chunk
@@ -160,11 +176,13 @@ def throughput(
         succ = b.call(trial)
         jax.block_until_ready((succ, b.tables))
         times.append(time.perf_counter() - t0)
-        succ_sum += float(np.asarray(succ[0]).mean())
+        succ_sum += float(np.asarray(succ[0]["success"]).mean())
         trial += chunk
     sec = float(np.median(times))
     steps = b.runs * chunk * b.n_steps
     return {
+        "backend": backend,
+        "block": block if backend == "pallas" else None,
         "runs": b.runs,
         "devices": b.n_devices,
         "chunk_trials": chunk,

@@ -53,6 +53,7 @@ def metrics_record(
             "run_s": result.run_s,
             **timing,
             "backend": result.backend,
+            "chunk_backend": result.chunk_backend,
             "device": result.device,
             "resumed_from_trial": start,
         },

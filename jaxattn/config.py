@@ -16,6 +16,8 @@ import math
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+BACKENDS = ("auto", "xla", "pallas")  # run.backend (jaxattn.train.chunk_runner)
+
 
 class ConfigError(ValueError):
     """A bad config value; ``str(err)`` is one line: the field, the value and what is allowed."""
@@ -62,6 +64,9 @@ class RunConfig:
     trials: int = 20000  # (paper)
     seed: int = 0
     chunk: int = 1000  # trials per compiled call (never changes a number)
+    # how a chunk runs: "auto" takes the fused GPU kernel on a GPU when the task supports it,
+    # else XLA; "xla"; "pallas" (on a CPU the interpreted kernel: slow, for tests)
+    backend: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -221,6 +226,8 @@ def parse_value(cfg, name: str, text: str):
                 if t.lower() in ("0", "false", "no", "off"):
                     return False
                 raise ValueError
+            if kind is str:
+                return t
             if kind is int:
                 f = float(t)
                 if not f.is_integer():
@@ -442,6 +449,7 @@ def validate(cfg: CaptureExperiment) -> CaptureExperiment:
     _check(
         isinstance(r.chunk, int) and r.chunk >= 1, "run.chunk", r.chunk, "must be an integer >= 1"
     )
+    _check(r.backend in BACKENDS, "run.backend", r.backend, f"must be one of {', '.join(BACKENDS)}")
     for tr in c.trials:
         _check(
             isinstance(tr, int) and 1 <= tr <= r.trials,

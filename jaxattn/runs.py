@@ -86,6 +86,7 @@ def train_capture(
         C.validate(c)
     task, layers, tparams, lparams, names = build_capture(cfg, sweep)
     kwargs.setdefault("chunk", cfg.run.chunk)
+    kwargs.setdefault("backend", cfg.run.backend)
     kwargs.setdefault("snapshot_trials", cfg.checkpoint.trials)
     return train(
         task,

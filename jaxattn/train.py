@@ -4,31 +4,21 @@ Layout of a training batch: ``W`` sweep values x ``S`` sets x ``L`` learners, pl
 policies per set that act without learning. One compiled *chunk* function advances all of them by
 ``C`` trials; :func:`train` calls it ``ceil(trials / C)`` times (so a progress bar can move and
 snapshots can be taken between chunks). Chunking never changes a number: every random draw is
-keyed by ``(set id, stream, trial index)`` with :func:`jax.random.fold_in`, and trials past the
-end of the run inside the last chunk update nothing (their learning rates are masked to zero).
-
-Random streams of one set (``set_key = fold_in(key(seed), set_id)``):
-  * stream 0, the task: ``fold_in(fold_in(set_key, 0), trial)`` draws the trial's agent noise.
-    Every learner and every reference of a set meets the *same* agent (common random numbers),
-    so differences between learners are not noise between agents.
-  * stream 1 + l, learner l's action choices: one uniform per decision.
+keyed by ``(set id, stream, trial index)`` (:mod:`jaxattn.draws`), and trials past the end of the
+run inside the last chunk update nothing (their learning rates are masked to zero).
 
 A run's result depends only on its set id, learner, config and seed, never on how many runs
 share the batch.
 
-The trainer knows nothing about a task beyond this protocol (see :mod:`jaxattn.tasks.capture`):
-``n_actions``, ``max_steps``, ``draw_trial(key, params) -> (reset_noise, step_noise[max_steps])``,
-``reset_from_noise``, ``step_from_noise(state, action, noise_k, params) -> (state, reward, done,
-success)``, ``observe(state, params) -> obs`` and ``references``: name -> policy(state, params).
-An episode ends when ``done`` or after ``max_steps`` steps (time limit, treated as terminal).
+This module is the driver (chunks, snapshots, sharding over devices, the non-finite check). A
+chunk runs one of two ways, chosen by ``backend``:
+  * ``xla`` (:mod:`jaxattn.chunk_xla`): the single-run task and learner, vmapped; any task;
+  * ``pallas`` (:mod:`jaxattn.chunk_pallas`): the whole chunk in one fused GPU kernel (on a CPU,
+    interpreted: slow, for tests); tasks whose protocol is elementwise (the capture task);
+  * ``auto``: ``pallas`` on a GPU when the task supports it, else ``xla``.
+Both compute the same numbers (successes trial by trial; tables to float32 rounding).
 
-Actions that last several steps (the guiding task's primitives, stepped one segment at a time
-so that no run waits for another's longer primitive) are an optional method
-``decides(state, params) -> bool``: where it is False the run takes no decision and no TD
-update; its running action is passed to ``step_from_noise`` again and the rewards add up into
-the pending transition, which is updated at the next decision (one semi-Markov step: the
-rewards of one action are summed undiscounted, gamma applies once per decision). A choice
-uniform is drawn for every step and used only where the run decides.
+The task protocol is described in :mod:`jaxattn.chunk_xla`.
 """
 
 from __future__ import annotations
@@ -36,231 +26,17 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxattn import learners as L
+from jaxattn import chunk_pallas
+from jaxattn.chunk_xla import XlaChunk
+from jaxattn.config import BACKENDS
+from jaxattn.draws import set_keys
 from jaxattn.learners import Layers, LearnerParams
-
-TASK_STREAM = 0
-
-
-class Pending(NamedTuple):
-    """The transition waiting for its TD update (one learner, one run).
-
-    has:   bool []     a transition is pending
-    term:  bool []     it ended the episode (target = r)
-    cells: int32 [K]   its layer cells
-    action: int32 []
-    reward: float32 []
-    vals:  float32 [K] each layer's current table value at (cell, action)
-    """
-
-    has: jnp.ndarray
-    term: jnp.ndarray
-    cells: jnp.ndarray
-    action: jnp.ndarray
-    reward: jnp.ndarray
-    vals: jnp.ndarray
-
-
-def _no_pending(n_layers: int) -> Pending:
-    return Pending(
-        has=jnp.bool_(False),
-        term=jnp.bool_(False),
-        cells=jnp.zeros(n_layers, jnp.int32),
-        action=jnp.int32(0),
-        reward=jnp.float32(0.0),
-        vals=jnp.zeros(n_layers, jnp.float32),
-    )
-
-
-def _where(c, a, b):
-    return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
-
-
-def task_draws(task, set_key, trial, tparams):
-    """The task noise of one trial of one set (shared by all its runs)."""
-    key = jax.random.fold_in(jax.random.fold_in(set_key, TASK_STREAM), trial)
-    return task.draw_trial(key, tparams)
-
-
-def choice_uniforms(task, set_key, learner, trial):
-    """Learner ``learner``'s uniforms for one trial: float32 [max_steps], one per decision."""
-    key = jax.random.fold_in(jax.random.fold_in(set_key, 1 + learner), trial)
-    return jax.random.uniform(key, (task.max_steps,))
-
-
-@dataclass(frozen=True)
-class Trainer:
-    """Static description of one training batch; builds the compiled chunk function.
-
-    Memory layout (measured, see PERFORMANCE.md): the tables of all runs of a layer live in one
-    2-D array ``[runs, cells_k * n_actions]``, and each step does one gather of R rows and one
-    scatter of R values per layer. Everything else is the single-run code of the task and the
-    learner, vmapped over the flat run axis. A vmapped per-run ``.at[].add`` compiles to a 5-index
-    scatter that ran at half the speed on the 2-core CPU.
-    """
-
-    task: Any
-    layers: Layers
-    chunk: int
-
-    @property
-    def reference_names(self) -> tuple[str, ...]:
-        return tuple(self.task.references)
-
-    def _trial(self, tables, set_keys, trial, valid, lparams: LearnerParams, tparams):
-        """One trial of every run. Shapes: set_keys [S]; lparams leaves [S, W, R, ...] with R =
-        L learners then P references; tparams leaves [W]; tables layer k [S*W*R, cells_k*A].
-
-        A reference is a run that never learns (its alpha is 0) and whose action comes from its
-        fixed policy instead of the tables; batching it with the learners keeps the sequential
-        loop as short as one learner's.
-        """
-        task, layers = self.task, self.layers
-        n_actions = layers.n_actions
-        refs = tuple(task.references.values())
-        n_sets, n_sweep, n_runs = lparams.epsilon.shape
-        n_learners = n_runs - len(refs)
-        swr = (n_sets, n_sweep, n_runs)
-
-        def per_run(x, axes):  # put x's axes at `axes` of (S, W, R), broadcast, flatten
-            x = jnp.expand_dims(x, [i for i in range(3) if i not in axes])
-            return jnp.broadcast_to(x, swr + x.shape[3:]).reshape((-1,) + x.shape[3:])
-
-        # Randomness, drawn in bulk once per trial.
-        draw = lambda key, tp: task_draws(task, key, trial, tp)  # noqa: E731
-        reset_noise, step_noise = jax.vmap(jax.vmap(draw, (None, 0)), (0, None))(set_keys, tparams)
-        choice = lambda key, learner: choice_uniforms(task, key, learner, trial)  # noqa: E731
-        uniforms = jax.vmap(jax.vmap(choice, (None, 0)), (0, None))(
-            set_keys, jnp.arange(n_learners)
-        )
-        uniforms = jnp.concatenate([uniforms, jnp.zeros((n_sets, len(refs), task.max_steps))], 1)
-        uniforms = per_run(uniforms, (0, 2))  # [N, T]
-        step_noise = jax.tree.map(lambda x: per_run(x, (0, 1)), step_noise)  # [N, T, ...]
-        reset_noise = jax.tree.map(lambda x: per_run(x, (0, 1)), reset_noise)
-        tp_runs = jax.tree.map(lambda x: per_run(x, (1,)), tparams)
-        lp_runs = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), lparams)
-        policy = per_run(
-            jnp.concatenate(
-                [jnp.zeros(n_learners, jnp.int32), jnp.arange(1, len(refs) + 1, dtype=jnp.int32)]
-            ),
-            (2,),
-        )
-        state0 = jax.vmap(task.reset_from_noise)(reset_noise, tp_runs)
-        n = policy.shape[0]
-        run_ids = jnp.arange(n, dtype=jnp.int32)
-
-        # One int32 index per value (about 10 % less CPU time than a (run, column) index pair,
-        # measured) while it fits; the pair beyond 2**31 values a layer.
-        widths = [size * n_actions for size in layers.sizes]
-        flat1d = all(n * w < 2**31 for w in widths)
-
-        def gather(tables, cells):  # -> [N, K, A]
-            cols = cells[:, :, None] * n_actions + jnp.arange(n_actions, dtype=jnp.int32)
-            if flat1d:
-                return jnp.stack(
-                    [
-                        t.reshape(-1)[run_ids[:, None] * w + cols[:, k]]
-                        for k, (t, w) in enumerate(zip(tables, widths, strict=True))
-                    ],
-                    1,
-                )
-            return jnp.stack([t[run_ids[:, None], cols[:, k]] for k, t in enumerate(tables)], 1)
-
-        def scatter(tables, pend: Pending, inc):  # Q_k[s_k, a] += inc_k (eqs. 4-5)
-            cols = pend.cells * n_actions + pend.action[:, None]
-            if flat1d:
-                return tuple(
-                    t.reshape(-1).at[run_ids * w + cols[:, k]].add(inc[:, k]).reshape(t.shape)
-                    for k, (t, w) in enumerate(zip(tables, widths, strict=True))
-                )
-            return tuple(t.at[run_ids, cols[:, k]].add(inc[:, k]) for k, t in enumerate(tables))
-
-        # A task with ``decides`` (actions that last several steps) acts only where it decides;
-        # elsewhere the running action goes on and the pending transition collects the rewards.
-        # Tasks without it decide at every step, and compile to the same program as before.
-        decides = getattr(task, "decides", None)
-
-        def choose(rows, state, u, lp, tp, pol, pend, dec):
-            a = L.act(u, L.total_value(rows, lp), lp.epsilon)
-            for p, fn in enumerate(refs):
-                a = jnp.where(pol == p + 1, fn(state, tp), a)
-            if decides is not None:
-                a = jnp.where(dec, a, pend.action)
-            vals = rows[:, a]
-            q_sa = L.total_value(pend.vals, lp)
-            delta = L.td_error(q_sa, pend.reward, L.total_value(vals, lp), pend.term, lp.gamma)
-            update = pend.has & valid if decides is None else pend.has & valid & dec
-            inc = lp.alpha * jnp.where(update, delta, 0.0)
-            return a, vals, inc
-
-        def advance(state, alive, succ, a, z, tp, cells, vals, inc, pend, dec):
-            same = (cells == pend.cells) & (a == pend.action) & pend.has
-            vals = jnp.where(same, vals + inc, vals)  # = re-reading the updated tables
-            new_state, r, done, success = task.step_from_noise(state, a, z, tp)
-            state = _where(alive, new_state, state)
-            fresh = Pending(has=alive, term=done, cells=cells, action=a, reward=r, vals=vals)
-            if decides is not None:  # go on: the same transition, its rewards summed
-                going = pend._replace(
-                    term=jnp.where(alive, done, pend.term),
-                    reward=pend.reward + jnp.where(alive, r, 0.0),
-                )
-                fresh = _where(dec, fresh, going)
-            return state, alive & ~done, succ | (alive & success), fresh
-
-        cells_of = jax.vmap(lambda s, tp: L.layer_cells(layers, task.observe(s, tp)))
-
-        def body(carry, xs):
-            tables, state, alive, succ, finite, pend = carry
-            u, z = xs
-            cells = cells_of(state, tp_runs)
-            rows = gather(tables, cells)
-            # An ended episode decides at once: its terminal update is due.
-            dec = None if decides is None else jax.vmap(decides)(state, tp_runs) | ~alive
-            a, vals, inc = jax.vmap(choose)(rows, state, u, lp_runs, tp_runs, policy, pend, dec)
-            tables = scatter(tables, pend, inc)
-            finite = finite & jnp.all(jnp.isfinite(inc), axis=1)
-            state, alive, succ, pend = jax.vmap(advance)(
-                state, alive, succ, a, z, tp_runs, cells, vals, inc, pend, dec
-            )
-            return (tables, state, alive, succ, finite, pend), None
-
-        carry = (
-            tables,
-            state0,
-            jnp.ones(n, bool),
-            jnp.zeros(n, bool),
-            jnp.ones(n, bool),
-            jax.tree.map(
-                lambda x: jnp.broadcast_to(x, (n,) + x.shape), _no_pending(layers.n_layers)
-            ),
-        )
-        xs = (uniforms.T, jax.tree.map(lambda x: jnp.moveaxis(x, 1, 0), step_noise))
-        (tables, _, _, succ, finite, pend), _ = jax.lax.scan(body, carry, xs)
-        # The last transition is terminal (done or time limit): target = r.
-        q_sa = jax.vmap(L.total_value)(pend.vals, lp_runs)
-        inc = lp_runs.alpha * jnp.where(pend.has & valid, pend.reward - q_sa, 0.0)[:, None]
-        tables = scatter(tables, pend, inc)
-        finite = finite & jnp.all(jnp.isfinite(inc), axis=1)
-        return tables, (succ.reshape(swr), finite.reshape(swr))
-
-    def chunk_fn(self, tables, set_keys, trial0, n_valid, lparams, tparams):
-        """Advance all runs by ``chunk`` trials (those past ``n_valid`` learn nothing).
-
-        Returns ``(tables, success, finite)``, the last two bool [S, W, R, chunk]: each trial's
-        success, and whether every TD update of the run so far in that trial was finite.
-        """
-
-        def body(tables, i):
-            return self._trial(tables, set_keys, trial0 + i, i < n_valid, lparams, tparams)
-
-        tables, (succ, finite) = jax.lax.scan(body, tables, jnp.arange(self.chunk, dtype=jnp.int32))
-        return tables, jnp.moveaxis(succ, 0, -1), jnp.moveaxis(finite, 0, -1)
 
 
 class NonFiniteError(FloatingPointError):
@@ -287,6 +63,7 @@ class TrainResult:
     success: bool [W, S, L + P, trials], names in ``run_names`` (learners then references).
     tables: final tables, tuple over layers of float32 [W, S, L, cells_k, n_actions].
     snapshots: trial -> tables, taken after that many trials.
+    returns: each trial's return (the sum of its rewards), with ``record_returns``.
     """
 
     success: np.ndarray
@@ -295,11 +72,13 @@ class TrainResult:
     run_names: tuple[str, ...]
     compile_s: float
     run_s: float
-    backend: str
+    backend: str  # the platform, e.g. cpu or gpu
     device: str
+    chunk_backend: str = "xla"  # the way chunks ran: xla or pallas
+    returns: np.ndarray | None = None  # float32 like success, with record_returns
 
 
-def sharded_chunk_fn(trainer: Trainer, devices: Sequence[Any]):
+def sharded_chunk_fn(trainer, devices: Sequence[Any]):
     """``trainer.chunk_fn`` spread over ``devices`` by sets (``shard_map``; each device runs
     whole sets, no communication), and the sharding of its set-major arrays."""
     if len(devices) == 1:
@@ -310,15 +89,35 @@ def sharded_chunk_fn(trainer: Trainer, devices: Sequence[Any]):
         trainer.chunk_fn,
         mesh=mesh,
         in_specs=(P("sets"), P("sets"), P(), P(), P("sets"), P()),
-        out_specs=(P("sets"), P("sets"), P("sets")),
+        out_specs=P("sets"),  # tables and every per-trial output are set-major
         check_vma=False,
     )
     return fn, jax.sharding.NamedSharding(mesh, P("sets"))
 
 
-def set_keys(seed: int, set_ids: Sequence[int]):
-    root = jax.random.key(seed)
-    return jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.asarray(set_ids, jnp.uint32))
+def chunk_runner(task, layers: Layers, chunk: int, backend: str = "auto", *,
+                 record_returns: bool = False, platform: str | None = None):  # fmt: skip
+    """The object that runs a chunk (``XlaChunk`` or ``PallasChunk``) for ``backend``.
+
+    ``auto`` takes the fused kernel on a GPU when the task supports it
+    (:func:`jaxattn.chunk_pallas.unsupported`), else XLA; ``pallas`` off a GPU runs the kernel
+    in interpret mode (slow: for tests).
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"run.backend = {backend!r}: must be one of {', '.join(BACKENDS)}")
+    platform = platform or jax.default_backend()
+    if backend == "auto":
+        ok = platform == "gpu" and chunk_pallas.unsupported(task) is None
+        backend = "pallas" if ok else "xla"
+    if backend == "xla":
+        return XlaChunk(task=task, layers=layers, chunk=chunk, record_returns=record_returns)
+    return chunk_pallas.PallasChunk(
+        task=task,
+        layers=layers,
+        chunk=chunk,
+        record_returns=record_returns,
+        interpret=platform != "gpu",
+    )
 
 
 def stack_learners(learners: dict[str, LearnerParams]) -> LearnerParams:
@@ -343,6 +142,8 @@ def train(
     tables=None,
     start_trial: int = 0,
     devices: Sequence[Any] | None = None,
+    backend: str = "auto",
+    record_returns: bool = False,
 ) -> TrainResult:
     """Train every set x learner x sweep value for ``trials`` trials with one compiled function.
 
@@ -361,6 +162,9 @@ def train(
         ``start_trial`` trials.
       devices: devices to spread the sets over (default: all local devices of the default
         backend); sets are padded to a multiple of their number and the padding is dropped.
+      backend: how a chunk runs: ``auto`` (the fused kernel on a GPU when the task supports
+        it, else XLA), ``xla`` or ``pallas`` (see :func:`chunk_runner`).
+      record_returns: also return each trial's return (``TrainResult.returns``).
 
     Returns a :class:`TrainResult`; ``success`` covers trials ``start_trial .. trials - 1``.
     """
@@ -369,11 +173,13 @@ def train(
     n_sweep = int(jax.tree.leaves(tparams)[0].shape[0])
     n_learners = int(lparams.epsilon.shape[-1])
     chunk = max(1, min(chunk or 1000, trials - start_trial or 1))
-    trainer = Trainer(task=task, layers=layers, chunk=chunk)
+    devices = list(devices) if devices is not None else jax.local_devices()
+    trainer = chunk_runner(
+        task, layers, chunk, backend, record_returns=record_returns, platform=devices[0].platform
+    )
     n_refs = len(trainer.reference_names)
     n_runs = n_learners + n_refs
     n_actions = layers.n_actions
-    devices = list(devices) if devices is not None else jax.local_devices()
     n_dev = max(1, min(len(devices), n_sets))
     devices = devices[:n_dev]
     padded = -(-n_sets // n_dev) * n_dev
@@ -428,23 +234,25 @@ def train(
     snapshots: dict[int, tuple] = {}
     if start_trial in snapshot_trials:
         snapshots[start_trial] = to_host(dev_tables)
-    outs = []
+    outs, rets = [], []
     done = start_trial
     t0 = time.perf_counter()
     for stop in stops:
         while done < stop:
             n = min(chunk, stop - done)
-            dev_tables, succ, finite = compiled(
+            dev_tables, per_trial = compiled(
                 dev_tables, keys, jnp.int32(done), jnp.int32(n), lp, tparams
             )
-            finite = np.asarray(finite)[:n_sets, ..., :n]
+            finite = np.asarray(per_trial["finite"])[:n_sets, ..., :n]
             if not finite.all():
                 s, w, r, t = np.argwhere(~finite)[np.argmin(np.argwhere(~finite)[:, 3])]
                 raise NonFiniteError(
                     f"non-finite Q-value update in learner {run_names[r]} (set {set_ids[s]}, "
                     f"sweep value {w}) at trial {done + t + 1}"
                 )
-            outs.append(np.asarray(succ)[:n_sets, ..., :n])
+            outs.append(np.asarray(per_trial["success"])[:n_sets, ..., :n])
+            if record_returns:
+                rets.append(np.asarray(per_trial["returns"])[:n_sets, ..., :n])
             done += n
             if on_chunk is not None:
                 on_chunk(
@@ -459,11 +267,13 @@ def train(
     jax.block_until_ready(dev_tables)
     run_s = time.perf_counter() - t0
     final = to_host(dev_tables)
-    success = (
-        np.concatenate(outs, axis=-1).transpose(1, 0, 2, 3)
-        if outs
-        else np.zeros((n_sweep, n_sets, n_runs, 0), bool)
-    )
+
+    def joined(parts, dtype):  # chunks [S, W, R, n] -> [W, S, R, trials]
+        if not parts:
+            return np.zeros((n_sweep, n_sets, n_runs, 0), dtype)
+        return np.concatenate(parts, axis=-1).transpose(1, 0, 2, 3)
+
+    success = joined(outs, bool)
     return TrainResult(
         success=success,
         tables=final,
@@ -471,6 +281,8 @@ def train(
         run_names=run_names,
         compile_s=compile_s,
         run_s=run_s,
-        backend=jax.default_backend(),
+        backend=devices[0].platform,
         device=f"{n_dev} x {devices[0].device_kind}",
+        chunk_backend="pallas" if isinstance(trainer, chunk_pallas.PallasChunk) else "xla",
+        returns=joined(rets, np.float32) if record_returns else None,
     )

@@ -12,6 +12,7 @@ import numpy as np
 from flax import struct
 from reference_numpy import Learner
 
+from jaxattn import draws as D
 from jaxattn import learners as L
 from jaxattn import train as T
 from jaxattn.mesh import Mesh
@@ -102,8 +103,8 @@ def _train_beside_numpy(task, epsilon, trials, chunk, episode):
             learner = Learner(layers.sizes, 3, lp.alpha, lp.lam, lp.epsilon, lp.gamma, lp.bias)
             succ = []
             for t in range(trials):
-                _, u_step = T.task_draws(task, keys[s], t, {"unused": jnp.zeros(())})
-                u_choice = np.asarray(T.choice_uniforms(task, keys[s], j, t))
+                _, u_step = D.task_draws(task, keys[s], t, {"unused": jnp.zeros(())})
+                u_choice = np.asarray(D.choice_uniforms(task, keys[s], j, t))
                 ok, *extra = episode(learner, cells_of, u_choice, np.asarray(u_step), ref)
                 succ.append(ok)
                 extras.append(extra)

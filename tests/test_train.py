@@ -12,6 +12,7 @@ import pytest
 from reference_numpy import Capture, Learner, run_trial
 
 from jaxattn import config as C
+from jaxattn import draws as D
 from jaxattn import train as T
 from jaxattn.runs import build_capture, train_capture
 
@@ -40,7 +41,7 @@ def test_trainer_matches_numpy_reference_with_same_draws(task):
     env = Capture(sigma2=cfg.task.sigma2)
     keys = T.set_keys(cfg.run.seed, range(2))
     for s in range(2):
-        draws = [T.task_draws(tk, keys[s], t, tp) for t in range(trials)]
+        draws = [D.task_draws(tk, keys[s], t, tp) for t in range(trials)]
         for i, name in enumerate(result.run_names):
             ref = {"reference1": 1, "reference2": 2}.get(name)
             j = min(i, 2)  # references reuse a learner's params (they ignore them)
@@ -48,7 +49,7 @@ def test_trainer_matches_numpy_reference_with_same_draws(task):
             learner = Learner(layers.sizes, 3, lp.alpha, lp.lam, lp.epsilon, lp.gamma, lp.bias)
             succ = []
             for t in range(trials):
-                u = np.asarray(T.choice_uniforms(tk, keys[s], min(i, 2), t)) if not ref else None
+                u = np.asarray(D.choice_uniforms(tk, keys[s], min(i, 2), t)) if not ref else None
                 sign, z = draws[t]
                 succ.append(
                     run_trial(env, learner, mesh, layers.dims, float(sign), np.asarray(z), u, ref)

@@ -1,0 +1,132 @@
+"""The fused kernel path against the XLA path, on the same seeds: do they agree, how fast is each.
+
+    python -m benchmarks.kernel --out DIR [--same SETS,TRIALS] [--runs 300,30000,...]
+                                [--blocks 32,64,128] [--fig3 SETS,TRIALS]
+
+* ``same``: ``train_capture`` with ``run.backend`` xla and pallas on the same config and seed
+  (references included): how many (set, run, trial) successes differ, the first trial where a
+  run's successes part, and the largest table difference. On a CPU the pallas path is the
+  interpreted kernel; on a GPU the Triton kernel.
+* ``scaling``: learner steps/s of the kernel path at each run count (learners only; compile time
+  apart; median of timed calls after a warm-up, each ended by ``block_until_ready``), with each
+  GPU program owning ``block`` runs; and the XLA path at the same sizes (``--xla-runs``).
+* ``fig3``: the paper-scale train call on each path (compile and run apart).
+
+Writes ``DIR/kernel.json``; prints one JSON line per measurement.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from benchmarks.capture import throughput
+from jaxattn import config as C
+from jaxattn.runs import train_capture
+
+
+def same_numbers(sets: int, trials: int, chunk: int = 1000, seed: int = 0) -> dict:
+    """Both paths on one config: differing successes, first diverging trial, table difference."""
+    cfg = C.CaptureExperiment(
+        run=C.RunConfig(sets=sets, trials=trials, seed=seed, chunk=min(chunk, trials)),
+        checkpoint=C.CheckpointConfig(trials=(trials,)),
+    )
+    out = {"sets": sets, "trials": trials}
+    res = {}
+    for backend in ("xla", "pallas"):
+        t0 = time.perf_counter()
+        r = train_capture(C.set_field(cfg, "run.backend", backend))
+        out[backend] = {"wall_s": time.perf_counter() - t0, "compile_s": r.compile_s,
+                        "run_s": r.run_s, "ran": r.chunk_backend}  # fmt: skip
+        res[backend] = r
+    a, b = res["xla"], res["pallas"]
+    differ = a.success != b.success  # [W, S, R, T]
+    runs_differ = differ.any(axis=-1)
+    first = np.where(differ.any(axis=(0, 1, 2)))[0]
+    out["names"] = list(a.run_names)
+    out["trials_differ"] = int(differ.sum())
+    out["trials_total"] = int(differ.size)
+    out["runs_differ"] = int(runs_differ.sum())
+    out["runs_total"] = int(runs_differ.size)
+    out["first_differing_trial"] = int(first[0]) if first.size else None
+    out["runs_differ_by_name"] = dict(
+        zip(a.run_names, map(int, runs_differ.sum(axis=(0, 1))), strict=True)
+    )
+    pairs = list(zip(a.tables, b.tables, strict=True))
+    out["table_max_abs_diff"] = [float(np.abs(x - y).max()) for x, y in pairs]
+    out["tables_bit_equal"] = [bool(np.array_equal(x, y)) for x, y in pairs]
+    window = min(2000, trials)
+    out["final_success"] = {
+        k: dict(zip(a.run_names, map(float, r.success[0, :, :, -window:].mean(axis=(0, 2))),
+                    strict=True))
+        for k, r in res.items()
+    }  # fmt: skip
+    return out
+
+
+def fig3_train(sets: int, trials: int, backend: str) -> dict:
+    cfg = C.CaptureExperiment(run=C.RunConfig(sets=sets, trials=trials, backend=backend))
+    t0 = time.perf_counter()
+    r = train_capture(cfg)
+    return {"backend": backend, "ran": r.chunk_backend, "sets": sets, "trials": trials,
+            "wall_s": time.perf_counter() - t0, "compile_s": r.compile_s, "run_s": r.run_s,
+            "device": r.device}  # fmt: skip
+
+
+def _ints(text):
+    return tuple(int(x) for x in text.split(",") if x)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.kernel")
+    p.add_argument("--out", type=Path, default=Path("results/kernel"))
+    p.add_argument("--same", type=_ints, default=(8, 400))
+    p.add_argument("--runs", type=_ints, default=(300, 3000, 30_000, 300_000, 999_999))
+    p.add_argument("--xla-runs", type=_ints, default=(300, 30_000))
+    p.add_argument("--blocks", type=_ints, default=(128,))
+    p.add_argument("--block-runs", type=int, default=30_000)
+    p.add_argument("--target-steps", type=float, default=1.5e8)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--fig3", type=_ints, default=(100, 20_000))
+    args = p.parse_args(argv)
+    dev = jax.local_devices()
+    out = {"device": dev[0].device_kind, "platform": dev[0].platform, "jax": jax.__version__}
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    def log(key, row):
+        print(json.dumps({key: row}), flush=True)
+        out.setdefault(key, []).append(row)
+        (args.out / "kernel.json").write_text(json.dumps(out, indent=1))
+
+    if args.same and args.same[0]:
+        log("same", same_numbers(*args.same))
+    for runs in args.runs:
+        for block in args.blocks if runs == args.block_runs else args.blocks[-1:]:
+            try:
+                row = throughput(runs, dev[:1], target_steps=args.target_steps,
+                                 repeats=args.repeats, max_chunk=1000, backend="pallas",
+                                 block=block)  # fmt: skip
+            except Exception as err:  # an OOM or a lowering error is a result
+                row = {"runs": runs, "block": block, "error": f"{type(err).__name__}: {err}"[:600]}
+            log("scaling", row)
+    for runs in args.xla_runs:
+        try:
+            row = throughput(runs, dev[:1], target_steps=min(args.target_steps, 3e7),
+                             repeats=args.repeats, max_chunk=1000, backend="xla")  # fmt: skip
+        except Exception as err:
+            row = {"runs": runs, "backend": "xla", "error": f"{type(err).__name__}: {err}"[:600]}
+        log("scaling", row)
+    if args.fig3 and args.fig3[0]:
+        for backend in ("pallas", "xla"):
+            log("fig3_train", fig3_train(*args.fig3, backend))
+    return out
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,397 @@
+"""The fused way of running a chunk: every trial and step of a chunk in one Pallas kernel.
+
+On a GPU the XLA path (:mod:`jaxattn.chunk_xla`) launches its step's kernels once per
+dependent step, and at paper scale (500 runs, 500,000 dependent steps) that launch latency is
+the whole wall time. Here each GPU program owns ``block`` runs, one lane each, and runs a whole
+chunk of trials x steps with no launch in between: tables stay in global memory, each step
+gathers its rows, and the pending update is stored in place (Triton, through Pallas).
+
+The kernel is written once against the trainer's protocol, evaluated on a *vector of runs*:
+
+  * the task's ``reset_from_noise``, ``step_from_noise`` and reference policies, called with
+    every state leaf a ``[block]`` vector (they are elementwise single-run code);
+  * its ``features(state, params)``, the observation as a tuple of per-run scalars
+    (``observe`` is their stack; Triton has no small non-power-of-two axes);
+  * the learner's :func:`~jaxattn.learners.total_value`, :func:`~jaxattn.learners.act_columns`
+    and :func:`~jaxattn.learners.td_error`, and :func:`~jaxattn.mesh.prefix_cells` for the
+    layer cells;
+  * the same pending-transition logic as the XLA path, so a run computes the same numbers.
+
+Random numbers are the trainer's own (:func:`jaxattn.draws.chunk_draws`): drawn for the whole
+chunk outside the kernel, with the same ``fold_in`` keys, and passed in. A run's successes on
+this path therefore equal the XLA path's trial by trial, and its tables agree to float32
+rounding (the two compilers may contract ``a + b*c`` into an FMA in different places).
+
+A task runs here when :func:`unsupported` returns None: it needs ``features``, scalar state
+leaves, scalar reset-noise leaves and ``[max_steps]`` step-noise leaves, and no ``decides``
+(actions lasting several steps keep the XLA path, whose semi-Markov bookkeeping is not ported).
+The MJX guiding task cannot lower to Triton at all (its physics is gathers, scans and
+while loops over contacts), so it always takes the XLA path.
+
+On a CPU, ``interpret=True`` runs the same kernel through XLA: slow, for tests.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from jaxattn import learners as L
+from jaxattn.chunk_xla import Pending
+from jaxattn.draws import chunk_draws
+from jaxattn.learners import Layers, LearnerParams
+from jaxattn.mesh import prefix_cells
+
+BLOCK = 128  # runs per GPU program, one lane each (4 warps)
+
+
+def unsupported(task) -> str | None:
+    """Why ``task`` cannot run in the kernel, or None if it can."""
+    if getattr(task, "decides", None) is not None:
+        return "its actions last several steps (decides): the kernel has no semi-Markov updates"
+    if not callable(getattr(task, "features", None)):
+        return "it has no elementwise features(state, params) (the observation as scalars)"
+    return None
+
+
+def _lanes(x, block: int):
+    return jnp.broadcast_to(jnp.asarray(x), (block,))
+
+
+def _as_kernel_dtype(x):
+    """Triton refs of bools are awkward: bools travel as int32 and are compared back."""
+    return x.astype(jnp.int32) if x.dtype == jnp.bool_ else x
+
+
+@dataclass(frozen=True)
+class PallasChunk:
+    """A chunk of trials of every run as one Pallas kernel; the same interface and numbers as
+    :class:`jaxattn.chunk_xla.XlaChunk` (``chunk_fn``, ``reference_names``)."""
+
+    task: Any
+    layers: Layers
+    chunk: int
+    record_returns: bool = False
+    interpret: bool = False
+    block: int = BLOCK
+
+    def __post_init__(self):
+        why = unsupported(self.task)
+        if why is not None:
+            raise ValueError(f"run.backend = 'pallas': task {type(self.task).__name__}: {why}")
+
+    @property
+    def reference_names(self) -> tuple[str, ...]:
+        return tuple(self.task.references)
+
+    def chunk_fn(self, tables, set_keys, trial0, n_valid, lparams: LearnerParams, tparams):
+        """Advance all runs by ``chunk`` trials; see :meth:`XlaChunk.chunk_fn`."""
+        task, layers, n_trials = self.task, self.layers, self.chunk
+        n_sets, n_sweep, n_runs = lparams.epsilon.shape
+        n_refs = len(task.references)
+        n_learners = n_runs - n_refs
+        n = n_sets * n_sweep * n_runs
+        block = self.block
+        if self.interpret:
+            # The interpreter turns a masked store into a gather and a scatter, so padding
+            # lanes (which alias the last run) would race with it: use a block that divides n.
+            block = max(b for b in range(1, min(block, n) + 1) if n % b == 0)
+        n_prog = -(-n // block)
+        k_layers = layers.n_layers
+
+        # Which draws each run reads: the task noise of its (set, sweep value), the choice
+        # uniforms of its (set, learner); references read learner 0's and never use them.
+        ids = jnp.arange(n, dtype=jnp.int32)
+        run_in_set = ids % n_runs
+        noise_idx = ids // n_runs  # = set * W + sweep value (runs are set-major)
+        choice_idx = (ids // (n_sweep * n_runs)) * n_learners + jnp.where(
+            run_in_set < n_learners, run_in_set, 0
+        )
+        policy = jnp.where(run_in_set < n_learners, 0, run_in_set - n_learners + 1)
+        all_ones = jnp.full_like(ids, -1)  # see _rounded
+        index = jnp.stack([noise_idx, choice_idx, policy, all_ones])
+        lp = jax.tree.map(lambda x: x.reshape((n,) + x.shape[3:]), lparams)
+        lp_rows = jnp.concatenate(
+            [lp.alpha.T, lp.lam.T, jnp.stack([lp.epsilon, lp.gamma, lp.bias])]
+        ).astype(jnp.float32)
+        tp_leaves, tp_def = jax.tree.flatten(tparams)
+        tp_dtypes = [x.dtype for x in tp_leaves]
+        tp_runs = [_as_kernel_dtype(jnp.repeat(jnp.tile(x, n_sets), n_runs)) for x in tp_leaves]
+
+        reset_noise, step_noise, uniforms = chunk_draws(
+            task, set_keys, trial0, n_trials, tparams, n_learners
+        )  # [C, S, W, ...], [C, S, W, T, ...], [C, S, L, T]
+        r_leaves, r_def = jax.tree.flatten(reset_noise)
+        z_leaves, z_def = jax.tree.flatten(step_noise)
+        for x in r_leaves:
+            if x.ndim != 3:
+                raise ValueError("run.backend = 'pallas': reset noise leaves must be scalars")
+        for x in z_leaves:
+            if x.ndim != 4:
+                raise ValueError("run.backend = 'pallas': step noise leaves must be [max_steps]")
+        r_dtypes = [x.dtype for x in r_leaves]
+        z_dtypes = [x.dtype for x in z_leaves]
+        sw = n_sets * n_sweep
+        r_in = [_as_kernel_dtype(x.reshape(n_trials, sw)) for x in r_leaves]
+        z_in = [
+            _as_kernel_dtype(jnp.moveaxis(x.reshape(n_trials, sw, -1), 1, 2)) for x in z_leaves
+        ]  # [C, T, S*W]
+        u_in = jnp.moveaxis(uniforms.reshape(n_trials, n_sets * n_learners, -1), 1, 2)
+
+        n_in = 3 + len(tp_runs) + len(r_in) + len(z_in) + 1
+        widths = [t.shape[1] for t in tables]
+        kernel = functools.partial(
+            _kernel,
+            spec=_Spec(
+                task=task,
+                layers=layers,
+                n=n,
+                block=block,
+                trials=n_trials,
+                tp=(tp_def, tuple(tp_dtypes)),
+                reset=(r_def, tuple(r_dtypes)),
+                step=(z_def, tuple(z_dtypes)),
+                n_tp=len(tp_runs),
+                n_reset=len(r_in),
+                n_step=len(z_in),
+                record_returns=self.record_returns,
+            ),
+        )
+        per_trial = [jnp.int32, jnp.int32] + ([jnp.float32] if self.record_returns else [])
+        out_shape = [jax.ShapeDtypeStruct((n, w), jnp.float32) for w in widths] + [
+            jax.ShapeDtypeStruct((n_trials, n_prog * block), dt) for dt in per_trial
+        ]
+        call = _pallas_call(
+            kernel,
+            n_prog,
+            tuple(out_shape),
+            {n_in + k: k for k in range(k_layers)},
+            self.interpret,
+            block,
+        )
+        outs = call(
+            jnp.reshape(n_valid, (1,)).astype(jnp.int32),
+            index,
+            lp_rows,
+            *tp_runs,
+            *r_in,
+            *z_in,
+            u_in,
+            *tables,
+        )
+        tables, per = tuple(outs[:k_layers]), outs[k_layers:]
+
+        def shaped(x):  # [C, padded runs] -> [S, W, R, C]
+            return jnp.moveaxis(x[:, :n].reshape(n_trials, n_sets, n_sweep, n_runs), 0, -1)
+
+        out = {"success": shaped(per[0]) != 0, "finite": shaped(per[1]) != 0}
+        if self.record_returns:
+            out["returns"] = shaped(per[2])
+        return tables, out
+
+
+@dataclass(frozen=True)
+class _Spec:
+    task: Any
+    layers: Layers
+    n: int
+    block: int
+    trials: int
+    tp: tuple
+    reset: tuple
+    step: tuple
+    n_tp: int
+    n_reset: int
+    n_step: int
+    record_returns: bool
+
+
+def _pallas_call(kernel, n_prog, out_shape, aliases, interpret, block):
+    from jax.experimental import pallas as pl
+
+    kwargs = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as pl_triton
+
+        # One lane per thread: a block of 128 runs is 4 warps; nothing to pipeline.
+        kwargs["compiler_params"] = pl_triton.CompilerParams(
+            num_warps=max(1, block // 32), num_stages=1
+        )
+    return pl.pallas_call(
+        kernel,
+        grid=(n_prog,),
+        out_shape=out_shape,
+        input_output_aliases=aliases,
+        interpret=interpret,
+        **kwargs,
+    )
+
+
+def _rounded(x, all_ones):
+    """``x``, rounded to float32 before anything adds it to a table value.
+
+    The XLA path adds each TD increment ``alpha * delta`` to its table in a scatter, after the
+    product is rounded; a compiler that sees ``v + alpha * delta`` in one loop body contracts it
+    into one FMA (XLA's CPU backend always allows that), which rounds once instead of twice and
+    lets the two paths drift apart by an ulp, then by a flipped near-tie. Passing the product's
+    bits through an AND with ``all_ones``, a run-time value the compiler cannot see is all ones,
+    keeps the product rounded on its own.
+    """
+    bits = jax.lax.bitcast_convert_type(x, jnp.int32) & all_ones
+    return jax.lax.bitcast_convert_type(bits, jnp.float32)
+
+
+def _store(ref, index, value, mask):
+    """``ref[index] = value`` in the lanes where ``mask`` is set (the others store nothing)."""
+    from jax.experimental.pallas import triton as pl_triton
+
+    pl_triton.store(ref.at[index], value, mask=mask)
+
+
+def _kernel(*refs, spec: _Spec):
+    from jax.experimental import pallas as pl
+
+    task, layers, block = spec.task, spec.layers, spec.block
+    k_layers, n_actions, n_steps = layers.n_layers, layers.n_actions, task.max_steps
+    refs = list(refs)
+    n_valid_ref, index_ref, lp_ref = refs[:3]
+    pos = 3
+    tp_refs = refs[pos : pos + spec.n_tp]
+    pos += spec.n_tp
+    reset_refs = refs[pos : pos + spec.n_reset]
+    pos += spec.n_reset
+    step_refs = refs[pos : pos + spec.n_step]
+    pos += spec.n_step
+    u_ref = refs[pos]
+    pos += 1
+    pos += k_layers  # the tables' inputs, aliased with the outputs below
+    table_refs = refs[pos : pos + k_layers]
+    pos += k_layers
+    succ_ref, finite_ref = refs[pos], refs[pos + 1]
+    ret_ref = refs[pos + 2] if spec.record_returns else None
+
+    lane = pl.program_id(0) * block + jnp.arange(block, dtype=jnp.int32)
+    live = lane < spec.n
+    run = jnp.minimum(lane, spec.n - 1)  # padding lanes read the last run and write nothing
+    noise_i, choice_i, policy = index_ref[0, run], index_ref[1, run], index_ref[2, run]
+    all_ones = index_ref[3, run]
+    lp = LearnerParams(
+        alpha=tuple(lp_ref[k, run] for k in range(k_layers)),
+        lam=tuple(lp_ref[k_layers + k, run] for k in range(k_layers)),
+        epsilon=lp_ref[2 * k_layers, run],
+        gamma=lp_ref[2 * k_layers + 1, run],
+        bias=lp_ref[2 * k_layers + 2, run],
+    )
+
+    def typed(values, dtypes):
+        return [
+            v != 0 if dt == jnp.bool_ else v.astype(dt)
+            for v, dt in zip(values, dtypes, strict=True)
+        ]
+
+    tp = spec.tp[0].unflatten(typed([r[run] for r in tp_refs], spec.tp[1]))
+    refs_fns = tuple(task.references.values())
+    n_valid = n_valid_ref[0]
+
+    def layer_values(cells):  # values[k][a] of every layer at its cell
+        return [
+            [table_refs[k][run, cells[k] * n_actions + a] for a in range(n_actions)]
+            for k in range(k_layers)
+        ]
+
+    def store_update(pend: Pending, inc, mask):  # Q_k[s_k, a] += inc_k (eqs. 4-5), in place
+        for k in range(k_layers):
+            col = pend.cells[k] * n_actions + pend.action
+            _store(table_refs[k], (run, col), pend.vals[k] + inc[k], mask)
+
+    def all_finite(inc):
+        ok = jnp.isfinite(inc[0])
+        for x in inc[1:]:
+            ok = ok & jnp.isfinite(x)
+        return ok
+
+    def trial_body(t, unused):
+        valid = t < n_valid
+        reset = spec.reset[0].unflatten(typed([r[t, noise_i] for r in reset_refs], spec.reset[1]))
+        state = jax.tree.map(lambda x: _lanes(x, block), task.reset_from_noise(reset, tp))
+        zeros_i = jnp.zeros((block,), jnp.int32)
+        zeros_f = jnp.zeros((block,), jnp.float32)
+        false = jnp.zeros((block,), jnp.bool_)
+        pend = Pending(
+            has=false,
+            term=false,
+            cells=(zeros_i,) * k_layers,
+            action=zeros_i,
+            reward=zeros_f,
+            vals=(zeros_f,) * k_layers,
+        )
+
+        def step_body(k, carry):
+            state, alive, succ, finite, ret, pend = carry
+            cells = prefix_cells(layers.mesh, task.features(state, tp), layers.dims)
+            rows = layer_values(cells)
+            u = u_ref[t, k, choice_i]
+            q = [L.total_value([rows[j][a] for j in range(k_layers)], lp) for a in range(n_actions)]
+            a = L.act_columns(u, q, lp.epsilon)
+            for p, fn in enumerate(refs_fns):
+                a = jnp.where(policy == p + 1, _lanes(fn(state, tp), block), a)
+            vals = []
+            for j in range(k_layers):
+                v = rows[j][0]
+                for b in range(1, n_actions):
+                    v = jnp.where(a == b, rows[j][b], v)
+                vals.append(v)
+            q_sa = L.total_value(pend.vals, lp)
+            delta = L.td_error(q_sa, pend.reward, L.total_value(vals, lp), pend.term, lp.gamma)
+            update = pend.has & valid
+            inc = [
+                _rounded(lp.alpha[j] * jnp.where(update, delta, 0.0), all_ones)
+                for j in range(k_layers)
+            ]
+            store_update(pend, inc, live & update)
+            finite = finite & all_finite(inc)
+            vals = [
+                jnp.where((cells[j] == pend.cells[j]) & (a == pend.action) & pend.has,
+                          vals[j] + inc[j], vals[j])
+                for j in range(k_layers)
+            ]  # fmt: skip
+            z = spec.step[0].unflatten(typed([r[t, k, noise_i] for r in step_refs], spec.step[1]))
+            new_state, r, done, success = task.step_from_noise(state, a, z, tp)
+            state = jax.tree.map(
+                lambda x, y: jnp.where(alive, _lanes(x, block), y), new_state, state
+            )
+            r = _lanes(r, block).astype(jnp.float32)
+            fresh = Pending(
+                has=alive,
+                term=_lanes(done, block),
+                cells=tuple(cells),
+                action=a,
+                reward=r,
+                vals=tuple(vals),
+            )
+            ret = ret + jnp.where(alive, r, 0.0)
+            succ = succ | (alive & success)
+            return state, alive & ~done, succ, finite, ret, fresh
+
+        init = (state, ~false, false, ~false, zeros_f, pend)
+        _, _, succ, finite, ret, pend = jax.lax.fori_loop(0, n_steps, step_body, init)
+        # The last transition is terminal (done or time limit): target = r.
+        q_sa = L.total_value(pend.vals, lp)
+        update = pend.has & valid
+        inc = [
+            _rounded(lp.alpha[j] * jnp.where(update, pend.reward - q_sa, 0.0), all_ones)
+            for j in range(k_layers)
+        ]
+        store_update(pend, inc, live & update)
+        finite = finite & all_finite(inc)
+        succ_ref[t, lane] = succ.astype(jnp.int32)
+        finite_ref[t, lane] = finite.astype(jnp.int32)
+        if ret_ref is not None:
+            ret_ref[t, lane] = ret
+        return unused
+
+    jax.lax.fori_loop(0, spec.trials, trial_body, 0)
