@@ -107,7 +107,7 @@ def run(
         folder.mkdir(parents=True, exist_ok=True)
         metrics = common.metrics_record(
             "capture", C.to_dict(c), c.run.sets, c.run.trials, success[w], result,
-            MOVING_AVERAGE, start,
+            MOVING_AVERAGE, start, backend_requested=cfg.run.backend,
         )  # fmt: skip
         write_json(folder / "metrics.json", metrics)
         plots.success_curves(

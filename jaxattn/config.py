@@ -143,9 +143,23 @@ SWEEPABLE = {
 }
 
 
+# Fields that choose how a run executes and never change a number it computes: they are left
+# out of the config that metrics.json, snapshots and resume identities record (a run started
+# with one backend may be resumed with another; metrics.json's timing says which one ran).
+EXECUTION_ONLY = ("run.backend",)
+
+
 def to_dict(cfg) -> dict:
-    """Every field, resolved, as plain JSON-able values."""
+    """Every field that defines what a run computes, resolved, as plain JSON-able values
+    (``EXECUTION_ONLY`` fields are left out)."""
     out = dataclasses.asdict(cfg)
+    for name in EXECUTION_ONLY:
+        *path, leaf = name.split(".")
+        d = out
+        for part in path:
+            d = d.get(part, {}) if isinstance(d, dict) else {}
+        if isinstance(d, dict):
+            d.pop(leaf, None)
 
     def fix(x):
         if isinstance(x, dict):

@@ -49,8 +49,11 @@ class Chain:
         reward = jnp.where(success, 1.0, jnp.where(fail, -1.0, 0.0)).astype(jnp.float32)
         return ChainState(x=x, last=move), reward, success | fail, success
 
+    def features(self, state, params):  # elementwise: the fused kernel runs this task too
+        return (state.x.astype(jnp.float32), state.last.astype(jnp.float32))
+
     def observe(self, state, params):
-        return jnp.stack([state.x, state.last]).astype(jnp.float32)
+        return jnp.stack(self.features(state, params))
 
 
 def _numpy_episode(learner, cells_of, u_choice, u_step, reference):

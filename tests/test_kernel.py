@@ -1,0 +1,182 @@
+"""The fused kernel (``run.backend = pallas``) against the XLA path.
+
+Interpreted on the CPU, the kernel consumes the trainer's own draws and computes the same
+numbers: successes and returns trial by trial, and tables bit for bit (the kernel keeps each TD
+increment out of FMA contraction, as the XLA path's scatter-add does; see
+``chunk_pallas._rounded``). It also lowers for CUDA (Triton) at 300 and 1,000,000 runs.
+"""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_episodic import MAX_STEPS, Chain, N
+
+from jaxattn import chunk_pallas
+from jaxattn import config as C
+from jaxattn import learners as L
+from jaxattn import train as T
+from jaxattn.cli import main
+from jaxattn.mesh import Mesh
+from jaxattn.runs import build_capture, train_capture
+
+
+def _cfg(sets, trials, chunk, **task):
+    return C.CaptureExperiment(
+        task=C.CaptureConfig(**task),
+        run=C.RunConfig(sets=sets, trials=trials, chunk=chunk),
+        checkpoint=C.CheckpointConfig(trials=(trials,)),
+    )
+
+
+def _assert_same(a, b):
+    assert (a.chunk_backend, b.chunk_backend) == ("xla", "pallas")
+    assert a.run_names == b.run_names
+    np.testing.assert_array_equal(a.success, b.success)  # trial by trial
+    for x, y in zip(a.tables, b.tables, strict=True):
+        assert x.shape == y.shape
+        assert x.tobytes() == y.tobytes()
+    if a.returns is not None:
+        np.testing.assert_array_equal(a.returns, b.returns)
+
+
+def _both(cfg, sweep=None, **kwargs):
+    return tuple(
+        train_capture(C.set_field(cfg, "run.backend", b), sweep, **kwargs)
+        for b in ("xla", "pallas")
+    )
+
+
+def test_kernel_equals_xla_on_a_sigma2_sweep():
+    """Both sigma^2 of the paper in one sweep call, a partial last chunk (trials past the end
+    learn nothing), references included, returns recorded."""
+    a, b = _both(_cfg(3, 60, 25), ("task.sigma2", [0.15, 0.0225]), record_returns=True)
+    _assert_same(a, b)
+    assert a.success.shape == (2, 3, 5, 60)
+    # the check has teeth: learners learned something and the two sigma^2 differ
+    assert np.abs(a.tables[1]).max() > 0.05
+    assert not np.array_equal(a.success[0], a.success[1])
+    # returns are the capture rewards: +1 on success, -1 otherwise
+    np.testing.assert_array_equal(a.returns, np.where(a.success, 1.0, -1.0))
+
+
+def test_kernel_equals_xla_on_a_coarse_mesh():
+    """A coarse mesh keeps a run in the same cell for several steps, so the pending update hits
+    the (cell, action) the next decision reads: the in-place correction path."""
+    a, b = _both(_cfg(2, 40, 40, dx_cells=3, dy_cells=5, ydot_cells=2))
+    _assert_same(a, b)
+
+
+def test_kernel_equals_xla_with_three_layers_and_a_resume():
+    """K = 3 nested layers (dx; dx, dy; dx, dy, ydot), trained 30 trials at once on the XLA
+    path, and on the kernel path in two calls (20 trials, then resumed from the tables)."""
+    cfg = _cfg(2, 30, 30)
+    task, _, tparams, _, _ = build_capture(cfg)
+    layers = L.Layers(task.mesh, (1, 2, 3), task.n_actions)
+    pre = L.presets(3, [0.08] * 3, [1.0] * 3, 0.1, 1.0, 0.007)
+    lparams = jax.tree.map(lambda x: x[None], T.stack_learners(pre))
+
+    def run(backend, trials, tables=None, start=0):
+        return T.train(task, layers, tparams, lparams, list(pre), sets=2, trials=trials,
+                       tables=tables, start_trial=start, backend=backend, chunk=30)  # fmt: skip
+
+    a = run("xla", 30)
+    first = run("pallas", 20)
+    rest = run("pallas", 30, tables=first.tables, start=20)
+    assert rest.chunk_backend == "pallas"
+    np.testing.assert_array_equal(a.success, np.concatenate([first.success, rest.success], -1))
+    for x, y in zip(a.tables, rest.tables, strict=True):
+        assert x.tobytes() == y.tobytes()
+    assert len(a.tables) == 3 and np.abs(a.tables[2]).max() > 0
+
+
+def test_kernel_equals_xla_on_episodes_that_end_early():
+    """The toy chain of test_episodic: early ends, time limits, terminal updates."""
+    mesh = Mesh((-0.5, -1.5), (N + 0.5, 1.5), (N + 1, 3))
+    layers = L.Layers(mesh, (1, 2), 3)
+    pre = L.presets(2, [0.2, 0.3], [1.0, 1.0], 0.2, 0.9, 0.007)
+    lparams = jax.tree.map(lambda x: x[None], T.stack_learners(pre))
+    tparams = {"unused": jnp.zeros((1,))}
+    a, b = (
+        T.train(
+            Chain(),
+            layers,
+            tparams,
+            lparams,
+            list(pre),
+            sets=2,
+            trials=50,
+            chunk=20,
+            backend=backend,
+            record_returns=True,
+        )  # fmt: skip
+        for backend in ("xla", "pallas")
+    )
+    _assert_same(a, b)
+    assert a.success.any() and not a.success.all()
+    assert MAX_STEPS > N  # so that episodes may end early or at the time limit
+
+
+def test_auto_takes_xla_on_a_cpu_and_tasks_without_features_keep_it():
+    cfg = _cfg(1, 2, 2)
+    assert train_capture(cfg).chunk_backend == "xla"  # auto, off a GPU
+    task, layers, *_ = build_capture(cfg)
+    assert T.chunk_runner(task, layers, 2, "auto", platform="gpu").__class__.__name__ == (
+        "PallasChunk"
+    )
+
+    class NoFeatures:
+        n_actions, max_steps, references = 3, 4, {}
+
+    assert "features" in chunk_pallas.unsupported(NoFeatures())
+    assert T.chunk_runner(NoFeatures(), layers, 2, "auto", platform="gpu").__class__ is (T.XlaChunk)
+    with pytest.raises(ValueError, match="run.backend = 'pallas': task NoFeatures"):
+        T.chunk_runner(NoFeatures(), layers, 2, "pallas", platform="gpu")
+
+
+@pytest.mark.parametrize("runs", [300, 999_999])
+def test_kernel_lowers_for_cuda(runs):
+    """The trainer's kernel lowers to Triton IR for CUDA on a machine without a GPU, at 300 runs
+    and at a million (whose layer-2 table, 37.8 GB, passes 4 GiB: 64-bit offsets)."""
+    from jax import export
+
+    cfg = C.CaptureExperiment()
+    task, layers, tparams, lparams, names = build_capture(cfg)
+    runner = chunk_pallas.PallasChunk(task=task, layers=layers, chunk=4)
+    per_set = len(names) + len(task.references)
+    sets = runs // per_set
+    lp = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct((sets, 1, per_set) + x.shape[2:], x.dtype), lparams
+    )
+    keys = jax.eval_shape(lambda: T.set_keys(0, range(sets)))
+    tables = tuple(
+        jax.ShapeDtypeStruct((sets * per_set, size * 3), jnp.float32) for size in layers.sizes
+    )
+    scalar = jax.ShapeDtypeStruct((), jnp.int32)
+    check = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+    exported = export.export(jax.jit(runner.chunk_fn), platforms=["cuda"], disabled_checks=check)(
+        tables, keys, scalar, scalar, lp, tparams
+    )
+    text = exported.mlir_module()
+    assert "__gpu$xla.gpu.triton" in text and "num_warps = 4" in text
+    assert [o.shape for o in exported.out_avals[:2]] == [t.shape for t in tables]
+
+
+def test_cli_pallas_backend_writes_the_same_metrics(tmp_path):
+    """``--set run.backend=pallas`` on a CPU writes a metrics.json equal to xla's in every field
+    but timing, and timing says which backend ran."""
+    metrics = {}
+    for backend in ("xla", "pallas"):
+        out = tmp_path / backend
+        argv = ["reproduce", "capture", "--no-progress", "--out", str(out), "--sets", "2",
+                "--trials", "30", "--set", f"run.backend={backend}"]  # fmt: skip
+        assert main(argv) == 0
+        metrics[backend] = json.loads((out / "metrics.json").read_text())
+    a, b = metrics["xla"], metrics["pallas"]
+    assert a["timing"]["chunk_backend"] == "xla" and b["timing"]["chunk_backend"] == "pallas"
+    assert b["timing"]["backend_requested"] == "pallas"
+    a.pop("timing"), b.pop("timing")
+    assert a == b
+    assert "backend" not in a["config"]["run"]
