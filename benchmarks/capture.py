@@ -264,6 +264,51 @@ def profile(runs: int, chunk: int, devices, trace_dir: str | Path, top: int = 30
     }
 
 
+# -- the whole command, in a subprocess --------------------------------------------------------
+
+
+def whole_command(sets: int = 100, trials: int = 20_000, timeout_s: float = 900) -> dict:
+    """``jaxattn reproduce capture`` (default backend: ``auto``) from a cold process to its exit,
+    and where the time goes: the interpreter and imports (timed apart, in a second cold
+    process), compile and run of the train call, checkpoint writes inside it (``metrics.json``
+    timing), and the rest (config, metrics, figures, Q-table outputs)."""
+    import tempfile
+
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "jaxattn.cli", "reproduce", "capture", "--sets", str(sets),
+               "--trials", str(trials), "--out", f"{tmp}/capture", "--no-progress"]  # fmt: skip
+        t0 = time.perf_counter()
+        try:
+            out = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True,
+                                 timeout=timeout_s, check=False)  # fmt: skip
+        except subprocess.TimeoutExpired:
+            return {"sets": sets, "trials": trials, "error": f"timed out after {timeout_s} s"}
+        wall = time.perf_counter() - t0
+        if out.returncode != 0:
+            return {"sets": sets, "trials": trials, "error": out.stderr.strip()[-2000:]}
+        timing = json.loads(Path(f"{tmp}/capture/metrics.json").read_text())["timing"]
+    modules = "jaxattn.cli, experiments.capture, experiments.qtables, jaxattn.plots"
+    imp = [sys.executable, "-c", f"import jax; jax.devices(); import {modules}"]
+    t0 = time.perf_counter()
+    subprocess.run(imp, cwd=ROOT, env=env, capture_output=True, check=False, timeout=timeout_s)
+    import_s = time.perf_counter() - t0
+    train_s = timing["compile_s"] + timing["run_s"]
+    return {
+        "sets": sets,
+        "trials": trials,
+        "wall_s": wall,
+        "import_s": import_s,
+        "compile_s": timing["compile_s"],
+        "run_s": timing["run_s"],
+        "checkpoint_s": timing.get("checkpoint_s"),
+        "rest_s": wall - import_s - train_s,
+        "backend": timing.get("chunk_backend"),
+        "device": timing.get("device"),
+    }
+
+
 # -- paper-scale Fig. 3, in a subprocess -------------------------------------------------------
 
 
@@ -271,12 +316,12 @@ def _peak_rss_bytes() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: KiB
 
 
-def _fig3_child(sets: int, trials: int) -> dict:
+def _fig3_child(sets: int, trials: int, backend: str = "auto") -> dict:
     """Runs inside the subprocess: time ``train_capture`` at ``sets`` x ``trials``."""
     from experiments.common import versions
 
     rss0 = _peak_rss_bytes()
-    cfg = C.CaptureExperiment(run=C.RunConfig(sets=sets, trials=trials))
+    cfg = C.CaptureExperiment(run=C.RunConfig(sets=sets, trials=trials, backend=backend))
     t0 = time.perf_counter()
     res = train_capture(cfg)
     wall = time.perf_counter() - t0
@@ -299,17 +344,20 @@ def _fig3_child(sets: int, trials: int) -> dict:
         "rss_before_train_bytes": rss0,
         "device_peak_bytes": (stats or {}).get("peak_bytes_in_use"),
         "device": res.device,
-        "backend": res.backend,
+        "backend": res.chunk_backend,
+        "platform": res.backend,
         "final_success": dict(zip(res.run_names, map(float, final), strict=True)),
         "final_window_trials": window,
         "versions": versions(),
     }
 
 
-def fig3_paper_scale(sets: int = 100, trials: int = 20_000, timeout_s: float = 900) -> dict:
+def fig3_paper_scale(
+    sets: int = 100, trials: int = 20_000, timeout_s: float = 900, backend: str = "auto"
+) -> dict:
     """Wall time of ``train_capture`` at ``sets`` x ``trials``, compile included, in a fresh
     process (same environment, so the same XLA device count); plus its peak memory."""
-    cmd = [sys.executable, "-m", "benchmarks.capture", "--fig3", str(sets), str(trials)]
+    cmd = [sys.executable, "-m", "benchmarks.capture", "--fig3", str(sets), str(trials), backend]
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
     t0 = time.perf_counter()
@@ -328,8 +376,8 @@ def fig3_paper_scale(sets: int = 100, trials: int = 20_000, timeout_s: float = 9
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 4 and sys.argv[1] == "--fig3":
-        print(json.dumps(_fig3_child(int(sys.argv[2]), int(sys.argv[3]))))
+    if len(sys.argv) == 5 and sys.argv[1] == "--fig3":
+        print(json.dumps(_fig3_child(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])))
     else:
         print("usage: python -m benchmarks.capture --fig3 SETS TRIALS", file=sys.stderr)
         sys.exit(2)

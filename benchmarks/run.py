@@ -2,15 +2,19 @@
 prints a table.
 
 Sections (all in one process, one machine, one run):
-  * capture scaling: learner steps/s of the JAX trainer's compiled chunk at 1, 30, 300, ...
-    parallel runs, on every local device (sets spread with ``shard_map``, as the CLI does) and,
-    on the CPU, on one device; compile time apart, median of repeats;
+  * capture scaling: learner steps/s of the library's compiled chunk at 1, 30, 300, ...
+    parallel runs, for each chunk backend (``xla``; ``pallas``, the fused kernel, by default on
+    a GPU), on every local device (sets spread with ``shard_map``, as the CLI does) and, on the
+    CPU, on one device; compile time apart, median of repeats;
   * baselines: NumPy vectorised over runs (:mod:`benchmarks.numpy_baseline`) and a plain Python
     loop over one run (:mod:`benchmarks.python_baseline`), with the ratios;
   * agreement: success rates of both baselines against ``train_capture`` (same config, their own
     random numbers), z-scores with the stated tolerance, so the ratios compare equal work;
   * paper-scale Fig. 3 (100 sets x 3 learners x 20,000 trials, references included): wall time of
-    ``train_capture`` compile included, and its peak memory, in a fresh subprocess;
+    ``train_capture`` compile included, and its peak memory, in a fresh subprocess, per backend;
+  * the whole command: ``jaxattn reproduce capture`` at paper scale from a cold process to its
+    exit (import, compile, snapshots, train-state saves, figures), with its own time split;
+  * same numbers: both backends on one config and seed, how many trials' successes differ;
   * arena (``benchmarks/arena.py``, when it exists): physics and primitive steps/s, in a
     subprocess with a time limit (MJX rollouts have hung on the CPU, see PERFORMANCE.md);
   * goals: each goal of the benchmark issue with its measured figure.
@@ -65,6 +69,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--arena", type=_ints, metavar="W,...", help="arena worlds (0: skip)")
     p.add_argument("--arena-timeout", type=float, default=300.0)
     p.add_argument("--profile", type=_ints, metavar="RUNS,TRIALS", help="profile one chunk")
+    p.add_argument("--backends", help="chunk backends to time: xla,pallas (default: xla on a "
+                   "CPU, both on a GPU; pallas on a CPU is the interpreted kernel)")  # fmt: skip
+    p.add_argument("--pallas-runs", type=_ints, help="run counts of the pallas scaling")
+    p.add_argument("--command", type=_ints, metavar="SETS,TRIALS",
+                   help="time the whole reproduce capture command (0,0: skip)")  # fmt: skip
+    p.add_argument("--same", type=_ints, metavar="SETS,TRIALS",
+                   help="both backends on one seed: differing successes (0,0: skip)")  # fmt: skip
     return p
 
 
@@ -89,10 +100,18 @@ def _settings(args, backend: str) -> dict:
         "numpy_trials": 60 if q else 300,
         "python_trials": 100 if q else 1_000,
         "arena": ((64,) if q else ((4_096, 16_384) if gpu else (1, 64, 1_024))),
+        "backends": ("xla", "pallas") if gpu else ("xla",),
+        "pallas_runs": (300, 30_000) if q else (300, 3_000, 30_000, 300_000, 999_999),
+        "command": (100, 1_000) if q else (100, 20_000),
+        "same": ((20, 500) if q else (100, 20_000)) if gpu else ((2, 60) if q else (4, 300)),
     }
+    if args.backends:
+        s["backends"] = tuple(b for b in args.backends.split(",") if b)
+        if any(b not in ("xla", "pallas") for b in s["backends"]):
+            raise SystemExit("--backends takes xla and/or pallas")
     for key in s:
         v = getattr(args, key, None)
-        if v is not None:
+        if v is not None and key != "backends":
             s[key] = v
     if s["fig3"] and len(s["fig3"]) != 2:
         raise SystemExit("--fig3 takes SETS,TRIALS")
@@ -101,6 +120,9 @@ def _settings(args, backend: str) -> dict:
     s["fig3"] = tuple(s["fig3"]) if s["fig3"] and all(s["fig3"]) else ()
     s["agree"] = tuple(s["agree"]) if s["agree"] and all(s["agree"][:2]) else ()
     s["arena"] = tuple(w for w in s["arena"] if w > 0)
+    s["command"] = tuple(s["command"]) if s["command"] and all(s["command"]) else ()
+    s["same"] = tuple(s["same"]) if s["same"] and all(s["same"]) else ()
+    s["pallas_runs"] = tuple(r for r in s["pallas_runs"] if r > 0)
     s["numpy"] = tuple(r for r in s["numpy"] if r > 0)
     s["runs"] = tuple(r for r in s["runs"] if r > 0)
     s["single_device_runs"] = tuple(r for r in s["single_device_runs"] if r > 0)
@@ -195,13 +217,18 @@ def agreement(jax_s, jax_names, other_s, other_names, label: str) -> dict:
 # -- sections ----------------------------------------------------------------------------------
 
 
-def _scaling(jax, bc, runs, devices, s, log) -> list[dict]:
+def _scaling(jax, bc, runs, devices, s, log, backend="xla") -> list[dict]:
     out = []
     for r in runs:
         try:
-            row = bc.throughput(r, devices, target_steps=s["target_steps"], repeats=s["repeats"])
+            row = bc.throughput(r, devices, target_steps=s["target_steps"], repeats=s["repeats"],
+                                backend=backend)  # fmt: skip
         except Exception as err:  # an OOM at the largest sizes is a result, not a crash
-            row = {"runs": r, "error": f"{type(err).__name__}: {str(err)[:500]}"}
+            row = {
+                "runs": r,
+                "backend": backend,
+                "error": f"{type(err).__name__}: {str(err)[:500]}",
+            }
         out.append(row)
         log(_scaling_line(row))
     return out
@@ -211,7 +238,8 @@ def _scaling_line(r: dict) -> str:
     if "error" in r:
         return f"  runs {r['runs']:>9,}: {r['error'][:120]}"
     return (
-        f"  runs {r['runs']:>9,} dev {r['devices']} chunk {r['chunk_trials']:>4}: "
+        f"  {r['backend']:<6} runs {r['runs']:>9,} dev {r['devices']} "
+        f"chunk {r['chunk_trials']:>4}: "
         f"{r['steps_per_s']:>14,.0f} steps/s  {r['us_per_dependent_step']:>9.1f} us/step  "
         f"compile {r['compile_s']:5.1f} s"
     )
@@ -264,37 +292,46 @@ def _goals(result: dict, gpu: bool) -> list[dict]:
              "unit": unit, "met": met, "note": note}
         )  # fmt: skip
 
-    fig3 = result["capture"].get("fig3") or {}
-    wall = fig3.get("wall_s")
-    scale = (fig3.get("sets"), fig3.get("trials"))
-    note = ""
-    if wall is not None and scale != (100, 20_000):
-        note = f"not paper scale ({scale[0]} sets x {scale[1]} trials): goal not judged"
-    elif wall is None:
-        note = fig3.get("error", "not run")[:200]
-    name = f"Paper-scale Fig. 3 on {'one GPU' if gpu else 'the CPU'}, compile included"
-    goal(name, 5 if gpu else 20, wall, "s", "<=", note)
-    if note and wall is not None:
+    def paper_scale(row) -> str:
+        if row is None:
+            return "not run"
+        if "wall_s" not in row:
+            return row.get("error", "not run")[:200]
+        if (row.get("sets"), row.get("trials")) != (100, 20_000):
+            return f"not paper scale ({row['sets']} sets x {row['trials']} trials): not judged"
+        return ""
+
+    where = "one GPU" if gpu else "the 2-core CPU"
+    cmd = result.get("command")
+    note = paper_scale(cmd)
+    goal(f"Paper-scale Fig. 3, the whole command on {where} (cold process to exit)",
+         5 if gpu else 20, (cmd or {}).get("wall_s"), "s", "<=", note)  # fmt: skip
+    if note:
         goals[-1]["met"] = None
-    jax300 = _rate(result["capture"]["scaling"], 300)
+    fig3 = {r.get("requested"): r for r in result["capture"].get("fig3") or []}
+    for b, target in (("pallas", 1), ("xla", 5)) if gpu else (("xla", 20),):
+        row = fig3.get(b)
+        note = paper_scale(row)
+        goal(f"Paper-scale Fig. 3 train call on {where}, {b} path, compile included", target,
+             (row or {}).get("wall_s"), "s", "<=", note)  # fmt: skip
+        if note:
+            goals[-1]["met"] = None
+    scaling = result["capture"]["scaling"]
     np300 = _rate(result["baselines"]["numpy"], 300)
+    jax300 = _best(scaling, 300)
     ratio = jax300 / np300 if jax300 and np300 else None
     if gpu:
-        goal(
-            "GPU learner steps/s at 300 runs / NumPy (this host's CPU) at 300 runs",
-            1000, ratio, "x", ">=",
-            "the issue compares with NumPy on the 2-core CPU: see BENCHMARKS.md",
-        )  # fmt: skip
-        best = result["ratios"].get("jax_best / numpy_300_runs")
-        goal("GPU learner steps/s at its best run count / NumPy (this host) at 300 runs",
-             1000, best, "x", ">=", "the generous reading of the goal")  # fmt: skip
+        goal("GPU learner steps/s at 30,000 runs, pallas path", 5e9,
+             _rate(scaling, 30_000, "pallas"), "steps/s", ">=")  # fmt: skip
         big = [
-            r
-            for r in result["capture"]["scaling"]
-            if r.get("runs", 0) >= 1_000_000 and "error" not in r
+            r["steps_per_s"]
+            for r in scaling
+            if r.get("runs", 0) >= 999_999 and r.get("backend") == "pallas" and "steps_per_s" in r
         ]
-        best = max((r["steps_per_s"] for r in big), default=None)
-        goal("Learner steps/s on one GPU at >= 1 M runs", 3e9, best, "steps/s", ">=")
+        goal("GPU learner steps/s at >= 1 M runs, pallas path", 4e9, max(big, default=None),
+             "steps/s", ">=", "999,999 runs = 333,333 sets x 3 learners")  # fmt: skip
+        goal("GPU learner steps/s at 300 runs (best path) / NumPy (this host's CPU) at 300 runs",
+             1000, ratio, "x", ">=", "NumPy on the 2-core CPU: BENCHMARKS.md")  # fmt: skip
         arena = result.get("arena", {}).get("worlds") or {}
         rates = [v.get("physics_steps_per_s") for k, v in arena.items() if int(k) >= 4096]
         rates = [x for x in rates if x is not None]
@@ -302,14 +339,26 @@ def _goals(result: dict, gpu: bool) -> list[dict]:
              max(rates) if rates else None, "steps/s", ">=")  # fmt: skip
     else:
         goal("Learner steps/s at 300 runs, JAX / NumPy (CPU)", 30, ratio, "x", ">=")
+    same = result.get("same")
+    if same:
+        size = f"{same['sets']} sets x {same['trials']} trials, one seed"
+        goal(f"Trials whose success differs between the xla and pallas paths ({size})",
+             0, same["trials_differ"], "trials", "<=",
+             "CPU: the interpreted kernel; GPU: two compilers' rounding")  # fmt: skip
     return goals
 
 
-def _rate(rows, runs) -> float | None:
+def _rate(rows, runs, backend: str | None = None) -> float | None:
     for r in rows:
-        if r.get("runs") == runs and "steps_per_s" in r:
+        if r.get("runs") == runs and "steps_per_s" in r and backend in (None, r.get("backend")):
             return r["steps_per_s"]
     return None
+
+
+def _best(rows, runs) -> float | None:
+    """The fastest backend's steps/s at ``runs``."""
+    rates = [r["steps_per_s"] for r in rows if r.get("runs") == runs and "steps_per_s" in r]
+    return max(rates, default=None)
 
 
 # -- table -------------------------------------------------------------------------------------
@@ -324,20 +373,22 @@ def table(result: dict) -> str:
         f" -> {result['load_after']}",
         "",
         "Capture learner throughput (learner steps/s; one step = one decision + one update)",
-        f"{'runs':>10} {'devices':>7} {'chunk':>6} {'steps/s':>15} {'us/step':>9} "
+        f"{'path':<6} {'runs':>10} {'devices':>7} {'chunk':>6} {'steps/s':>15} {'us/step':>9} "
         f"{'compile s':>9} {'1-dev steps/s':>15} {'NumPy steps/s':>14} {'JAX/NumPy':>9}",
     ]
     single = {r["runs"]: r for r in result["capture"]["single_device"] if "steps_per_s" in r}
     numpy = {r["runs"]: r for r in result["baselines"]["numpy"]}
     for r in result["capture"]["scaling"]:
+        path = r.get("backend", "xla")
         if "error" in r:
-            lines.append(f"{r['runs']:>10,} error: {r['error'][:90]}")
+            lines.append(f"{path:<6} {r['runs']:>10,} error: {r['error'][:90]}")
             continue
-        one = single.get(r["runs"], {}).get("steps_per_s")
+        one = single.get(r["runs"], {}).get("steps_per_s") if path == "xla" else None
         npr = numpy.get(r["runs"], {}).get("steps_per_s")
         ratio = f"{r['steps_per_s'] / npr:.1f}" if npr else "-"
         lines.append(
-            f"{r['runs']:>10,} {r['devices']:>7} {r['chunk_trials']:>6} {r['steps_per_s']:>15,.0f}"
+            f"{path:<6} {r['runs']:>10,} {r['devices']:>7} {r['chunk_trials']:>6} "
+            f"{r['steps_per_s']:>15,.0f}"
             f" {r['us_per_dependent_step']:>9.1f} {r['compile_s']:>9.2f} "
             f"{(f'{one:,.0f}' if one else '-'):>15} {(f'{npr:,.0f}' if npr else '-'):>14} "
             f"{ratio:>9}"
@@ -347,19 +398,39 @@ def table(result: dict) -> str:
         lines.append(f"Python, one run: {py['steps_per_s']:,.0f} steps/s")
         for k, v in result["ratios"].items():
             lines.append(f"  {k}: {v:,.1f}" if v is not None else f"  {k}: -")
-    f3 = result["capture"].get("fig3")
-    if f3:
+    for f3 in result["capture"].get("fig3") or []:
         lines.append("")
+        size = f"Fig. 3 ({f3.get('requested')}), {f3['sets']} sets x 3 learners x {f3['trials']:,}"
         if "error" in f3:
-            lines.append(f"Fig. 3 ({f3['sets']} sets x {f3['trials']} trials): {f3['error'][:300]}")
+            lines.append(f"{size} trials: {f3['error'][:300]}")
         else:
             mem = f3.get("device_peak_bytes") or f3.get("peak_rss_bytes")
             kind = "device peak" if f3.get("device_peak_bytes") else "peak RSS"
             lines.append(
-                f"Fig. 3, {f3['sets']} sets x 3 learners x {f3['trials']:,} trials + references: "
-                f"{f3['wall_s']:.1f} s wall (compile {f3['compile_s']:.1f} s, run "
-                f"{f3['run_s']:.1f} s), {kind} {mem / 2**20:,.0f} MiB, {f3['device']}"
+                f"{size} trials + references: {f3['wall_s']:.2f} s wall (compile "
+                f"{f3['compile_s']:.2f} s, run {f3['run_s']:.2f} s), {kind} "
+                f"{mem / 2**20:,.0f} MiB, {f3['device']}, ran {f3.get('backend')}"
             )
+    c = result.get("command")
+    if c:
+        if "error" in c:
+            lines.append(f"whole command: {c['error'][:300]}")
+        else:
+            lines.append(
+                f"whole command, reproduce capture {c['sets']} sets x {c['trials']:,} trials "
+                f"({c['backend']}): {c['wall_s']:.1f} s = import {c['import_s']:.1f} + compile "
+                f"{c['compile_s']:.1f} + run {c['run_s']:.1f} (checkpoints "
+                f"{c['checkpoint_s'] or 0:.1f}) + rest {c['rest_s']:.1f} s"
+            )
+    same = result.get("same")
+    if same:
+        lines.append(
+            f"same numbers, xla vs pallas ({same['sets']} sets x {same['trials']:,} trials): "
+            f"{same['trials_differ']:,} of {same['trials_total']:,} trial successes differ, "
+            f"{same['runs_differ']} of {same['runs_total']} runs, first at trial "
+            f"{same['first_differing_trial']}; table max |diff| "
+            f"{max(same['table_max_abs_diff']):.3g}"
+        )
     ag = result.get("agreement") or {}
     for label in ("numpy", "python"):
         a = ag.get(label)
@@ -458,16 +529,25 @@ def main(argv: list[str]) -> int:
         "versions": versions(),
         "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in s.items()},
         "load_before": load_before,
-        "capture": {"scaling": [], "single_device": [], "fig3": None},
+        "capture": {"scaling": [], "single_device": [], "fig3": []},
         "baselines": {"numpy": [], "python": {}},
     }
 
     # Subprocesses first: on a GPU they need the card before this process fills it.
     if s["fig3"]:
         sets, trials = s["fig3"]
-        log(f"Fig. 3: {sets} sets x {trials} trials, references included (subprocess) ...")
-        result["capture"]["fig3"] = f3 = bc.fig3_paper_scale(sets, trials)
-        log(f"  wall {f3['wall_s']:.1f} s" if "wall_s" in f3 else f"  {f3['error'][-300:]}")
+        for b in s["backends"]:
+            log(f"Fig. 3 ({b}): {sets} sets x {trials} trials, references included (subprocess)")
+            f3 = bc.fig3_paper_scale(sets, trials, backend=b)
+            f3["requested"] = b
+            result["capture"]["fig3"].append(f3)
+            log(f"  wall {f3['wall_s']:.1f} s" if "wall_s" in f3 else f"  {f3['error'][-300:]}")
+            save()
+    if s["command"]:
+        sets, trials = s["command"]
+        log(f"whole command: reproduce capture --sets {sets} --trials {trials} (subprocess)")
+        result["command"] = c = bc.whole_command(sets, trials)
+        log(f"  wall {c['wall_s']:.1f} s" if "wall_s" in c else f"  {c['error'][-300:]}")
         save()
     log(f"arena: worlds {list(s['arena'])}")
     result["arena"] = _arena(s["arena"], bool(args.quick), args.arena_timeout)
@@ -475,8 +555,20 @@ def main(argv: list[str]) -> int:
     save()
 
     log("capture scaling, all devices:")
-    result["capture"]["scaling"] = scaling = _scaling(jax, bc, s["runs"], devices, s, log)
-    save()
+    scaling = result["capture"]["scaling"]
+    for b in s["backends"]:
+        runs = s["runs"] if b == "xla" else s["pallas_runs"]
+        scaling += _scaling(jax, bc, runs, devices, s, log, backend=b)
+        save()
+    if s["same"] and "pallas" in s["backends"]:
+        from benchmarks.kernel import same_numbers
+
+        sets, trials = s["same"]
+        log(f"same numbers: xla and pallas, {sets} sets x {trials} trials, one seed")
+        result["same"] = same = same_numbers(sets, trials)
+        log(f"  {same['trials_differ']} of {same['trials_total']} trial successes differ; "
+            f"table max |diff| {max(same['table_max_abs_diff']):.3g}")  # fmt: skip
+        save()
     if len(devices) > 1 and s["single_device_runs"]:
         log("capture scaling, one device:")
         result["capture"]["single_device"] = _scaling(
@@ -498,7 +590,7 @@ def main(argv: list[str]) -> int:
         py = pb.throughput(s["python_trials"], repeats=1 if args.quick else 3)
         log(f"  one run: {py['steps_per_s']:,.0f} steps/s")
     result["baselines"]["python"] = py
-    j1, j300, n300 = _rate(scaling, 1), _rate(scaling, 300), _rate(numpy_rows, 300)
+    j1, j300, n300 = _rate(scaling, 1), _best(scaling, 300), _rate(numpy_rows, 300)
     best = max((r["steps_per_s"] for r in scaling if "steps_per_s" in r), default=None)
     pys = py.get("steps_per_s")
     result["ratios"] = {

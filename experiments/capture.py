@@ -7,6 +7,7 @@ and keeps a resumable train state in ``checkpoints/train_state/`` (see experimen
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 from tqdm import tqdm
@@ -74,7 +75,10 @@ def run(
         "n_actions": layers.n_actions,
     }
 
+    spent = {"checkpoint_s": 0.0}  # snapshot and train-state writes, inside the train call
+
     def on_chunk(p):
+        t0 = time.perf_counter()
         bar.update(p.trial - bar.n)
         if p.trial in snapshot_trials:  # persist snapshots as soon as they are taken
             tables = p.tables()
@@ -85,6 +89,7 @@ def run(
                     dict(snap_meta, config=C.to_dict(c), trial=p.trial),
                 )
         saver.maybe_save(p, final=p.trial == cfg.run.trials)
+        spent["checkpoint_s"] += time.perf_counter() - t0
 
     label = "capture" + (f" ({sweep[0]} x {len(sweep[1])})" if sweep else "")
     start = state.trial if state else 0
@@ -107,7 +112,7 @@ def run(
         folder.mkdir(parents=True, exist_ok=True)
         metrics = common.metrics_record(
             "capture", C.to_dict(c), c.run.sets, c.run.trials, success[w], result,
-            MOVING_AVERAGE, start, backend_requested=cfg.run.backend,
+            MOVING_AVERAGE, start, backend_requested=cfg.run.backend, **spent,
         )  # fmt: skip
         write_json(folder / "metrics.json", metrics)
         plots.success_curves(
@@ -115,7 +120,10 @@ def run(
         )
         snapshots = {}
         for trial in sorted(snapshot_trials):
-            loaded = ckpt.load(
+            if trial in result.snapshots:  # taken in this call: already in memory
+                snapshots[trial] = tuple(t[w] for t in result.snapshots[trial])
+                continue
+            loaded = ckpt.load(  # taken before a resume: read back from its folder
                 folder / "checkpoints" / f"trial_{trial:09d}", expect_config=C.to_dict(c)
             )
             snapshots[trial] = ckpt.tables_by_learner(loaded, names)

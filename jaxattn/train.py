@@ -23,6 +23,7 @@ The task protocol is described in :mod:`jaxattn.chunk_xla`.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -236,6 +237,7 @@ def train(
         snapshots[start_trial] = to_host(dev_tables)
     outs, rets = [], []
     done = start_trial
+    host_tables = functools.cache(lambda t=dev_tables: to_host(t))
     t0 = time.perf_counter()
     for stop in stops:
         while done < stop:
@@ -254,19 +256,20 @@ def train(
             if record_returns:
                 rets.append(np.asarray(per_trial["returns"])[:n_sets, ..., :n])
             done += n
+            host_tables = functools.cache(lambda t=dev_tables: to_host(t))  # copied once
             if on_chunk is not None:
                 on_chunk(
                     Progress(
                         trial=done,
-                        tables=lambda t=dev_tables: to_host(t),
+                        tables=host_tables,
                         success=lambda o=tuple(outs): np.concatenate(o, -1).transpose(1, 0, 2, 3),
                     )
                 )
         if stop in snapshot_trials:
-            snapshots[stop] = to_host(dev_tables)
+            snapshots[stop] = host_tables()
     jax.block_until_ready(dev_tables)
     run_s = time.perf_counter() - t0
-    final = to_host(dev_tables)
+    final = host_tables()
 
     def joined(parts, dtype):  # chunks [S, W, R, n] -> [W, S, R, trials]
         if not parts:

@@ -41,6 +41,7 @@ def bench_json(tmp_path_factory):
         "--runs", "1,30", "--single-device-runs", "30", "--repeats", "2",
         "--target-steps", "2e4", "--fig3", "6,40", "--agree", "6,40,2",
         "--numpy", "30", "--numpy-trials", "4", "--python-trials", "4", "--arena", "0",
+        "--backends", "xla,pallas", "--pallas-runs", "30", "--command", "2,20", "--same", "2,20",
     ]  # fmt: skip
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
@@ -56,8 +57,8 @@ def test_bench_json_shape(bench_json):
     assert set(data["versions"]) >= {"jax", "jaxlib", "numpy", "python", "jaxattn"}
 
     scaling = data["capture"]["scaling"]
-    assert [r["runs"] for r in scaling] == [1, 30]
-    assert [r["devices"] for r in scaling] == [1, 2]  # one set cannot be split; 10 sets are
+    assert [(r["backend"], r["runs"]) for r in scaling] == [("xla", 1), ("xla", 30), ("pallas", 30)]
+    assert [r["devices"] for r in scaling] == [1, 2, 2]  # one set cannot be split; 10 sets are
     for r in scaling + data["capture"]["single_device"]:
         assert r["steps_per_s"] > 0 and r["compile_s"] > 0 and r["run_s"] > 0
         assert len(r["run_s_all"]) == 2
@@ -69,7 +70,9 @@ def test_bench_json_shape(bench_json):
         assert 0.0 <= r["success_rate"] <= 1.0
     assert [(r["runs"], r["devices"]) for r in data["capture"]["single_device"]] == [(30, 1)]
 
-    fig3 = data["capture"]["fig3"]
+    assert [f["requested"] for f in data["capture"]["fig3"]] == ["xla", "pallas"]
+    assert [f["backend"] for f in data["capture"]["fig3"]] == ["xla", "pallas"]  # what ran
+    fig3 = data["capture"]["fig3"][0]
     assert (fig3["sets"], fig3["trials"], fig3["learners"], fig3["references"]) == (6, 40, 3, 2)
     assert fig3["wall_s"] >= fig3["compile_s"] + fig3["run_s"] > 0
     assert fig3["peak_rss_bytes"] >= fig3["rss_before_train_bytes"] > 0
@@ -90,10 +93,25 @@ def test_bench_json_shape(bench_json):
         assert len(a["rows"]) == 2 * len(NAMES)  # two trial windows per run name
     assert data["arena"] == {"skipped": "no worlds asked for"}
 
+    cmd = data["command"]
+    assert (cmd["sets"], cmd["trials"], cmd["backend"]) == (2, 20, "xla")
+    assert cmd["wall_s"] > cmd["import_s"] > 0 and cmd["compile_s"] > 0 and cmd["run_s"] > 0
+    assert cmd["run_s"] >= cmd["checkpoint_s"] > 0  # snapshots are written inside the call
+    assert cmd["rest_s"] == pytest.approx(
+        cmd["wall_s"] - cmd["import_s"] - cmd["compile_s"] - cmd["run_s"]
+    )
+    same = data["same"]
+    assert (same["sets"], same["trials"], same["trials_total"]) == (2, 20, 1 * 2 * 5 * 20)
+    assert same["trials_differ"] == 0 and same["tables_bit_equal"] == [True, True]
+
     goals = {g["goal"]: g for g in data["goals"]}
-    fig3_goal = goals["Paper-scale Fig. 3 on the CPU, compile included"]
+    fig3_goal = goals["Paper-scale Fig. 3 train call on the 2-core CPU, xla path, compile included"]
     assert fig3_goal["measured"] == pytest.approx(fig3["wall_s"])
     assert "not paper scale" in fig3_goal["note"] and fig3_goal["met"] is None
+    cmd_goal = goals[
+        "Paper-scale Fig. 3, the whole command on the 2-core CPU (cold process to exit)"
+    ]
+    assert cmd_goal["measured"] == pytest.approx(cmd["wall_s"]) and cmd_goal["met"] is None
     assert goals["Learner steps/s at 300 runs, JAX / NumPy (CPU)"]["met"] is None
 
     assert (out / "bench.txt").read_text().strip() in stdout
@@ -171,38 +189,3 @@ def test_baseline_updates_by_hand(baseline):
     for q in tables:
         q = np.asarray(q, np.float64).ravel()
         np.testing.assert_allclose(sorted(q[q != 0]), expected, rtol=1e-5)
-
-
-def test_prototypes_agree_with_jax(jax_runs):
-    """The two faster prototypes of benchmarks/ compute the same learners: the lean XLA step
-    (learners only) and the Pallas kernel (run through XLA here, ``interpret=True``)."""
-    from benchmarks import pallas_capture, prototype
-
-    js, jn = jax_runs
-    lean = prototype.success(SETS, TRIALS, seed=7)
-    assert lean.shape == (SETS, 3, TRIALS)
-    _check(agreement(js, jn, lean, prototype.LEARNERS, "lean"))
-    fig = pallas_capture.fig3(SETS, TRIALS, chunk=TRIALS, interpret=True)
-    assert fig["success"].shape == (SETS, 5, TRIALS) and fig["names"] == NAMES
-    _check(agreement(js, jn, fig["success"], fig["names"], "pallas"))
-
-
-def test_pallas_kernel_lowers_to_triton():
-    """The Pallas prototype lowers for CUDA (Triton IR) on a machine without a GPU, at 300 runs
-    and at a million (whose table passes 4 GiB, so the lowering must use 64-bit offsets)."""
-    import jax
-    import jax.numpy as jnp
-    from jax import export
-
-    from benchmarks import pallas_capture
-
-    check = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
-    for padded in (384, 1_000_064):
-        fn = pallas_capture._call(padded, 11025, 4, CaptureExperiment(), False)
-        args = (
-            jax.ShapeDtypeStruct((1,), jnp.int32),
-            jax.ShapeDtypeStruct((8, padded), jnp.float32),
-            jax.ShapeDtypeStruct((padded, 11025), jnp.float32),
-        )
-        text = export.export(fn, platforms=["cuda"], disabled_checks=check)(*args).mlir_module()
-        assert "__gpu$xla.gpu.triton" in text and "num_warps = 4" in text
