@@ -1,17 +1,25 @@
 # Two commands do everything on a fresh machine with Python 3.11+:
 #   make reproduce   - every figure of the paper, into results/
 #   make test        - lint, then the test suite
+#
+# On a machine with an NVIDIA GPU, add GPU=cuda12 (or cuda13, after the CUDA major version of
+# the driver): the same commands then install CUDA-enabled jax at the version pyproject pins,
+# e.g. `make reproduce GPU=cuda12`.
+comma  := ,
 PYTHON ?= python3
+GPU    ?=
 VENV   := .venv
 BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed
+EXTRAS := dev$(if $(GPU),$(comma)$(GPU))
+STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
 .PHONY: venv reproduce test lint bench clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -e '.[$(EXTRAS)]'
+	@rm -f $(VENV)/.installed-*
 	@touch $(STAMP)
 
 venv: $(STAMP)

@@ -80,7 +80,7 @@ def fig3_train(sets: int, trials: int, backend: str) -> dict:
 
 
 def _ints(text):
-    return tuple(int(x) for x in text.split(",") if x)
+    return tuple(int(x) for x in text.split(",") if x and int(x) > 0)
 
 
 def main(argv=None) -> dict:
@@ -104,7 +104,7 @@ def main(argv=None) -> dict:
         out.setdefault(key, []).append(row)
         (args.out / "kernel.json").write_text(json.dumps(out, indent=1))
 
-    if args.same and args.same[0]:
+    if len(args.same) == 2:
         log("same", same_numbers(*args.same))
     for runs in args.runs:
         for block in args.blocks if runs == args.block_runs else args.blocks[-1:]:
@@ -122,7 +122,7 @@ def main(argv=None) -> dict:
         except Exception as err:
             row = {"runs": runs, "backend": "xla", "error": f"{type(err).__name__}: {err}"[:600]}
         log("scaling", row)
-    if args.fig3 and args.fig3[0]:
+    if len(args.fig3) == 2:
         for backend in ("pallas", "xla"):
             log("fig3_train", fig3_train(*args.fig3, backend))
     return out
