@@ -186,7 +186,7 @@ def _layers(cfg):
     from jaxattn import learners as L
     from jaxattn.runs import capture_task
 
-    task = capture_task(cfg.task)
+    task = capture_task(cfg.task, cfg.learner.layers)
     return L.Layers(task.mesh, task.layer_dims, task.n_actions)
 
 

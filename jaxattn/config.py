@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import re
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -49,13 +50,15 @@ class CaptureConfig:
 
 @dataclass(frozen=True)
 class LearnerConfig:
-    """The learners (SPEC §1). ``alpha`` and ``lam`` are per layer; one value sets every layer."""
+    """The learners (SPEC §1, §2.1). ``alpha`` and ``lam`` are per layer (``layers`` entries);
+    one value sets every layer, and equal values follow ``layers`` when it changes."""
 
     alpha: tuple[float, ...] = (0.08, 0.08)  # (paper)
     lam: tuple[float, ...] = (1.0, 1.0)  # (paper)
     bias: float = 0.007  # b, optimistic action selection (paper)
     epsilon: float = 0.1  # (chosen)
     gamma: float = 1.0  # (chosen)
+    layers: int = 2  # K nested layers (static): 2 is the paper's system; 1 or 3 (SPEC §2.1)
 
 
 @dataclass(frozen=True)
@@ -253,12 +256,25 @@ def parse_value(cfg, name: str, text: str):
 
     if isinstance(default, tuple):
         kind = _element_kind(cfg, name)
-        parts = [p for p in text.split(",")]
-        values = tuple(scalar(kind, p) for p in parts)
+        inner = _unbracket(text)
+        if inner.strip() == "":
+            raise ConfigError(name, text, "empty list")
+        values = tuple(scalar(kind, p) for p in inner.split(","))
         if name.startswith("learner.") and len(values) == 1:
-            values = values * len(default)  # one value sets every layer
+            values = values * _n_layers(cfg, len(default))  # one value sets every layer
         return values
     return scalar(type(default), text)
+
+
+def _unbracket(text: str) -> str:
+    """``[a,b]`` -> ``a,b`` (a list may be written either way); other text unchanged."""
+    t = text.strip()
+    return t[1:-1] if t.startswith("[") and t.endswith("]") else t
+
+
+def _n_layers(cfg, fallback: int) -> int:
+    learner = getattr(cfg, "learner", None)
+    return getattr(learner, "layers", fallback) if learner is not None else fallback
 
 
 def set_field(cfg, name: str, value):
@@ -283,7 +299,9 @@ def parse_sweep(cfg, text: str) -> tuple[str, list]:
     """``FIELD=V1,V2,...`` -> (field, values).
 
     A per-layer field takes one value per sweep entry (``learner.alpha=0.05,0.08`` sweeps both
-    layers together), or ``;`` between per-layer tuples (``learner.alpha=0.08,0;0,0.08``).
+    layers together), or ``;`` between per-layer tuples (``learner.alpha=0.08,0;0,0.08``), or
+    bracketed tuples (``learner.alpha=[0.08,0],[0,0.08]``). The whole list may be bracketed too
+    (``task.flip_every=[1,2]``).
     """
     name, eq, rest = text.partition("=")
     name = name.strip()
@@ -295,8 +313,7 @@ def parse_sweep(cfg, text: str) -> tuple[str, list]:
         raise ConfigError(
             name, rest, f"not sweepable (static shape); sweepable: {', '.join(sorted(SWEEPABLE))}"
         )
-    sep = ";" if isinstance(get_field(cfg, name), tuple) and ";" in rest else ","
-    items = rest.split(sep) if rest.strip() else []
+    items = _sweep_items(name, rest, isinstance(get_field(cfg, name), tuple))
     if not items or any(not p.strip() for p in items):
         raise ConfigError(name, rest, "a sweep needs one or more comma-separated values")
     values = [parse_value(cfg, name, p) for p in items]
@@ -305,8 +322,44 @@ def parse_sweep(cfg, text: str) -> tuple[str, list]:
     return name, values
 
 
+_GROUP = re.compile(r"\[([^\[\]]*)\]")
+
+
+def _sweep_items(name: str, rest: str, per_layer: bool) -> list[str]:
+    """A sweep's values: ``a,b`` or ``[a,b]``; per-layer ``a,b;c,d`` or ``[a,b],[c,d]``."""
+    t = rest.strip()
+    if per_layer and "[" in t:
+        inner = t[1:-1] if t.startswith("[[") and t.endswith("]]") else t
+        if _GROUP.sub("", inner).strip(" ,;"):
+            raise ConfigError(name, rest, "expected per-layer lists like [0.08,0],[0,0.08]")
+        return _GROUP.findall(inner)
+    t = _unbracket(t)
+    if not t.strip():
+        return []
+    return t.split(";" if per_layer and ";" in t else ",")
+
+
+def _follow_layers(lc: LearnerConfig) -> LearnerConfig:
+    """Per-layer values that are all equal (one value for every layer, as the defaults are)
+    take ``layers`` entries; others are left for validation to check."""
+    for name in ("alpha", "lam"):
+        v = getattr(lc, name)
+        if (
+            isinstance(v, tuple)
+            and v
+            and len(set(v)) == 1
+            and isinstance(lc.layers, int)
+            and 1 <= lc.layers <= 3
+            and len(v) != lc.layers
+        ):
+            lc = replace(lc, **{name: (v[0],) * lc.layers})
+    return lc
+
+
 def resolve(cfg: CaptureExperiment) -> CaptureExperiment:
-    """Fill the fields whose defaults depend on others (``checkpoint.trials``)."""
+    """Fill the fields whose defaults depend on others (``checkpoint.trials``; per-layer
+    learner values of equal entries follow ``learner.layers``)."""
+    cfg = replace(cfg, learner=_follow_layers(cfg.learner))
     if not cfg.checkpoint.trials and isinstance(cfg.run.trials, int) and cfg.run.trials >= 1:
         t = cfg.run.trials
         snaps = tuple(sorted({min(1000, t), t}))
@@ -323,7 +376,16 @@ def _finite(x) -> bool:
     return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
 
 
-def _validate_learner(lc: LearnerConfig, n_layers: int = 2) -> None:
+def _validate_learner(lc: LearnerConfig, allowed_layers=(1, 2, 3)) -> None:
+    _check(
+        isinstance(lc.layers, int)
+        and not isinstance(lc.layers, bool)
+        and lc.layers in allowed_layers,
+        "learner.layers",
+        lc.layers,
+        f"must be one of {', '.join(map(str, allowed_layers))}",
+    )
+    n_layers = lc.layers
     for name in ("alpha", "lam"):
         v = getattr(lc, name)
         _check(
@@ -378,7 +440,7 @@ def validate_guiding(cfg: GuidingExperiment) -> GuidingExperiment:
             "each must be an integer in [1, 64]",
         )
     _int_in(t.ydot_bins, "task.ydot_bins", 1, 64)
-    _validate_learner(cfg.learner)
+    _validate_learner(cfg.learner, allowed_layers=(2,))  # the guiding task has two layers
     _check(
         _finite(e.hours) and 0 < e.hours <= 1000,
         "estimator.hours",

@@ -9,10 +9,10 @@ one before). The total value used for action choice *and* the TD target is
 and one shared on-policy TD error ``delta = r + gamma * Q(s', a') - Q(s, a)`` (``r - Q(s, a)`` at a
 terminal transition) updates every layer, ``Q_k[s_k, a] += alpha_k * delta`` (eqs. 4, 5).
 
-The paper's three systems are presets of that one learner (:func:`presets`): ``sarsa1`` has
-``alpha = lam = 0`` on every layer but the first, ``sarsa2`` on every layer but the last, and
-``proposed`` uses all layers. Because an inactive table stays exactly zero, ``proposed`` with
-``alpha_2 = 0`` computes bit for bit what ``sarsa1`` computes.
+The paper's three systems are presets of that one learner (:func:`presets`): ``sarsak`` has
+``alpha = lam = 0`` on every layer but layer k, and ``proposed`` uses all layers (with K = 3,
+``proposed2`` uses layers 1 and 2, SPEC §2.1). Because an inactive table stays exactly zero,
+``proposed`` with ``alpha_2 = 0`` computes bit for bit what ``sarsa1`` computes.
 
 Everything here is a single-run pure function; the trainer (:mod:`jaxattn.train`) vmaps them.
 """
@@ -86,8 +86,22 @@ class LearnerParams(NamedTuple):
 
 
 def learner_names(n_layers: int) -> tuple[str, ...]:
-    """``sarsa1`` .. ``sarsaK`` (one layer each) and ``proposed`` (all layers)."""
-    return tuple(f"sarsa{k + 1}" for k in range(n_layers)) + ("proposed",)
+    """``sarsa1`` .. ``sarsaK`` (one layer each), ``proposed`` (all layers) and, for K = 3,
+    ``proposed2`` (layers 1 and 2; SPEC §2.1)."""
+    extra = ("proposed2",) if n_layers == 3 else ()
+    return tuple(f"sarsa{k + 1}" for k in range(n_layers)) + ("proposed",) + extra
+
+
+def layer_mask(name: str, n_layers: int) -> tuple[float, ...]:
+    """Which layers learner ``name`` uses (1.0) of K: ``sarsaK`` layer K alone, ``proposed`` all,
+    ``proposedJ`` the first J."""
+    if name == "proposed":
+        return (1.0,) * n_layers
+    if name.startswith("proposed"):
+        j = int(name[8:])
+        return tuple(1.0 if k < j else 0.0 for k in range(n_layers))
+    k = int(name[5:]) - 1
+    return tuple(1.0 if i == k else 0.0 for i in range(n_layers))
 
 
 def presets(
@@ -102,16 +116,13 @@ def presets(
 
     ``alpha`` and ``lam`` are per-layer sequences (length K). ``sarsaK`` keeps only layer K's
     ``alpha`` and ``lam`` (the others are 0, so their tables stay zero and contribute nothing);
-    ``proposed`` keeps all.
+    ``proposed`` keeps all; ``proposed2`` (K = 3) keeps layers 1 and 2.
     """
     alpha = jnp.asarray(alpha, jnp.float32).reshape(n_layers)
     lam = jnp.asarray(lam, jnp.float32).reshape(n_layers)
     out = {}
     for name in learner_names(n_layers):
-        if name == "proposed":
-            mask = jnp.ones(n_layers, jnp.float32)
-        else:
-            mask = jnp.zeros(n_layers, jnp.float32).at[int(name[5:]) - 1].set(1.0)
+        mask = jnp.asarray(layer_mask(name, n_layers), jnp.float32)
         out[name] = LearnerParams(
             alpha=alpha * mask,
             lam=lam * mask,

@@ -19,7 +19,8 @@ from jaxattn.tasks.capture import CaptureParams, CaptureTask
 from jaxattn.train import TrainResult, stack_learners, train
 
 
-def capture_task(tc: C.CaptureConfig) -> CaptureTask:
+def capture_task(tc: C.CaptureConfig, n_layers: int = 2) -> CaptureTask:
+    """The static capture task of a config, its observation built for ``n_layers`` layers."""
     return CaptureTask(
         start_gap=tc.start_gap,
         speed=tc.speed,
@@ -29,6 +30,7 @@ def capture_task(tc: C.CaptureConfig) -> CaptureTask:
         dy_cells=tc.dy_cells,
         ydot_range=tuple(tc.ydot_range),
         ydot_cells=tc.ydot_cells,
+        n_layers=n_layers,
     )
 
 
@@ -64,7 +66,7 @@ def build_capture(cfg: C.CaptureExperiment, sweep: tuple[str, Sequence] | None =
     are those of ``cfg``.
     """
     cfgs = sweep_configs(cfg, sweep)
-    task = capture_task(cfg.task)
+    task = capture_task(cfg.task, cfg.learner.layers)
     layers = L.Layers(task.mesh, task.layer_dims, task.n_actions)
     tps = [capture_params(c.task) for c in cfgs]
     tparams = jax.tree.map(lambda *xs: jnp.stack(xs), *tps)

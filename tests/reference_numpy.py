@@ -26,24 +26,28 @@ class Capture:
         start_gap=1.0,
         dt=0.2,
         random_start_sign=True,
+        n_layers=2,
     ):
         self.sigma2, self.u0, self.radius, self.move = F(sigma2), F(u0), F(radius), F(move)
         self.flip_every, self.n_steps, self.dt = flip_every, n_steps, F(dt)
         self.step_gap, self.start_gap = F(step_gap), F(start_gap)
-        self.random_start_sign = random_start_sign
+        self.random_start_sign, self.n_layers = random_start_sign, n_layers
 
-    def reset(self, sign_noise):
+    def reset(self, sign_noise, phase=0):
+        """``phase`` in {0, ..., n - 1}: u flips after move k when (k + phase) % n == 0."""
         sign = F(-1.0) if (self.random_start_sign and sign_noise < 0) else F(1.0)
-        return {"p": F(0), "x_r": F(0), "u": sign * self.u0, "ydot": F(0), "k": 0}
+        s = {"p": F(0), "x_r": F(0), "u": sign * self.u0, "ydot": F(0), "k": 0}
+        return dict(s, ydot_prev=F(0), phase=int(phase))
 
     def step(self, s, action, z):
         s = dict(s)
         s["x_r"] = F(s["x_r"] + (F(action) - F(1.0)) * self.move)
         disp = F(s["u"] + F(np.sqrt(self.sigma2)) * F(z))
         s["p"] = F(s["p"] + disp)
+        s["ydot_prev"] = s["ydot"]
         s["ydot"] = F(disp * F(1.0 / float(self.dt)))  # as the JAX task: times 1/dt
         s["k"] += 1
-        if s["k"] % self.flip_every == 0:
+        if (s["k"] + s["phase"]) % self.flip_every == 0:
             s["u"] = -s["u"]
         done = s["k"] >= self.n_steps
         success = bool(done and abs(F(s["p"] - s["x_r"])) <= self.radius)
@@ -52,7 +56,8 @@ class Capture:
 
     def observe(self, s):
         dy = F(self.start_gap - F(s["k"]) * self.step_gap)
-        return np.array([s["p"] - s["x_r"], dy, s["ydot"]], F)
+        obs = [s["p"] - s["x_r"], dy, s["ydot"], s["ydot_prev"]]
+        return np.array(obs[: self.n_layers + 1], F)
 
     def reference_action(self, s, which):
         target = s["p"] if which == 1 else F(s["p"] + s["u"])
@@ -105,15 +110,16 @@ class Learner:
             self.q[k][cells[k], a] = F(self.q[k][cells[k], a] + F(self.alpha[k] * F(delta)))
 
 
-def run_trial(env, learner, mesh, dims, sign_noise, z, u, reference=None):
-    """One trial; returns success. ``mesh`` = (low, high, cells) of the deepest layer."""
+def run_trial(env, learner, mesh, dims, reset_noise, z, u, reference=None):
+    """One trial; returns success. ``mesh`` = (low, high, cells) of the deepest layer;
+    ``reset_noise`` = (sign normal, flip phase)."""
     low, high, cells_ = mesh
 
     def cells_of(s):
         obs = env.observe(s)
         return [cell(obs[:d], low[:d], high[:d], cells_[:d]) for d in dims]
 
-    s = env.reset(sign_noise)
+    s = env.reset(*reset_noise)
     c = cells_of(s)
     a = env.reference_action(s, reference) if reference else learner.act(u[0], learner.value(c))
     for k in range(env.n_steps):

@@ -20,9 +20,9 @@ def test_step_matches_numpy_with_same_draws(sigma2, flip_every):
     observe = jax.jit(task.observe)
     rng = np.random.default_rng(3)
     for trial in range(20):
-        sign_noise, z = task.draw_trial(jax.random.key(trial), params)
-        state = task.reset_from_noise(sign_noise, params)
-        s = ref.reset(float(sign_noise))
+        (sign_noise, phase), z = task.draw_trial(jax.random.key(trial), params)
+        state = task.reset_from_noise((sign_noise, phase), params)
+        s = ref.reset(float(sign_noise), int(phase))
         for k in range(task.n_steps):
             # float32 both; XLA fuses a + b * c into one FMA where NumPy rounds twice: 1e-6
             np.testing.assert_allclose(
@@ -42,7 +42,7 @@ def test_step_matches_numpy_with_same_draws(sigma2, flip_every):
 def test_flip_and_reward_by_hand():
     task = CaptureTask()
     params = CaptureParams(sigma2=1e-12).as_arrays()
-    state = task.reset_from_noise(jnp.float32(1.0), params)  # sign +1
+    state = task.reset_from_noise((jnp.float32(1.0), jnp.int32(0)), params)  # sign +1
     assert float(state.u) == pytest.approx(0.2)
     state, r, done, _ = task.step_from_noise(state, jnp.int32(2), jnp.float32(0.0), params)
     # robot moved right 0.2, agent moved +0.2, ydot = 1 m/s, u flipped, gap 0.96

@@ -3,13 +3,18 @@
 A robot (a half circle of radius R) closes the vertical gap to an agent at speed ``v``, one
 decision every ``dt``; it moves left / stays / moves right by ``delta``. The agent random-walks
 horizontally, ``p += N(u, sigma2)`` (paper eq. 6), with the sign of ``u`` flipping every
-``flip_every`` steps: the hidden rule a deep (velocity-aware) learner can exploit.
+``flip_every`` = n steps: the hidden rule a deep (velocity-aware) learner can exploit. The flips
+fall where ``(moves so far + phase) mod n == 0``, the phase uniform in {0, ..., n - 1} once per
+trial (SPEC §2.1; n = 1 is the paper's rule).
 
 Order inside step k = 0..T-1 (SPEC §2): observe s_k, choose a_k, move the robot, move the agent,
 flip u when due, shrink the gap. After step T-1 the gap is 0 and the trial ends with reward
 +1 if ``|p - x_r| <= R`` (capture) else -1; every other step gives 0.
 
-Observation: ``(dx, dy, ydot)`` = (p - x_r, remaining gap, the agent's last displacement / dt).
+Observation: ``(dx, dy, ydot)`` = (p - x_r, remaining gap, the agent's last displacement / dt);
+a task built for three layers (``n_layers=3``, SPEC §2.1) adds ``ydot_prev``, the displacement
+before the last one / dt (0 until the agent has moved twice), and one built for one layer sees
+only ``(dx, dy)``.
 
 Two interfaces:
   * gymnax style, ``reset(key, params)`` / ``step(key, state, action, params)``;
@@ -40,7 +45,7 @@ class CaptureParams:
     move: jnp.ndarray = 0.2  # Delta [m], the robot's horizontal move per action
     u0: jnp.ndarray = 0.2  # |u| [m], mean of the agent's move
     sigma2: jnp.ndarray = 0.15  # sigma^2 [m^2], variance of the agent's move
-    flip_every: jnp.ndarray = 1  # n: the sign of u flips every n steps
+    flip_every: jnp.ndarray = 1  # n: the sign of u flips every n steps (random phase, SPEC §2.1)
     random_start_sign: jnp.ndarray = True  # (chosen) sign of u at a trial's start is +-1 at random
 
     def as_arrays(self) -> CaptureParams:
@@ -62,7 +67,9 @@ class CaptureState:
     x_r: jnp.ndarray  # robot's horizontal position [m]
     u: jnp.ndarray  # signed mean of the agent's next move [m]
     ydot: jnp.ndarray  # agent's last displacement / dt [m/s] (0 before its first move)
+    ydot_prev: jnp.ndarray  # the displacement before the last one / dt [m/s] (0 until 2 moves)
     k: jnp.ndarray  # decisions taken so far (int32)
+    phase: jnp.ndarray  # phi in {0, ..., n - 1}: u flips when (k + phi) mod n == 0 (int32)
 
 
 @dataclass(frozen=True)
@@ -72,7 +79,10 @@ class CaptureTask:
     ``n_steps`` = start_gap / (speed * dt) = 25 decisions per trial (derived, SPEC §2).
     The mesh is (chosen, SPEC §2): dx in [-1.05, 1.05] in 21 cells (the clipped edges are the
     robot's limit of sight), dy in 25 cells one per step (centred on the 25 gap values), ydot in
-    [-3, 3] m/s in 6 cells.
+    [-3, 3] m/s in 6 cells; ydot_prev (three layers only) like ydot (SPEC §2.1).
+
+    ``n_layers`` (1, 2 or 3) is the number of nested layers the task's observation serves:
+    layer 1 = (dx, dy), layer 2 = (dx, dy, ydot) (paper), layer 3 = (dx, dy, ydot, ydot_prev).
     """
 
     start_gap: float = 1.0  # [m] agent starts this far above the robot's centre (paper)
@@ -83,11 +93,23 @@ class CaptureTask:
     dy_cells: int = 25
     ydot_range: tuple[float, float] = (-3.0, 3.0)
     ydot_cells: int = 6
+    n_layers: int = 2
     name: str = field(default="capture", compare=False)
 
     n_actions = N_ACTIONS
-    obs_names = ("dx", "dy", "ydot")
-    layer_dims = (2, 3)  # layer 1 = (dx, dy); layer 2 = (dx, dy, ydot)  (paper)
+
+    def __post_init__(self):
+        if self.n_layers not in (1, 2, 3):
+            raise ValueError(f"capture: n_layers = {self.n_layers} must be 1, 2 or 3")
+
+    @property
+    def obs_names(self) -> tuple[str, ...]:
+        return ("dx", "dy", "ydot", "ydot_prev")[: self.n_layers + 1]
+
+    @property
+    def layer_dims(self) -> tuple[int, ...]:
+        """Leading observation dimensions of each layer: (2,), (2, 3) (paper) or (2, 3, 4)."""
+        return tuple(range(2, self.n_layers + 2))
 
     @property
     def step_gap(self) -> float:
@@ -107,20 +129,31 @@ class CaptureTask:
         # [step_gap / 2, start_gap + step_gap / 2] puts each of them at a cell centre when
         # dy_cells == n_steps (one cell a step), far from any edge.
         dy_low, dy_high = 0.5 * self.step_gap, self.start_gap + 0.5 * self.step_gap
+        d = self.n_layers + 1  # ydot_prev is meshed like ydot
         return Mesh(
-            low=(self.dx_range[0], dy_low, self.ydot_range[0]),
-            high=(self.dx_range[1], dy_high, self.ydot_range[1]),
-            cells=(self.dx_cells, self.dy_cells, self.ydot_cells),
+            low=(self.dx_range[0], dy_low, self.ydot_range[0], self.ydot_range[0])[:d],
+            high=(self.dx_range[1], dy_high, self.ydot_range[1], self.ydot_range[1])[:d],
+            cells=(self.dx_cells, self.dy_cells, self.ydot_cells, self.ydot_cells)[:d],
             names=self.obs_names,
         )
 
     # -- dynamics ---------------------------------------------------------------------------
 
-    def reset_from_noise(self, sign_noise, params: CaptureParams) -> CaptureState:
-        """Start of a trial; ``sign_noise`` is one standard normal whose sign is the sign of u."""
+    def reset_from_noise(self, reset_noise, params: CaptureParams) -> CaptureState:
+        """Start of a trial from ``reset_noise = (sign_noise, phase)``: one standard normal whose
+        sign is the sign of u, and the flip phase (int32 in {0, ..., n - 1}, SPEC §2.1)."""
+        sign_noise, phase = reset_noise
         sign = jnp.where(params.random_start_sign & (sign_noise < 0), -1.0, 1.0)
         z = jnp.float32(0.0)
-        return CaptureState(p=z, x_r=z, u=sign * params.u0, ydot=z, k=jnp.int32(0))
+        return CaptureState(
+            p=z,
+            x_r=z,
+            u=sign * params.u0,
+            ydot=z,
+            ydot_prev=z,
+            k=jnp.int32(0),
+            phase=jnp.asarray(phase, jnp.int32),
+        )
 
     def step_from_noise(self, state: CaptureState, action, z, params: CaptureParams):
         """One decision with the agent's standard-normal draw ``z``.
@@ -131,33 +164,55 @@ class CaptureTask:
         disp = state.u + jnp.sqrt(params.sigma2) * z
         p = state.p + disp
         k = state.k + 1
-        u = jnp.where(jax.lax.rem(k, params.flip_every) == 0, -state.u, state.u)  # k >= 1
+        flip = jax.lax.rem(k + state.phase, params.flip_every) == 0  # k >= 1, phase >= 0
+        u = jnp.where(flip, -state.u, state.u)
         done = k >= self.n_steps
         success = done & (jnp.abs(p - x_r) <= params.robot_radius)
         reward = jnp.where(done, jnp.where(success, 1.0, -1.0), 0.0).astype(jnp.float32)
-        new = CaptureState(p=p, x_r=x_r, u=u, ydot=disp * (1.0 / self.dt), k=k)
+        new = CaptureState(
+            p=p,
+            x_r=x_r,
+            u=u,
+            ydot=disp * (1.0 / self.dt),
+            ydot_prev=state.ydot,
+            k=k,
+            phase=state.phase,
+        )
         return new, reward, done, success
 
     def features(self, state: CaptureState, params: CaptureParams) -> tuple:
-        """The observation as a tuple of float32 scalars ``(dx, dy, ydot)``: elementwise, so
-        the fused GPU kernel (:mod:`jaxattn.chunk_pallas`) evaluates it on a vector of runs."""
+        """The observation as a tuple of float32 scalars ``(dx, dy, ydot)`` (``+ (ydot_prev,)``
+        with three layers, ``(dx, dy)`` with one): elementwise, so the fused GPU kernel
+        (:mod:`jaxattn.chunk_pallas`) evaluates it on a vector of runs."""
         dy = self.start_gap - state.k.astype(jnp.float32) * self.step_gap
-        return tuple(jnp.asarray(x, jnp.float32) for x in (state.p - state.x_r, dy, state.ydot))
+        values = (state.p - state.x_r, dy, state.ydot, state.ydot_prev)[: self.n_layers + 1]
+        return tuple(jnp.asarray(x, jnp.float32) for x in values)
 
     def observe(self, state: CaptureState, params: CaptureParams) -> jnp.ndarray:
-        """``(dx, dy, ydot)`` as float32 [3]: the stacked :meth:`features`."""
+        """The stacked :meth:`features`: float32 [n_layers + 1]."""
         return jnp.stack(self.features(state, params))
 
     def draw_trial(self, key, params: CaptureParams):
-        """All randomness of one trial: ``(reset_noise [], step_noise [n_steps])``."""
+        """All randomness of one trial: ``((sign_noise [], phase []), step_noise [n_steps])``.
+
+        The normals are those of the paper's task (the last one's sign is u's starting sign);
+        the flip phase is uniform in {0, ..., n - 1} from a key of its own, so the normals do
+        not depend on n (and n = 1, phase 0, computes what the paper's rule computes)."""
         z = jax.random.normal(key, (self.n_steps + 1,), jnp.float32)
-        return z[self.n_steps], z[: self.n_steps]
+        return (z[self.n_steps], self._phase(key, params)), z[: self.n_steps]
+
+    @staticmethod
+    def _phase(key, params: CaptureParams):
+        """The flip phase of a trial: int32 uniform in {0, ..., n - 1} (SPEC §2.1)."""
+        n = jnp.asarray(params.flip_every, jnp.int32)
+        return jax.random.randint(jax.random.fold_in(key, 1), (), 0, n, jnp.int32)
 
     # -- gymnax-style interface --------------------------------------------------------------
 
     def reset(self, key, params: CaptureParams):
         """``(obs, state)`` at the start of a trial."""
-        state = self.reset_from_noise(jax.random.normal(key, (), jnp.float32), params)
+        sign_noise = jax.random.normal(key, (), jnp.float32)
+        state = self.reset_from_noise((sign_noise, self._phase(key, params)), params)
         return self.observe(state, params), state
 
     def step(self, key, state: CaptureState, action, params: CaptureParams):
