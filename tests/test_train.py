@@ -52,7 +52,8 @@ def test_trainer_matches_numpy_reference_with_same_draws(task):
                 u = np.asarray(D.choice_uniforms(tk, keys[s], min(i, 2), t)) if not ref else None
                 (sign, phase), z = draws[t]
                 noise = (float(sign), int(phase))
-                succ.append(run_trial(env, learner, mesh, layers.dims, noise, np.asarray(z), u, ref))
+                z = np.asarray(z)
+                succ.append(run_trial(env, learner, mesh, layers.dims, noise, z, u, ref))
             np.testing.assert_array_equal(result.success[0, s, i], succ, err_msg=name)
             if not ref:
                 for k in range(layers.n_layers):
