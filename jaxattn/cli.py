@@ -2,6 +2,7 @@
 
     jaxattn reproduce capture [--sets N] [--trials T] [--out DIR] [--set F=V ...] [--sweep F=V1,V2]
     jaxattn reproduce guiding [--sets N] [--episodes E] [--out DIR] [--set F=V ...] [--resume DIR]
+    jaxattn reproduce depth [--sets N] [--trials T] [--out DIR] [--set F=V ...] [--no-progress]
     jaxattn reproduce all [--out DIR]
     jaxattn show guiding [--out DIR]
     jaxattn bench [--quick] [--out DIR]
@@ -46,6 +47,7 @@ def _parser() -> argparse.ArgumentParser:
     from jaxattn.config import GuidingRunConfig, RunConfig  # plain dataclasses: no jax import
 
     cap_run, gd_run = RunConfig(), GuidingRunConfig()
+    depth_sets, depth_trials = 20, 20000  # experiments.depth.SETS, TRIALS (no jax import here)
     p = _Parser(prog="jaxattn", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -73,6 +75,13 @@ def _parser() -> argparse.ArgumentParser:
     gd.add_argument("--no-progress", action="store_true")
     gd.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
     gd.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR")
+    dp = rsub.add_parser("depth", help="when does attentive depth pay? a (σ², n) phase diagram")
+    dp.add_argument("--sets", type=int, help=f"sets (seeds) per cell (default {depth_sets})")
+    dp.add_argument("--trials", type=int, help=f"trials per set (default {depth_trials})")
+    dp.add_argument("--out", type=Path, default=Path("results/depth"))
+    dp.add_argument("--set", dest="sets_", action="append", default=[], metavar="FIELD=VALUE")
+    dp.add_argument("--no-progress", action="store_true")
+    dp.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
     show = sub.add_parser("show", help="pictures of a task")
     ssub = show.add_subparsers(dest="what", required=True, parser_class=_Parser)
     sg = ssub.add_parser("guiding", help="force field, episodes and camera features of the arena")
@@ -140,11 +149,32 @@ def _reproduce_guiding(args) -> int:
     return 0
 
 
+def _depth_config(args):
+    from experiments import depth
+    from jaxattn import config as C
+
+    cfg = C.apply_sets(depth.default_config(), args.sets_)
+    if args.sets is not None:
+        cfg = C.set_field(cfg, "run.sets", args.sets)
+    if args.trials is not None:
+        cfg = C.set_field(cfg, "run.trials", args.trials)
+        cfg = C.set_field(cfg, "checkpoint.trials", (args.trials,))
+    return C.validate(C.resolve(cfg))
+
+
+def _reproduce_depth(args) -> int:
+    from experiments import depth
+
+    depth.run(_depth_config(args), args.out, progress=not args.no_progress, force=args.force)
+    print(f"wrote {args.out}")
+    return 0
+
+
 def _reproduce_all(args) -> int:
     """Every figure at paper scale. Re-running continues each experiment from its train state
     (a finished one just rewrites its files); a folder holding another config's run is refused
     unless --force."""
-    from experiments import capture, common, guiding
+    from experiments import capture, common, depth, guiding
     from jaxattn import config as C
 
     def resuming(out):  # a train state to continue, else start afresh (nothing finished is lost)
@@ -160,6 +190,9 @@ def _reproduce_all(args) -> int:
         force=not resume,
         resume=resume,
     )
+    out, cfg = args.out / "depth", depth.default_config()
+    if args.force or not depth.finished(out, cfg):  # a finished grid is not trained again
+        depth.run(cfg, out, progress=not args.no_progress, force=True)
     out = args.out / "guiding"
     resume = resuming(out)
     guiding.run(
@@ -191,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
             return _reproduce_capture(args)
         if args.command == "reproduce" and args.experiment == "guiding":
             return _reproduce_guiding(args)
+        if args.command == "reproduce" and args.experiment == "depth":
+            return _reproduce_depth(args)
         if args.command == "reproduce" and args.experiment == "all":
             return _reproduce_all(args)
         if args.command == "show" and args.what == "guiding":

@@ -19,7 +19,9 @@ from jaxattn.analysis import moving_average  # noqa: E402
 COLORS = {
     "sarsa1": "tab:blue",
     "sarsa2": "tab:orange",
+    "sarsa3": "tab:green",
     "proposed": "tab:red",
+    "proposed2": "tab:purple",
     "reference1": "tab:gray",
     "reference2": "black",
     "random": "tab:gray",
@@ -27,7 +29,9 @@ COLORS = {
 LABELS = {
     "sarsa1": "SARSA1 (layer 1: Δx, Δy)",
     "sarsa2": "SARSA2 (layer 2: Δx, Δy, ẏ)",
+    "sarsa3": "SARSA3 (layer 3: Δx, Δy, ẏ, ẏ_prev)",
     "proposed": "proposed (layers 1 + 2)",
+    "proposed2": "proposed2 (layers 1 + 2)",
     "reference1": "reference 1: follow y(t)",
     "reference2": "reference 2: follow y(t) + u",
     "random": "random policy",
@@ -315,4 +319,75 @@ def success_curves_from_metrics(
         ax.grid(alpha=0.3)
         ax.set_title(f"{title}  {w}-trial moving average".strip())
     axes[0][0].legend(loc="lower right", fontsize=8)
+    return _save(fig, path)
+
+
+# -- the depth phase diagram (jaxattn reproduce depth) ----------------------------------------
+
+
+def depth_diagram(record: dict, path, threshold: float = 3.0) -> Path:
+    """Heatmaps over (σ², n) of ``depth.json``'s paired differences, and beside them the gap
+    between the references (reference 2 − reference 1, which bounds what knowing u can give).
+
+    Each cell shows ``value ± SE``; a black frame and bold text mark ``|value| > threshold·SE``.
+    The three learner differences share one diverging colour scale (red: the first learner is
+    better); the reference gap has its own.
+    """
+    from matplotlib.patches import Rectangle
+
+    cells = record["cells"]
+    sig = sorted({c["sigma2"] for c in cells})
+    ns = sorted({c["n"] for c in cells})
+    labels = [k for k in cells[0]["differences"] if not k.startswith("reference")]
+    gap_label = next(k for k in cells[0]["differences"] if k.startswith("reference"))
+
+    def grid(label, key):
+        g = np.full((len(ns), len(sig)), np.nan)
+        for c in cells:
+            g[ns.index(c["n"]), sig.index(c["sigma2"])] = c["differences"][label][key]
+        return g
+
+    panels = [(label, grid(label, "value"), grid(label, "se")) for label in labels]
+    gap = (gap_label, grid(gap_label, "value"), grid(gap_label, "se"))
+    lim = max(1e-3, float(np.nanmax([np.nanmax(np.abs(v)) for _, v, _ in panels])))
+    fig, axes = plt.subplots(
+        1, len(panels) + 1, figsize=(4.4 * (len(panels) + 1), 3.6), layout="constrained"
+    )
+    for ax, (label, v, se) in zip(axes, panels + [gap], strict=True):
+        is_gap = label == gap_label
+        if is_gap:
+            im = ax.imshow(v, cmap="Greys", vmin=0.0, vmax=max(1e-3, float(np.nanmax(v))))
+        else:
+            im = ax.imshow(v, cmap="RdBu_r", vmin=-lim, vmax=lim)
+        for i in range(len(ns)):
+            for j in range(len(sig)):
+                if np.isnan(v[i, j]):
+                    continue
+                strong = abs(v[i, j]) > threshold * se[i, j]
+                dark = abs(v[i, j]) > 0.6 * (float(np.nanmax(v)) if is_gap else lim)
+                ax.text(
+                    j,
+                    i,
+                    f"{v[i, j]:+.3f}\n±{se[i, j]:.3f}",
+                    ha="center",
+                    va="center",
+                    fontsize=7.5,
+                    fontweight="bold" if strong else "normal",
+                    color="white" if dark else "black",
+                )
+                if strong and not is_gap:
+                    ax.add_patch(
+                        Rectangle((j - 0.47, i - 0.47), 0.94, 0.94, fill=False, ec="k", lw=1.8)
+                    )
+        ax.set_xticks(range(len(sig)), [f"{s:g}" for s in sig], fontsize=8)
+        ax.set_yticks(range(len(ns)), [str(n) for n in ns])
+        ax.set_xlabel("σ² [m²] (agent's noise)")
+        ax.set_ylabel("n (flip period of u)")
+        ax.set_title(label + (" (bound)" if is_gap else ""), fontsize=10)
+        fig.colorbar(im, ax=ax, location="bottom", shrink=0.8, label="final success difference")
+    fig.suptitle(
+        f"When does attentive depth pay? {record['sets']} sets × {record['trials']:,} trials a "
+        f"cell; framed, bold: |difference| > {threshold:g} SE (paired over sets)",
+        fontsize=10,
+    )
     return _save(fig, path)

@@ -65,7 +65,13 @@ def build_capture(cfg: C.CaptureExperiment, sweep: tuple[str, Sequence] | None =
     The sweep may only change traced fields (``config.SWEEPABLE``): the static task and mesh
     are those of ``cfg``.
     """
-    cfgs = sweep_configs(cfg, sweep)
+    return build_configs(cfg, sweep_configs(cfg, sweep))
+
+
+def build_configs(cfg: C.CaptureExperiment, cfgs: Sequence[C.CaptureExperiment]):
+    """:func:`build_capture` for any list of configs that differ from ``cfg`` only in traced
+    fields (a grid over several fields, e.g. ``jaxattn reproduce depth``'s sigma2 x n): one
+    sweep value per config, all trained in one compiled call."""
     task = capture_task(cfg.task, cfg.learner.layers)
     layers = L.Layers(task.mesh, task.layer_dims, task.n_actions)
     tps = [capture_params(c.task) for c in cfgs]
@@ -84,9 +90,25 @@ def train_capture(
     ``kwargs`` go to :func:`jaxattn.train.train` (``set_ids``, ``chunk``, ``on_chunk``, ...).
     """
     cfg = C.validate(C.resolve(cfg))
-    for c in sweep_configs(cfg, sweep):
+    return train_configs(cfg, sweep_configs(cfg, sweep), **kwargs)
+
+
+def train_configs(
+    cfg: C.CaptureExperiment, cfgs: Sequence[C.CaptureExperiment], **kwargs
+) -> TrainResult:
+    """Train the configs ``cfgs`` (traced variations of ``cfg``, see :func:`build_configs`) as
+    the sweep values of one compiled call; sets, trials, seed and snapshots are ``cfg``'s."""
+    cfg = C.validate(C.resolve(cfg))
+    for c in cfgs:
         C.validate(c)
-    task, layers, tparams, lparams, names = build_capture(cfg, sweep)
+        static = [
+            f
+            for f in C.field_names(cfg)
+            if f not in C.SWEEPABLE and C.get_field(c, f) != C.get_field(cfg, f)
+        ]
+        if static:
+            raise ValueError(f"train_configs: {static[0]} differs between configs (static)")
+    task, layers, tparams, lparams, names = build_configs(cfg, cfgs)
     kwargs.setdefault("chunk", cfg.run.chunk)
     kwargs.setdefault("backend", cfg.run.backend)
     kwargs.setdefault("snapshot_trials", cfg.checkpoint.trials)
