@@ -116,7 +116,11 @@ def run(
         )  # fmt: skip
         write_json(folder / "metrics.json", metrics)
         plots.success_curves(
-            success[w], result.run_names, folder / "fig3.png", title=f"σ² = {c.task.sigma2:g}"
+            success[w],
+            result.run_names,
+            folder / "fig3.png",
+            title=f"σ² = {c.task.sigma2:g}" + (f", n = {c.task.flip_every}" if sweep else ""),
+            labels=plots.learner_labels(layers.n_layers),
         )
         snapshots = {}
         for trial in sorted(snapshot_trials):

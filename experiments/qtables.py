@@ -18,6 +18,11 @@ the same inputs, read back from a folder's checkpoints or trained on the spot.
 
 ``null`` marks a cell no set touched (every value exactly zero: nothing learned there). D1 and
 its convention for ties are those of :func:`jaxattn.analysis.dominance`.
+
+With three layers (``learner.layers = 3``) each snapshot also holds ``d2_mean``, ``d2_std``,
+``d2_touched_fraction`` and ``d2_region_means``: D2 (layers 1-2 against all three, over the
+layer-2 cells) on the same (Δy, Δx) grid, pooled over the ẏ cells
+(:func:`jaxattn.analysis.dominance_map`). A one-layer learner has no dominance: no file.
 """
 
 from __future__ import annotations
@@ -71,15 +76,22 @@ def dominance_record(snapshots: dict[int, tuple], names, cfg, layers) -> dict:
         tables = A.learner_tables(snapshots[trial], names, DOMINANT)
         sets = int(tables[0].shape[0])
         m = A.dominance_map(tables, cfg, mesh1.cells)
-        out.append(
-            {
-                "trial": int(trial),
-                "d1_mean": _json_grid(m.mean),
-                "d1_std": _json_grid(m.std),
-                "touched_fraction": _json_grid(m.fraction),
-                "region_means": A.region_means(m.mean, mesh1.centres(0), mesh1.centres(1), REGIONS),
-            }
-        )
+        snap = {
+            "trial": int(trial),
+            "d1_mean": _json_grid(m.mean),
+            "d1_std": _json_grid(m.std),
+            "touched_fraction": _json_grid(m.fraction),
+            "region_means": A.region_means(m.mean, mesh1.centres(0), mesh1.centres(1), REGIONS),
+        }
+        for k in range(2, layers.n_layers):  # D2 (and deeper) with more than two layers
+            m = A.dominance_map(tables, cfg, layers.meshes[k - 1].cells, layer=k)
+            snap[f"d{k}_mean"] = _json_grid(m.mean)
+            snap[f"d{k}_std"] = _json_grid(m.std)
+            snap[f"d{k}_touched_fraction"] = _json_grid(m.fraction)
+            snap[f"d{k}_region_means"] = A.region_means(
+                m.mean, mesh1.centres(0), mesh1.centres(1), REGIONS
+            )
+        out.append(snap)
     return {
         "learner": DOMINANT,
         "sets": sets,
@@ -127,39 +139,68 @@ def write_outputs(
     if not snapshots:
         raise ValueError("write_outputs: no snapshot to analyse")
     trials = sorted(snapshots)
-    record = dominance_record(snapshots, names, cfg, layers)
-    paths = [write_json(folder / "dominance.json", record)]
-    shown = sorted({trials[0], trials[-1]})
-    by_trial = {s["trial"]: s for s in record["snapshots"]}
-    panels = [
-        (_stage(t, trials), np.array(by_trial[t]["d1_mean"], dtype=np.float64)) for t in shown
-    ]
-    sets = record["sets"]
-    sigma = f"σ² = {cfg.task.sigma2:g}"
-    paths.append(
-        plots.dominance_maps(
-            panels,
-            layers.meshes[0],
-            folder / "fig4.png",
-            robot_radius=cfg.task.robot_radius,
-            title=f"Fig. 4: dominance of layer 1 ({DOMINANT}), mean over {sets} sets, {sigma}",
-        )
+    paths = []
+    sigma = f"σ² = {cfg.task.sigma2:g}" + (
+        f", n = {cfg.task.flip_every}" if cfg.task.flip_every != 1 else ""
     )
+    sets = int(snapshots[trials[0]][0].shape[0])
+    if layers.n_layers >= 2:
+        record = dominance_record(snapshots, names, cfg, layers)
+        paths.append(write_json(folder / "dominance.json", record))
+        shown = sorted({trials[0], trials[-1]})
+        by_trial = {s["trial"]: s for s in record["snapshots"]}
+
+        def panels(key):
+            return [(_stage(t, trials), np.array(by_trial[t][key], np.float64)) for t in shown]
+
+        title = f"Fig. 4: dominance of layer 1 ({DOMINANT}), mean over {sets} sets, {sigma}"
+        if layers.n_layers == 2:
+            paths.append(
+                plots.dominance_maps(
+                    panels("d1_mean"),
+                    layers.meshes[0],
+                    folder / "fig4.png",
+                    robot_radius=cfg.task.robot_radius,
+                    title=title,
+                )
+            )
+        else:
+            rows = [
+                ("D1: layer 1 against layers 1-2", panels("d1_mean")),
+                ("D2: layers 1-2 against 1-3\n(pooled over the ẏ cells)", panels("d2_mean")),
+            ]
+            paths.append(
+                plots.dominance_rows(
+                    rows,
+                    layers.meshes[0],
+                    folder / "fig4.png",
+                    robot_radius=cfg.task.robot_radius,
+                    title=f"Fig. 4: dominance ({DOMINANT}), mean over {sets} sets, {sigma}",
+                )
+            )
     presets = learner_presets(cfg, layers)
     moves = capture_moves(layers.n_actions)
+    # Three layers: the greedy move is averaged over the ẏ_prev cells (36 columns would not
+    # read), so policy.png keeps one column per ẏ cell.
+    mesh = layers.mesh if layers.mesh.ndim <= 3 else layers.mesh.prefix(3)
     rows = []
     for t in trials:
         for name in names:
             m = A.policy_map(
-                A.learner_tables(snapshots[t], names, name), presets[name], layers.mesh.cells, moves
+                A.learner_tables(snapshots[t], names, name),
+                presets[name],
+                layers.mesh.cells,
+                moves,
+                pool_after=3,
             )
             rows.append((f"{name}\n{_stage(t, trials)}", m.mean))
+    pooled = " (mean over ẏ_prev)" if layers.mesh.ndim > 3 else ""
     paths.append(
         plots.policy_maps(
             rows,
-            layers.mesh,
+            mesh,
             folder / "policy.png",
-            title=f"Greedy policy of each learner (mean over {sets} sets), {sigma}",
+            title=f"Greedy policy of each learner{pooled} (mean over {sets} sets), {sigma}",
         )
     )
     return paths
@@ -223,15 +264,18 @@ def train_small(
     sigma2: float = 0.0225,
     snapshot_trials: tuple[int, ...] = (),
     seed: int = 0,
+    layers: int = 2,
+    flip_every: int = 1,
 ) -> Explored:
     """Train every learner of a small capture config (seconds on a CPU) and return what
     :func:`load_outputs` would read back from its folder. ``snapshot_trials`` () means the
-    config's default (early and final)."""
+    config's default (early and final); ``layers`` K and ``flip_every`` n as in SPEC §2.1."""
     from jaxattn import config as C
     from jaxattn.runs import train_capture
 
     cfg = C.CaptureExperiment(
-        task=C.CaptureConfig(sigma2=sigma2),
+        task=C.CaptureConfig(sigma2=sigma2, flip_every=flip_every),
+        learner=C.LearnerConfig(layers=layers),
         run=C.RunConfig(sets=sets, trials=trials, seed=seed),
         checkpoint=C.CheckpointConfig(trials=tuple(snapshot_trials)),
     )

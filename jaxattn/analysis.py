@@ -247,28 +247,57 @@ def xy_map(x, cells) -> np.ndarray:
     return np.moveaxis(g, (-m, -m + 1), (-1, -2))
 
 
-def dominance_map(tables, config, cells) -> SetMean:
-    """D1 over the layer-1 mesh as an image, mean and std over sets of the touched ones.
+def dominance_map(tables, config, cells, layer: int = 1) -> SetMean:
+    """D_k (k = ``layer``) over the layer-k mesh as an image, mean and std over sets of the
+    touched ones.
 
     ``tables``: one learner's tables, tuple over layers of [S, cells_k, A]; ``cells``: the
     layer-1 mesh cells, (x, y) first (the capture task: (dx, dy)). Returns [dy, dx] images
     (``[*cells[2:], dy, dx]`` for a deeper layer-1 mesh); see :func:`dominance` for D1.
+
+    For k >= 2, ``cells`` is the layer-k mesh's cells and the dimensions after the layer-1 ones
+    (the capture task's ydot for D2) are pooled with the sets: each (dx, dy) pixel is the mean
+    over every (set, ydot cell) pair that touched it, ``fraction`` the share of such pairs.
     """
     d = dominance(tables, config)
-    return set_mean(xy_map(d.values[0], cells), xy_map(d.touched[0], cells), axis=0)
+    values = xy_map(d.values[layer - 1], cells)
+    touched = xy_map(d.touched[layer - 1], cells)
+    if layer > 1:
+        values, touched = pool_into_sets(values), pool_into_sets(touched)
+    return set_mean(values, touched, axis=0)
 
 
-def policy_map(tables, config, cells, action_values) -> SetMean:
+def pool_into_sets(images: np.ndarray, keep: int = 2) -> np.ndarray:
+    """``[S, *extra, *last keep axes]`` -> ``[S * prod(extra), *last keep axes]``: extra mesh
+    dimensions become more samples of the set axis (for maps that average over them)."""
+    images = np.asarray(images)
+    return images.reshape((-1,) + images.shape[images.ndim - keep :])
+
+
+def policy_map(tables, config, cells, action_values, pool_after: int | None = None) -> SetMean:
     """The greedy choice over the deepest mesh as images, mean and std over the touched sets.
 
     Each set's value at a cell is the expected ``action_values[a]`` of the greedy action with the
     learner's uniform tie-breaking (:func:`greedy_policy`); e.g. the capture task's moves
     (-1, 0, +1) for (left, stay, right) give -1 where every set moves left. ``config``: this
     learner's lam and bias (a preset of ``learners.presets``). ``cells``: the deepest mesh's cells.
-    Returns ``[*cells[2:], cells[1], cells[0]]`` images (:func:`xy_map`).
+    Returns ``[*cells[2:], cells[1], cells[0]]`` images (:func:`xy_map`). ``pool_after`` d:
+    the mesh dimensions from d on are pooled with the sets (each image the mean over every
+    (set, cell of those dimensions) pair that touched it), giving ``[*cells[2:d], dy, dx]``.
     """
     value = greedy_policy(tables, config) @ np.asarray(action_values, np.float64)
-    return set_mean(xy_map(value, cells), xy_map(touched_cells(tables, config), cells), axis=0)
+    values, touched = xy_map(value, cells), xy_map(touched_cells(tables, config), cells)
+    if pool_after is not None and len(cells) > pool_after:
+        # [S, *cells[2:d], *cells[d:], dy, dx] -> [S * prod(cells[d:]), *cells[2:d], dy, dx]
+        n_pool = len(cells) - pool_after
+        axes = [j - 1 for j in range(pool_after, len(cells))]  # mesh dim j >= 2 is axis j - 1
+
+        def pool(x):
+            x = np.moveaxis(x, axes, list(range(1, 1 + n_pool)))
+            return x.reshape((-1,) + x.shape[1 + n_pool :])
+
+        values, touched = pool(values), pool(touched)
+    return set_mean(values, touched, axis=0)
 
 
 def snapshots_at(snapshots: dict[int, tuple], sweep_index: int) -> dict[int, tuple]:

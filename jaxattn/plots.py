@@ -38,6 +38,12 @@ LABELS = {
 }
 
 
+def learner_labels(n_layers: int) -> dict[str, str]:
+    """:data:`LABELS` with ``proposed`` naming the layers it uses when there are K of them."""
+    layers = " + ".join(str(k + 1) for k in range(n_layers))
+    return dict(LABELS, proposed=f"proposed (layers {layers})")
+
+
 def _save(fig, path) -> Path:
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
@@ -194,6 +200,38 @@ def dominance_maps(
     bar.set_ticks([0.0, 0.5, 1.0])
     bar.set_ticklabels(["0: layer 2 dominates (deep)", "0.5", "1: layer 1 dominates (shallow)"])
     bar.set_label(f"{label}; dark grey: untouched")
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def dominance_rows(rows, mesh, path, robot_radius: float | None = None, title: str = "") -> Path:
+    """Fig. 4 for K >= 3 layers: one row per ``(label, panels)``, each panel ``(title, image)``
+    as in :func:`dominance_maps` (D_k over the (Δx, Δy) mesh). 1 (blue): the shallower layers
+    dominate; 0 (red): the deeper layer dominates; dark grey: untouched."""
+    nr, nc = len(rows), max(len(p) for _, p in rows)
+    fig, axes = plt.subplots(
+        nr, nc, figsize=(4.6 * nc, 4.6 * nr + 0.6), squeeze=False, sharey=True,
+        layout="constrained",
+    )  # fmt: skip
+    im = None
+    for r, (label, panels) in enumerate(rows):
+        for c, (name, img) in enumerate(panels):
+            ax = axes[r][c]
+            im = _image(ax, img, mesh, "coolwarm_r", 0.0, 1.0)
+            if robot_radius is not None:
+                _robot(ax, robot_radius)
+                ax.set_ylim(min(mesh.low[1], 0.0) - 0.6 * robot_radius, mesh.high[1])
+            ax.set_title(f"{label.splitlines()[0]}, {name}", fontsize=10)
+            _axis_labels(ax, mesh)
+            if c:
+                ax.set_ylabel("")
+            else:
+                ax.set_ylabel(f"{label}\n{ax.get_ylabel()}", fontsize=9)
+    bar = fig.colorbar(im, ax=axes.ravel().tolist(), location="top", shrink=0.8, aspect=40)
+    bar.set_ticks([0.0, 0.5, 1.0])
+    bar.set_ticklabels(["0: the deeper layer dominates", "0.5", "1: the shallower layers dominate"])
+    bar.set_label("D_k, eq. 7 per layer; dark grey: untouched")
     if title:
         fig.suptitle(title)
     return _save(fig, path)

@@ -72,16 +72,25 @@ def test_notebook_trains_and_loads_with_the_experiments_numbers(tmp_path):
     capture.run(cfg, folder, progress=False)
     want = json.loads((folder / "dominance.json").read_text())
     assert [s["trial"] for s in want["snapshots"]] == [100, 300]
+    # a three-layer run (section 6 browses Q3 and D2): trained in the notebook, or loaded
+    cfg3 = C.set_field(C.set_field(cfg, "learner.layers", 3), "task.flip_every", 2)
+    folder3 = tmp_path / "capture3"
+    capture.run(cfg3, folder3, progress=False)
+    want3 = json.loads((folder3 / "dominance.json").read_text())
+    assert "d2_mean" in want3["snapshots"][-1]
 
     for mode, params in {
         "train": dict(TINY, CHECKPOINT=None),
-        "load": {"CHECKPOINT": str(folder)},
+        "load": {"CHECKPOINT": str(folder), "DEPTH_CHECKPOINT": str(folder3)},
     }.items():
         out = tmp_path / f"out_{mode}"
         nb = _execute(tmp_path / mode, OUT=str(out), COMPARE_SETS=2, **params)
-        # curves, Q slices, one set's policy, Fig. 4, all policies, single-set maps
-        assert _images(nb) == 6, mode
+        # curves, Q slices, one set's policy, Fig. 4, all policies, single-set maps; Q3 slices
+        # and the three-layer Fig. 4
+        assert _images(nb) == 8, mode
         got = json.loads((out / "dominance.json").read_text())
         assert got == want, mode  # same tables -> the experiment's numbers, bit for bit
+        got3 = json.loads((out / "depth3" / "dominance.json").read_text())
+        assert got3 == want3, mode
         for name in ("fig4.png", "policy.png", "curves.png", "q_slices.png", "fig4_sets.png"):
             assert (out / name).read_bytes()[:4] == b"\x89PNG", (mode, name)
