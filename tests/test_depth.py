@@ -9,6 +9,7 @@ import pytest
 from reference_numpy import Capture, Learner, run_trial
 
 from jaxattn import config as C
+from jaxattn import draws as D
 from jaxattn import learners as L
 from jaxattn import train as T
 from jaxattn.cli import main
@@ -163,7 +164,7 @@ def test_three_layer_trainer_matches_numpy_reference():
     mesh = (layers.mesh.low, layers.mesh.high, layers.mesh.cells)
     env = Capture(sigma2=0.0225, flip_every=2, n_layers=3)
     key = T.set_keys(0, [0])[0]
-    draws = [T.task_draws(tk, key, t, tp) for t in range(trials)]
+    draws = [D.task_draws(tk, key, t, tp) for t in range(trials)]
     for i, name in enumerate(result.run_names):
         ref = {"reference1": 1, "reference2": 2}.get(name)
         j = min(i, 4)
@@ -171,7 +172,7 @@ def test_three_layer_trainer_matches_numpy_reference():
         learner = Learner(layers.sizes, 3, lp.alpha, lp.lam, lp.epsilon, lp.gamma, lp.bias)
         succ = []
         for t in range(trials):
-            u = None if ref else np.asarray(T.choice_uniforms(tk, key, i, t))
+            u = None if ref else np.asarray(D.choice_uniforms(tk, key, i, t))
             (sign, phase), z = draws[t]
             noise = (float(sign), int(phase))
             succ.append(run_trial(env, learner, mesh, layers.dims, noise, np.asarray(z), u, ref))
@@ -313,3 +314,18 @@ def test_cell_record_by_hand():
     assert trials_to_reach(np.array([[0, 1, 1, 0]]), 0.5, 2) == 2
     assert trials_to_reach(np.array([[1, 0, 0, 0]]), 0.5, 2) == 2  # full windows only
     assert trials_to_reach(np.array([[0, 0, 0, 1]]), 0.75, 2) is None
+
+
+def test_depth_task_on_the_fused_kernel_equals_xla():
+    """The 3-layer task with random flip phases (n = 1 and 3 in one sweep) through the fused
+    kernel (interpreted on the CPU): the same successes and tables, bit for bit, as XLA."""
+    cfg = _cfg3(sets=1, trials=16, sigma2=0.0225)
+    a, b = (
+        train_capture(C.set_field(cfg, "run.backend", be), ("task.flip_every", [1, 3]), chunk=8)
+        for be in ("xla", "pallas")
+    )
+    assert (a.chunk_backend, b.chunk_backend) == ("xla", "pallas")
+    assert a.success.tobytes() == b.success.tobytes()
+    for x, y in zip(a.tables, b.tables, strict=True):
+        assert x.tobytes() == y.tobytes()
+    assert np.any(a.tables[2])
