@@ -198,6 +198,7 @@ def run(
             "compile_s": result.compile_s,
             "run_s": result.run_s,
             "backend": result.backend,
+            "chunk_backend": result.chunk_backend,
             "device": result.device,
         },
         "versions": versions(),

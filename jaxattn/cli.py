@@ -165,8 +165,10 @@ def _depth_config(args):
 def _reproduce_depth(args) -> int:
     from experiments import depth
 
-    depth.run(_depth_config(args), args.out, progress=not args.no_progress, force=args.force)
-    print(f"wrote {args.out}")
+    rec = depth.run(_depth_config(args), args.out, progress=not args.no_progress, force=args.force)
+    t = rec["timing"]
+    ran = f"compile {t['compile_s']:.1f} s, train {t['run_s']:.1f} s, {t['chunk_backend']}"
+    print(f"wrote {args.out} ({ran}, {t['device']})")
     return 0
 
 

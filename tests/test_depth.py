@@ -329,3 +329,34 @@ def test_depth_task_on_the_fused_kernel_equals_xla():
     for x, y in zip(a.tables, b.tables, strict=True):
         assert x.tobytes() == y.tobytes()
     assert np.any(a.tables[2])
+
+
+def test_three_layer_dominance_and_policy_by_hand():
+    """D2 of a hand-built 3-layer table: in one layer-2 cell s2, Q3 prefers `right` in 3 of its
+    6 ydot_prev refinements and is untouched (all tie) in the other 3, so D2(s2) =
+    (3 * |{right}| / |{left, stay, right}| + 3 * 1) / 6 = 2/3; D1 there is untouched (null).
+    The policy map, pooled over ydot_prev, moves right (+1) where touched: half the pairs."""
+    from experiments import qtables
+
+    cfg = _cfg3()
+    _, layers, _, _, _ = build_capture(cfg)
+    tables = [np.zeros((1, 1, n, 3), np.float32) for n in layers.sizes]  # [S, L, cells, A]
+    dx, dy, ydot = 10, 3, 4  # the layer-2 cell (dx cell, dy cell, ydot cell)
+    s2 = (dx * 25 + dy) * 6 + ydot
+    for i in range(3):
+        tables[2][0, 0, s2 * 6 + i, 2] = 1.0
+    rec = qtables.dominance_record({10: tuple(tables)}, ("proposed",), cfg, layers)
+    snap = rec["snapshots"][0]
+    assert snap["d1_mean"][dy][dx] is None and snap["touched_fraction"][dy][dx] == 0.0
+    assert snap["d2_mean"][dy][dx] == pytest.approx(2 / 3)
+    assert snap["d2_touched_fraction"][dy][dx] == pytest.approx(1 / 6)  # 1 of 6 ydot cells
+    flat = [v for row in snap["d2_mean"] for v in row]
+    assert sum(v is not None for v in flat) == 1  # nothing else touched
+    from jaxattn import analysis as A
+
+    pre = qtables.learner_presets(cfg, layers)["proposed"]
+    one = tuple(t[:, 0] for t in tables)
+    m = A.policy_map(one, pre, layers.mesh.cells, [-1.0, 0.0, 1.0], pool_after=3)
+    assert m.mean.shape == (6, 25, 21)  # [ydot, dy, dx]
+    assert m.mean[ydot, dy, dx] == 1.0 and m.fraction[ydot, dy, dx] == 0.5
+    assert np.isnan(m.mean).sum() == m.mean.size - 1
