@@ -194,13 +194,13 @@ def write_outputs(
                 pool_after=3,
             )
             rows.append((f"{name}\n{_stage(t, trials)}", m.mean))
-    pooled = " (mean over ẏ_prev)" if layers.mesh.ndim > 3 else ""
+    pooled = " over ẏ_prev and" if layers.mesh.ndim > 3 else ""
     paths.append(
         plots.policy_maps(
             rows,
             mesh,
             folder / "policy.png",
-            title=f"Greedy policy of each learner{pooled} (mean over {sets} sets), {sigma}",
+            title=f"Greedy policy of each learner (mean{pooled} over {sets} sets), {sigma}",
         )
     )
     return paths
