@@ -153,6 +153,12 @@ def _depth_config(args):
     from experiments import depth
     from jaxattn import config as C
 
+    for a in args.sets_:
+        name = a.partition("=")[0].strip()
+        if name in ("task.sigma2", "task.flip_every"):
+            raise C.ConfigError(
+                name, a.partition("=")[2], "an axis of the depth grid (not settable)"
+            )
     cfg = C.apply_sets(depth.default_config(), args.sets_)
     if args.sets is not None:
         cfg = C.set_field(cfg, "run.sets", args.sets)

@@ -255,6 +255,7 @@ def test_list_syntax_and_layers_in_the_config():
          "learner.lam = (1.0, 0.0): must have one value per layer (3)"),
         (["reproduce", "depth", "--set", "learner.layers=2"], "the depth experiment needs 3"),
         (["reproduce", "depth", "--sets", "0"], "run.sets = 0: must be an integer"),
+        (["reproduce", "depth", "--set", "task.sigma2=0.1"], "an axis of the depth grid"),
         (["reproduce", "guiding", "--set", "learner.layers=3"], "learner.layers = 3: must be"),
     ],
 )  # fmt: skip
