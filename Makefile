@@ -10,7 +10,7 @@ PYTHON ?= python3
 GPU    ?=
 VENV   := .venv
 BIN    := $(VENV)/bin
-EXTRAS := dev$(if $(GPU),$(comma)$(GPU))
+EXTRAS := dev$(comma)gymnax$(if $(GPU),$(comma)$(GPU))
 STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
 .PHONY: venv reproduce test lint bench clean

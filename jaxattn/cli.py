@@ -3,6 +3,7 @@
     jaxattn reproduce capture [--sets N] [--trials T] [--out DIR] [--set F=V ...] [--sweep F=V1,V2]
     jaxattn reproduce guiding [--sets N] [--episodes E] [--out DIR] [--set F=V ...] [--resume DIR]
     jaxattn reproduce depth [--sets N] [--trials T] [--out DIR] [--set F=V ...] [--no-progress]
+    jaxattn reproduce generalize [--sets N] [--episodes E] [--out DIR]
     jaxattn reproduce all [--out DIR]
     jaxattn show guiding [--out DIR]
     jaxattn bench [--quick] [--out DIR]
@@ -44,9 +45,13 @@ def _use_all_cores() -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from jaxattn.config import GuidingRunConfig, RunConfig  # plain dataclasses: no jax import
+    from jaxattn.config import (  # plain dataclasses: no jax import
+        GeneralizeRunConfig,
+        GuidingRunConfig,
+        RunConfig,
+    )
 
-    cap_run, gd_run = RunConfig(), GuidingRunConfig()
+    cap_run, gd_run, gen_run = RunConfig(), GuidingRunConfig(), GeneralizeRunConfig()
     depth_sets, depth_trials = 20, 20000  # experiments.depth.SETS, TRIALS (no jax import here)
     p = _Parser(prog="jaxattn", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -82,6 +87,14 @@ def _parser() -> argparse.ArgumentParser:
     dp.add_argument("--set", dest="sets_", action="append", default=[], metavar="FIELD=VALUE")
     dp.add_argument("--no-progress", action="store_true")
     dp.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
+    gen = rsub.add_parser(
+        "generalize", help="sarsa1, sarsa2, proposed on gymnax's MountainCar, CartPole, Acrobot"
+    )
+    gen.add_argument("--sets", type=int, help=f"sets (seeds) per learner (default {gen_run.sets})")
+    gen.add_argument("--episodes", type=int, help=f"episodes per set (default {gen_run.episodes})")
+    gen.add_argument("--out", type=Path, default=Path("results/generalize"))
+    gen.add_argument("--no-progress", action="store_true")
+    gen.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
     show = sub.add_parser("show", help="pictures of a task")
     ssub = show.add_subparsers(dest="what", required=True, parser_class=_Parser)
     sg = ssub.add_parser("guiding", help="force field, episodes and camera features of the arena")
@@ -178,11 +191,37 @@ def _reproduce_depth(args) -> int:
     return 0
 
 
+def _needs_gymnax() -> None:
+    import importlib.util
+
+    if importlib.util.find_spec("gymnax") is None:
+        raise UsageError("jaxattn: this command needs gymnax: pip install -e '.[gymnax]'")
+
+
+def _reproduce_generalize(args) -> int:
+    from jaxattn import config as C
+
+    _needs_gymnax()
+    cfg = C.GeneralizeExperiment()
+    if args.sets is not None:
+        cfg = C.set_field(cfg, "run.sets", args.sets)
+    if args.episodes is not None:
+        cfg = C.set_field(cfg, "run.episodes", args.episodes)
+    C.validate_generalize(cfg)
+    from experiments import generalize
+
+    record = generalize.run(cfg, args.out, progress=not args.no_progress, force=args.force)
+    print("\n".join(generalize.summary_lines(record)))
+    print(f"wrote {args.out}")
+    return 0
+
+
 def _reproduce_all(args) -> int:
     """Every figure at paper scale. Re-running continues each experiment from its train state
     (a finished one just rewrites its files); a folder holding another config's run is refused
     unless --force."""
-    from experiments import capture, common, depth, guiding
+    _needs_gymnax()  # before hours of work, not after
+    from experiments import capture, common, depth, generalize, guiding
     from jaxattn import config as C
 
     def resuming(out):  # a train state to continue, else start afresh (nothing finished is lost)
@@ -210,6 +249,12 @@ def _reproduce_all(args) -> int:
         force=not resume,
         resume=resume,
     )
+    generalize.run(
+        C.GeneralizeExperiment(),
+        args.out / "generalize",
+        progress=not args.no_progress,
+        force=True,  # minutes, not hours: no train state to continue
+    )
     print(f"wrote {args.out}")
     return 0
 
@@ -234,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
             return _reproduce_guiding(args)
         if args.command == "reproduce" and args.experiment == "depth":
             return _reproduce_depth(args)
+        if args.command == "reproduce" and args.experiment == "generalize":
+            return _reproduce_generalize(args)
         if args.command == "reproduce" and args.experiment == "all":
             return _reproduce_all(args)
         if args.command == "show" and args.what == "guiding":

@@ -130,6 +130,23 @@ class GuidingExperiment:
     checkpoint: GuidingCheckpointConfig = field(default_factory=GuidingCheckpointConfig)
 
 
+@dataclass(frozen=True)
+class GeneralizeRunConfig:
+    """``jaxattn reproduce generalize`` (gymnax classic control; meshes in
+    jaxattn.tasks.classic_control)."""
+
+    sets: int = 100  # (paper: 100 sets a figure)
+    episodes: int = 2000  # per environment (chosen: fits 10 min on the 2-core CPU, README)
+    seed: int = 0
+    chunk: int = 100  # episodes per compiled call (never changes a number)
+
+
+@dataclass(frozen=True)
+class GeneralizeExperiment:
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    run: GeneralizeRunConfig = field(default_factory=GeneralizeRunConfig)
+
+
 # Fields whose values are traced arrays (may be swept); all others are static.
 SWEEPABLE = {
     "task.robot_radius",
@@ -455,6 +472,17 @@ def validate_guiding(cfg: GuidingExperiment) -> GuidingExperiment:
     _int_in(r.seed, "run.seed", 0, 2**32 - 1)
     _int_in(r.chunk, "run.chunk", 1, 1_000_000)
     _int_in(cfg.checkpoint.every, "checkpoint.every", 0, 10_000_000)
+    return cfg
+
+
+def validate_generalize(cfg: GeneralizeExperiment) -> GeneralizeExperiment:
+    """Check every field of the generalisation experiment before anything compiles."""
+    _validate_learner(cfg.learner)
+    r = cfg.run
+    _int_in(r.sets, "run.sets", 1, 1_000_000)
+    _int_in(r.episodes, "run.episodes", 1, 10_000_000)
+    _int_in(r.seed, "run.seed", 0, 2**32 - 1)
+    _int_in(r.chunk, "run.chunk", 1, 1_000_000)
     return cfg
 
 

@@ -429,3 +429,42 @@ def depth_diagram(record: dict, path, threshold: float = 3.0) -> Path:
         fontsize=10,
     )
     return _save(fig, path)
+
+
+def generalize_curves(record: dict, path) -> Path:
+    """``generalize.png`` from ``generalize.json``: one column per environment, success (top) and
+    return (bottom) against episodes, set-mean moving averages ± one standard error across
+    sets."""
+    envs = record["environments"]
+    fig, axes = plt.subplots(
+        2, len(envs), figsize=(5.0 * len(envs), 7.2), squeeze=False, layout="constrained"
+    )
+    for j, env in enumerate(envs.values()):
+        for row, (key, ylabel) in enumerate((("success", "success rate"), ("return", "return"))):
+            ax = axes[row][j]
+            for learner, d in env["learners"].items():
+                m = np.asarray(d[f"{key}_curve"])
+                se = np.asarray(d[f"{key}_curve_se"])
+                x = np.arange(1, len(m) + 1)
+                color = COLORS.get(learner)
+                label = {"sarsa1": "SARSA1 (layer 1: positions)",
+                         "sarsa2": "SARSA2 (layer 2: + velocities)",
+                         "proposed": "proposed (layers 1 + 2)"}.get(learner, learner)  # fmt: skip
+                ax.plot(x, m, color=color, lw=1.5, label=label)
+                ax.fill_between(x, m - se, m + se, color=color, alpha=0.25, lw=0)
+            ax.set_xlim(1, record["episodes"])
+            ax.grid(alpha=0.3)
+            ax.set_xlabel("episode")
+            ax.set_ylabel(ylabel)
+            if row == 0:  # rare successes (CartPole) stay visible: the top follows the data
+                top = max(max(d["success_curve"]) for d in env["learners"].values())
+                ax.set_ylim(0, min(1.0, max(0.05, 1.15 * top)))
+                ax.set_title(f"{env['gymnax_id']}: {env['success']}", fontsize=10)
+    axes[0][0].legend(loc="upper left", fontsize=8)
+    w = next(iter(envs.values()))["window"]
+    fig.suptitle(
+        f"attention depth beyond the capture task: {w}-episode moving averages, "
+        f"mean ± SE over {record['sets']} sets",
+        fontsize=11,
+    )
+    return _save(fig, path)
