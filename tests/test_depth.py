@@ -290,6 +290,12 @@ def test_reproduce_depth_writes_its_files(tmp_path, capsys):
         assert set(c["trials_to_reference1"]) == set(names[:5])
     assert main(argv + ["--out", str(out)]) == 2  # an existing folder is not overwritten
     assert "exists and is not empty" in capsys.readouterr().err
+    # `reproduce all` does not train a finished grid of the same config again
+    from experiments import depth
+
+    assert depth.finished(out, depth.default_config(3, 40))
+    assert not depth.finished(out, depth.default_config(3, 50))
+    assert not depth.finished(tmp_path / "nothing", depth.default_config(3, 40))
 
 
 def test_cell_record_by_hand():
