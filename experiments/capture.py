@@ -16,6 +16,7 @@ from experiments import common
 from experiments.common import format_value, versions, write_json
 from jaxattn import checkpoint as ckpt
 from jaxattn import config as C
+from jaxattn import distributed
 from jaxattn.runs import build_capture, sweep_configs, train_capture
 
 MOVING_AVERAGE = 2000  # trials, the window of success_std (paper Fig. 3 left)
@@ -54,9 +55,6 @@ def run(
     resume: bool = False,
 ) -> dict:
     """Train (or continue an interrupted run), then write the files. Returns {folder: metrics}."""
-    from experiments import qtables
-    from jaxattn import plots
-
     cfg = C.validate(C.resolve(cfg))
     cfgs = [C.validate(c) for c in sweep_configs(cfg, sweep)]
     out = Path(out)
@@ -81,8 +79,8 @@ def run(
         t0 = time.perf_counter()
         bar.update(p.trial - bar.n)
         if p.trial in snapshot_trials:  # persist snapshots as soon as they are taken
-            tables = p.tables()
-            for w, c in enumerate(cfgs):
+            tables = p.tables()  # every process gathers; process 0 alone writes
+            for w, c in enumerate(cfgs if distributed.is_primary() else ()):
                 ckpt.save(
                     sweep_folder(out, sweep, w) / "checkpoints" / f"trial_{p.trial:09d}",
                     ckpt.snapshot_arrays(tables, names, w),
@@ -91,7 +89,7 @@ def run(
         saver.maybe_save(p, final=p.trial == cfg.run.trials)
         spent["checkpoint_s"] += time.perf_counter() - t0
 
-    label = "capture" + (f" ({sweep[0]} x {len(sweep[1])})" if sweep else "")
+    label = "capture" + (f" ({sweep[0]} x {len(sweep[1])})" if sweep else "") + distributed.label()
     start = state.trial if state else 0
     with tqdm(
         total=cfg.run.trials, initial=start, desc=label, unit="trial", disable=not progress
@@ -103,8 +101,18 @@ def run(
             tables=state.tables if state else None,
             start_trial=start,
         )
-    success = common.join_success(state, result.success)
+    # Process 0 writes the files; the others wait for it, and fail if it fails.
+    return distributed.on_primary(
+        _write, cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers
+    )
 
+
+def _write(cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers) -> dict:
+    from experiments import qtables
+    from jaxattn import plots
+
+    start = state.trial if state else 0
+    success = common.join_success(state, result.success)
     written = {}
     finals = {name: [] for name in result.run_names}
     for w, c in enumerate(cfgs):

@@ -115,15 +115,25 @@ def _existing_state(out: Path) -> Path:
 
 
 def saved_identity(out: Path) -> dict:
-    """The identity (config, sweep) of the run whose train state is in ``out``."""
+    """The identity (config, sweep) of the run whose train state is in ``out`` (read by
+    process 0 of a multi-process run, which alone has the folder, and handed to all)."""
     from jaxattn import checkpoint as ckpt
+    from jaxattn import distributed
 
-    return ckpt.read_meta(_existing_state(out))["identity"]
+    return distributed.on_primary(lambda: ckpt.read_meta(_existing_state(out))["identity"])
 
 
 def prepare_output(out: Path, ident: dict, force: bool, resume: bool) -> SavedState | None:
-    """Refuse to clobber a results folder; with ``resume`` load its train state."""
+    """Refuse to clobber a results folder; with ``resume`` load its train state. In a
+    multi-process run process 0 alone does this and hands the train state to every process."""
+    from jaxattn import distributed
+
+    return distributed.on_primary(_prepare_output, out, ident, force, resume)
+
+
+def _prepare_output(out: Path, ident: dict, force: bool, resume: bool) -> SavedState | None:
     from jaxattn import checkpoint as ckpt
+    from jaxattn import distributed
 
     out = Path(out)
     if resume:
@@ -131,6 +141,12 @@ def prepare_output(out: Path, ident: dict, force: bool, resume: bool) -> SavedSt
         if saved.meta.get("identity") != ident:
             diff = ckpt.first_difference(saved.meta.get("identity"), ident)
             raise OutputError(f"{out}: cannot resume with a different config ({diff})")
+        processes, now = saved.meta.get("processes", 1), distributed.process_count()
+        if processes != now:
+            raise OutputError(
+                f"{out}: its train state was written by {processes} process(es); resume it "
+                f"with --num-processes {processes}, not {now}"
+            )
         bits = saved.arrays["success_bits"]
         shape = tuple(saved.meta["success_shape"])
         success = np.unpackbits(bits, axis=-1, count=shape[-1]).astype(bool).reshape(shape)
@@ -158,17 +174,24 @@ class StateSaver:
         self.last_time = time.monotonic()
 
     def maybe_save(self, progress, final: bool = False) -> bool:
+        """Save if due. In a multi-process run every process calls this after each chunk:
+        process 0 decides (its clock), all gather the tables, process 0 alone writes."""
+        from jaxattn import checkpoint as ckpt
+        from jaxattn import distributed
+
         due = (
             progress.trial - self.last_trial >= self.every
             if self.every > 0
             else time.monotonic() - self.last_time >= AUTO_EVERY_S
         )
-        if not (due or final):
+        if not distributed.agree(due or final):
             return False
-        from jaxattn import checkpoint as ckpt
-
-        success = join_success(self.prior, progress.success())
         tables = progress.tables()
+        self.last_trial, self.last_time = progress.trial, time.monotonic()
+        if not distributed.is_primary():
+            _test_crash(progress.trial)
+            return True
+        success = join_success(self.prior, progress.success())
         arrays = {
             "tables": {f"layer{k + 1}": t for k, t in enumerate(tables)},
             "success_bits": np.packbits(success, axis=-1),
@@ -178,11 +201,28 @@ class StateSaver:
             "trial": progress.trial,
             "identity": self.ident,
             "success_shape": list(success.shape),
+            "processes": distributed.process_count(),
             "versions": versions(),
         }
         ckpt.save(self.path, arrays, meta)
-        self.last_trial, self.last_time = progress.trial, time.monotonic()
+        _test_crash(progress.trial)
         return True
+
+
+CRASH_ENV = "JAXATTN_TEST_CRASH_AFTER_TRIAL"  # tests only: every process dies (SIGKILL) here
+
+
+def _test_crash(trial: int) -> None:
+    """For the resume test: once the train state of ``$JAXATTN_TEST_CRASH_AFTER_TRIAL`` trials
+    is saved, every process of the run kills itself (as ``kill -9`` would), after a barrier so
+    that process 0's save is complete."""
+    if os.environ.get(CRASH_ENV) == str(trial):
+        import signal
+
+        from jaxattn import distributed
+
+        distributed.agree(True)
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def join_success(state: SavedState | None, success: np.ndarray) -> np.ndarray:

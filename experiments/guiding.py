@@ -25,6 +25,7 @@ from experiments import common
 from experiments.common import versions, write_json
 from jaxattn import checkpoint as ckpt
 from jaxattn import config as C
+from jaxattn import distributed
 from jaxattn import estimator as E
 from jaxattn import learners as L
 from jaxattn.tasks import guiding as G
@@ -142,7 +143,6 @@ def run(
     estimator_dir: Path | None = None,
 ) -> dict:
     """Pre-learn (or reuse) the estimator, train, then write the files. Returns the metrics."""
-    from jaxattn import plots
 
     cfg = C.validate_guiding(cfg)
     out = Path(out)
@@ -150,9 +150,14 @@ def run(
     state = common.prepare_output(out, ident, force=force, resume=resume)
     task, layers, lparams, names = build(cfg)
     t0 = time.perf_counter()
-    table, report = estimator_table(cfg, estimator_dir or out)
+
+    def estimator():  # process 0 alone reads (or makes) and writes it; every process gets it
+        table, report = estimator_table(cfg, estimator_dir or out)
+        write_json(out / "estimator.json", dict(report, config=estimator_identity(cfg)))
+        return table
+
+    table = distributed.on_primary(estimator)
     estimator_s = time.perf_counter() - t0
-    write_json(out / "estimator.json", dict(report, config=estimator_identity(cfg)))
 
     tparams = task.params(table, env_params(cfg))
     tparams = jax.tree.map(lambda x: jnp.asarray(x)[None], tparams)
@@ -164,7 +169,11 @@ def run(
         saver.maybe_save(p, final=p.trial == cfg.run.episodes)
 
     with tqdm(
-        total=cfg.run.episodes, initial=start, desc="guiding", unit="episode", disable=not progress
+        total=cfg.run.episodes,
+        initial=start,
+        desc="guiding" + distributed.label(),
+        unit="episode",
+        disable=not progress,
     ) as bar:
         result = train(
             task,
@@ -180,6 +189,14 @@ def run(
             tables=state.tables if state else None,
             start_trial=start,
         )
+    # Process 0 writes the files; the others wait for it, and fail if it fails.
+    return distributed.on_primary(_write, cfg, out, state, result, estimator_s)
+
+
+def _write(cfg, out, state, result, estimator_s) -> dict:
+    from jaxattn import plots
+
+    start = state.trial if state else 0
     success = common.join_success(state, result.success)
     metrics = common.metrics_record(
         "guiding", C.to_dict(cfg), cfg.run.sets, cfg.run.episodes, success[0], result,

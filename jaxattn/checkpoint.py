@@ -45,9 +45,18 @@ def _flatten(tree, prefix=""):
 
 
 def _checkpointer():
+    """An orbax checkpointer of this process alone: in a multi-process run only process 0
+    reads and writes files (:mod:`jaxattn.distributed`), without waiting for the others."""
+    import jax
     import orbax.checkpoint as ocp
 
-    return ocp.Checkpointer(ocp.CompositeCheckpointHandler())
+    options = ocp.options.MultiprocessingOptions(
+        primary_host=jax.process_index(), active_processes={jax.process_index()}
+    )
+    handler = ocp.CompositeCheckpointHandler(
+        composite_options=ocp.CompositeOptions(multiprocessing_options=options)
+    )
+    return ocp.Checkpointer(handler, multiprocessing_options=options)
 
 
 def save(path, arrays: dict, meta: dict) -> Path:

@@ -1,6 +1,7 @@
 """``jaxattn``: reproduce the paper's figures, show the arena, benchmark.
 
     jaxattn reproduce capture [--sets N] [--trials T] [--out DIR] [--set F=V ...] [--sweep F=V1,V2]
+    jaxattn reproduce capture|guiding ... --coordinator HOST:PORT --num-processes N --process-id I
     jaxattn reproduce guiding [--sets N] [--episodes E] [--out DIR] [--set F=V ...] [--resume DIR]
     jaxattn reproduce depth [--sets N] [--trials T] [--out DIR] [--set F=V ...] [--no-progress]
     jaxattn reproduce generalize [--sets N] [--episodes E] [--out DIR]
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import traceback
 from pathlib import Path
 
 EXIT_USAGE = 2
@@ -30,18 +32,37 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
-def _use_all_cores() -> None:
-    """Expose every CPU core as a JAX device (the trainer spreads sets over devices), and turn
-    off XLA CPU's concurrency-optimised scheduler, under which vmapped MJX rollouts of 2,048 or
-    more worlds hung after compiling with jax 0.10.2 (README, "The jax 0.10.2 hang"); must run
-    before jax is imported. A user's own XLA_FLAGS settings win."""
+def _use_all_cores(cpu_devices: int | None = None) -> None:
+    """Expose every CPU core (or ``cpu_devices``, from ``--cpu-devices``) as a JAX device (the
+    trainer spreads sets over devices), and turn off XLA CPU's concurrency-optimised scheduler,
+    under which vmapped MJX rollouts of 2,048 or more worlds hung after compiling with jax
+    0.10.2 (README, "The jax 0.10.2 hang"); must run before jax is imported. A user's own
+    XLA_FLAGS settings win, except over ``--cpu-devices``."""
     flags = os.environ.get("XLA_FLAGS", "")
+    if cpu_devices is not None:
+        flags = " ".join(
+            f for f in flags.split() if "xla_force_host_platform_device_count" not in f
+        )
+        flags = f"{flags} --xla_force_host_platform_device_count={cpu_devices}"
     if "xla_force_host_platform_device_count" not in flags:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
         flags = f"{flags} --xla_force_host_platform_device_count={n or 1}"
     if "xla_cpu_enable_concurrency_optimized_scheduler" not in flags:
         flags = f"{flags} --xla_cpu_enable_concurrency_optimized_scheduler=false"
     os.environ["XLA_FLAGS"] = flags.strip()
+
+
+def _add_cluster_args(p: argparse.ArgumentParser) -> None:
+    """The flags of a run spread over processes and hosts (README, "Several processes")."""
+    g = p.add_argument_group(
+        "several processes (jax.distributed; none given: SLURM and the clusters JAX detects)"
+    )
+    g.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address, free port")
+    g.add_argument("--num-processes", type=int, metavar="N", help="processes in the run")
+    g.add_argument("--process-id", type=int, metavar="I", help="this process, 0..N-1")
+    g.add_argument(
+        "--cpu-devices", type=int, metavar="N", help="CPU devices of this process (default: cores)"
+    )
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -72,6 +93,7 @@ def _parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="continue the interrupted run in DIR (its saved config, or the same flags)",
     )
+    _add_cluster_args(cap)
     gd = rsub.add_parser("guiding", help="Fig. 8: the guiding task, estimator pre-learning")
     gd.add_argument("--sets", type=int, help=f"sets (seeds) per learner (default {gd_run.sets})")
     gd.add_argument("--episodes", type=int, help=f"episodes per set (default {gd_run.episodes})")
@@ -80,6 +102,7 @@ def _parser() -> argparse.ArgumentParser:
     gd.add_argument("--no-progress", action="store_true")
     gd.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
     gd.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR")
+    _add_cluster_args(gd)
     dp = rsub.add_parser("depth", help="when does attentive depth pay? a (σ², n) phase diagram")
     dp.add_argument("--sets", type=int, help=f"sets (seeds) per cell (default {depth_sets})")
     dp.add_argument("--trials", type=int, help=f"trials per set (default {depth_trials})")
@@ -137,8 +160,18 @@ def _reproduce_capture(args) -> int:
     capture.run(
         cfg, out, sweep, progress=not args.no_progress, force=args.force, resume=bool(args.resume)
     )
-    print(f"wrote {out}")
+    _print_wrote(out)
     return 0
+
+
+def _print_wrote(out) -> None:
+    from jaxattn import distributed
+
+    if distributed.is_primary():
+        print(f"wrote {out}")
+    else:
+        n = distributed.process_count()
+        print(f"process {distributed.process_index()} of {n}: done; process 0 wrote {out}")
 
 
 def _reproduce_guiding(args) -> int:
@@ -158,7 +191,7 @@ def _reproduce_guiding(args) -> int:
         cfg = C.set_field(cfg, "run.episodes", args.episodes)
     C.validate_guiding(cfg)
     guiding.run(cfg, out, progress=not args.no_progress, force=args.force, resume=bool(args.resume))
-    print(f"wrote {out}")
+    _print_wrote(out)
     return 0
 
 
@@ -265,14 +298,59 @@ def main(argv: list[str] | None = None) -> int:
         from benchmarks import run as bench_run
 
         return bench_run.main(argv[1:])
+    from jaxattn import distributed
+
+    worker = distributed.worker_cluster()  # a process of a multi-process run (supervised)
+    if worker is None:
+        try:
+            args = _parser().parse_args(argv)
+            cluster = _cluster(args)
+        except (UsageError, distributed.DistributedError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return EXIT_USAGE
+        if cluster is not None:
+            return distributed.supervise(argv, cluster)
+        return _run(argv)
+    distributed.adopt_supervisor_stderr()
+    try:
+        code = _run(argv, worker)
+    except BaseException:  # a bug: its traceback, then out without waiting for the peers
+        traceback.print_exc()
+        code = 1
+    sys.stdout.flush()
+    sys.stderr.flush()
+    if code != 0:  # leave at once: the runtime's shutdown would wait for (or abort on) peers
+        os._exit(code)
+    return code
+
+
+def _cluster(args):
+    """The processes of a ``reproduce`` run, sets ``--cpu-devices``; None for one process."""
+    from jaxattn import distributed
+
+    if args.command != "reproduce" or args.experiment not in ("capture", "guiding"):
+        return None
+    if args.cpu_devices is not None and not 1 <= args.cpu_devices <= 4096:
+        raise UsageError(f"jaxattn: --cpu-devices {args.cpu_devices}: must be in 1..4096")
+    _use_all_cores(args.cpu_devices)
+    return distributed.resolve(args.coordinator, args.num_processes, args.process_id)
+
+
+def _run(argv: list[str], worker=None) -> int:
+    """Parse and run a command; ``worker``: the cluster this process joins first."""
     _use_all_cores()
     from experiments.common import OutputError
+    from jaxattn import distributed
     from jaxattn.checkpoint import CheckpointError
     from jaxattn.config import ConfigError
     from jaxattn.train import NonFiniteError
 
+    usage = (UsageError, ConfigError, OutputError, distributed.DistributedError)
     try:
         args = _parser().parse_args(argv)
+        if worker is not None:
+            _use_all_cores(args.cpu_devices)
+            distributed.join(worker)
         if args.command == "reproduce" and args.experiment == "capture":
             return _reproduce_capture(args)
         if args.command == "reproduce" and args.experiment == "guiding":
@@ -290,15 +368,25 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"wrote {path}")
             return 0
         raise UsageError(f"jaxattn: unknown command {args.command}")
-    except (UsageError, ConfigError, OutputError) as err:
+    except usage as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
     except (CheckpointError, NonFiniteError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    except distributed.PeerError as err:  # process 0 failed: the same line and code here
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_USAGE if err.kind in {e.__name__ for e in usage} else 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Exception as err:
+        if worker is None or not distributed.is_runtime_failure(err):
+            raise
+        who = f"process {worker.process_id} of {worker.num_processes}"
+        reason = str(err).splitlines()[0][:200] if str(err) else type(err).__name__
+        print(f"error: {who}: lost a peer process or the coordinator ({reason})", file=sys.stderr)
+        return EXIT_USAGE
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxattn import chunk_pallas
+from jaxattn import chunk_pallas, distributed
 from jaxattn.chunk_xla import XlaChunk
 from jaxattn.config import BACKENDS
 from jaxattn.draws import set_keys
@@ -49,7 +49,9 @@ class Progress:
     """Handed to ``on_chunk`` after each chunk.
 
     trial: trials completed; tables(): learner tables [W, S, L, cells, A] on the host;
-    success(): bool [W, S, L + P, trial - start_trial] so far.
+    success(): bool [W, S, L + P, trial - start_trial] so far. In a multi-process run
+    (:mod:`jaxattn.distributed`) ``tables()`` gathers every process's sets: a collective, which
+    every process must call after the same chunks.
     """
 
     trial: int
@@ -121,6 +123,13 @@ def chunk_runner(task, layers: Layers, chunk: int, backend: str = "auto", *,
     )
 
 
+def replicated(shard):
+    """The sharding that holds a whole array on every device of ``shard``."""
+    if isinstance(shard, jax.sharding.NamedSharding):
+        return jax.sharding.NamedSharding(shard.mesh, jax.sharding.PartitionSpec())
+    return shard
+
+
 def stack_learners(learners: dict[str, LearnerParams]) -> LearnerParams:
     """Stack named learner params along a leading L axis (in dict order)."""
     return jax.tree.map(lambda *xs: jnp.stack(xs), *learners.values())
@@ -161,8 +170,9 @@ def train(
       on_chunk: called with a :class:`Progress` after each chunk (progress bars, checkpoints).
       tables, start_trial: resume from saved learner tables [W, S, L, cells, A] after
         ``start_trial`` trials.
-      devices: devices to spread the sets over (default: all local devices of the default
-        backend); sets are padded to a multiple of their number and the padding is dropped.
+      devices: devices to spread the sets over (default: ``jax.devices()``, every device of
+        every process in a multi-process run, each process computing the sets of its own);
+        sets are padded to a multiple of their number and the padding is dropped.
       backend: how a chunk runs: ``auto`` (the fused kernel on a GPU when the task supports
         it, else XLA), ``xla`` or ``pallas`` (see :func:`chunk_runner`).
       record_returns: also return each trial's return (``TrainResult.returns``).
@@ -174,14 +184,16 @@ def train(
     n_sweep = int(jax.tree.leaves(tparams)[0].shape[0])
     n_learners = int(lparams.epsilon.shape[-1])
     chunk = max(1, min(chunk or 1000, trials - start_trial or 1))
-    devices = list(devices) if devices is not None else jax.local_devices()
+    # Every device of every process (jax.distributed): each process computes its own sets. A
+    # multi-process mesh keeps every device (padding sets), so that every process takes part.
+    devices = list(devices) if devices is not None else jax.devices()
     trainer = chunk_runner(
         task, layers, chunk, backend, record_returns=record_returns, platform=devices[0].platform
     )
     n_refs = len(trainer.reference_names)
     n_runs = n_learners + n_refs
     n_actions = layers.n_actions
-    n_dev = max(1, min(len(devices), n_sets))
+    n_dev = len(devices) if jax.process_count() > 1 else max(1, min(len(devices), n_sets))
     devices = devices[:n_dev]
     padded = -(-n_sets // n_dev) * n_dev
     pad_ids = set_ids + [max(set_ids) + 1 + i for i in range(padded - n_sets)]
@@ -196,25 +208,27 @@ def train(
             padded * n_sweep * n_runs, -1
         )
 
-    def to_host(tabs):  # -> learners' tables [W, S, L, cells, A]
+    def to_host(tabs):  # -> learners' tables [W, S, L, cells, A]; a collective (multi-process)
         return tuple(
-            np.asarray(x)
+            distributed.gather(x)
             .reshape(padded, n_sweep, n_runs, size, n_actions)[:n_sets, :, :n_learners]
             .transpose(1, 0, 2, 3, 4)
             for x, size in zip(tabs, layers.sizes, strict=True)
         )
 
     lp = jax.tree.map(
-        lambda x: jnp.broadcast_to(
-            jnp.concatenate([x, jnp.zeros((n_sweep, n_refs) + x.shape[2:], x.dtype)], 1)[None],
+        lambda x: np.broadcast_to(
+            np.concatenate([x, np.zeros((n_sweep, n_refs) + x.shape[2:], x.dtype)], 1)[None],
             (padded, n_sweep, n_runs) + x.shape[2:],
         ),
-        lparams,
+        jax.tree.map(np.asarray, lparams),
     )
-    keys = set_keys(seed, pad_ids)
     run_names = tuple(learner_names) + trainer.reference_names
     fn, shard = sharded_chunk_fn(trainer, devices)
-    put = lambda x: jax.device_put(x, shard)  # noqa: E731
+    # Host arrays go to the device(s) by slices, each process building its own shards.
+    put = lambda x, s=shard: jax.make_array_from_callback(x.shape, s, lambda i: x[i])  # noqa: E731
+    keys = jax.jit(lambda: set_keys(seed, pad_ids), out_shardings=shard)()
+    tparams = jax.tree.map(lambda x: put(np.asarray(x), replicated(shard)), tparams)
     if tables is None:  # zeros made on the device(s): a million runs need not fit the host
         rows = padded * n_sweep * n_runs
         dev_tables = tuple(
@@ -223,10 +237,10 @@ def train(
         )
     else:
         dev_tables = tuple(put(to_device(t)) for t in tables)
-    keys, lp = put(keys), jax.tree.map(put, lp)
+    lp = jax.tree.map(put, lp)
 
     t0 = time.perf_counter()
-    args = (jnp.int32(0), jnp.int32(0), lp, tparams)
+    args = (np.int32(0), np.int32(0), lp, tparams)
     compiled = jax.jit(fn, donate_argnums=0).lower(dev_tables, keys, *args).compile()
     compile_s = time.perf_counter() - t0
 
@@ -243,18 +257,18 @@ def train(
         while done < stop:
             n = min(chunk, stop - done)
             dev_tables, per_trial = compiled(
-                dev_tables, keys, jnp.int32(done), jnp.int32(n), lp, tparams
+                dev_tables, keys, np.int32(done), np.int32(n), lp, tparams
             )
-            finite = np.asarray(per_trial["finite"])[:n_sets, ..., :n]
+            finite = distributed.gather(per_trial["finite"])[:n_sets, ..., :n]
             if not finite.all():
                 s, w, r, t = np.argwhere(~finite)[np.argmin(np.argwhere(~finite)[:, 3])]
                 raise NonFiniteError(
                     f"non-finite Q-value update in learner {run_names[r]} (set {set_ids[s]}, "
                     f"sweep value {w}) at trial {done + t + 1}"
                 )
-            outs.append(np.asarray(per_trial["success"])[:n_sets, ..., :n])
+            outs.append(distributed.gather(per_trial["success"])[:n_sets, ..., :n])
             if record_returns:
-                rets.append(np.asarray(per_trial["returns"])[:n_sets, ..., :n])
+                rets.append(distributed.gather(per_trial["returns"])[:n_sets, ..., :n])
             done += n
             host_tables = functools.cache(lambda t=dev_tables: to_host(t))  # copied once
             if on_chunk is not None:
@@ -285,7 +299,8 @@ def train(
         compile_s=compile_s,
         run_s=run_s,
         backend=devices[0].platform,
-        device=f"{n_dev} x {devices[0].device_kind}",
+        device=f"{n_dev} x {devices[0].device_kind}"
+        + (f" ({jax.process_count()} processes)" if jax.process_count() > 1 else ""),
         chunk_backend="pallas" if isinstance(trainer, chunk_pallas.PallasChunk) else "xla",
         returns=joined(rets, np.float32) if record_returns else None,
     )
