@@ -311,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
         if cluster is not None:
             return distributed.supervise(argv, cluster)
         return _run(argv)
-    distributed.adopt_supervisor_stderr()
+    distributed.adopt_supervisor_stdio()
     try:
         code = _run(argv, worker)
     except BaseException:  # a bug: its traceback, then out without waiting for the peers

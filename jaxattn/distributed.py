@@ -40,7 +40,7 @@ INIT_TIMEOUT_ENV = "JAXATTN_INIT_TIMEOUT_S"
 HEARTBEAT_TIMEOUT_ENV = "JAXATTN_HEARTBEAT_TIMEOUT_S"
 RUNTIME_LOG_ENV = "JAXATTN_RUNTIME_LOG"  # keep the runtime's (C++) log of a child in this file
 WORKER_ENV = "JAXATTN_WORKER"  # set in a supervised child: "coordinator,num_processes,process_id"
-STDERR_FD_ENV = "JAXATTN_STDERR_FD"  # the supervisor's stderr, handed to the child's Python
+STDIO_FDS_ENV = "JAXATTN_STDIO_FDS"  # the supervisor's "stdout,stderr", for the child's Python
 DEFAULT_INIT_TIMEOUT_S = 120
 DEFAULT_HEARTBEAT_TIMEOUT_S = 60
 SHUTDOWN_TIMEOUT_S = 300
@@ -153,19 +153,21 @@ def supervise(argv: list[str], cluster: Cluster) -> int:
     or print one line and return 2 where the JAX runtime ended it (abort, signal).
 
     The child's Python writes to this process's stdout and stderr (progress, results, errors);
-    its file descriptor 2, where the runtime's C++ code logs, goes to a temporary file (or to
-    ``$JAXATTN_RUNTIME_LOG``) that is read here to name the cause.
+    its file descriptors 1 and 2, where the runtime's C++ code (gloo, the coordination service)
+    prints and logs, go to a temporary file (or to ``$JAXATTN_RUNTIME_LOG``) that is read here
+    to name the cause.
     """
     keep = os.environ.get(RUNTIME_LOG_ENV)
     log = open(keep, "w+b") if keep else tempfile.TemporaryFile()  # noqa: SIM115
-    err_fd = os.dup(2)
-    env = dict(os.environ, **{WORKER_ENV: cluster.encode(), STDERR_FD_ENV: str(err_fd)})
+    fds = (os.dup(1), os.dup(2))
+    env = dict(os.environ, **{WORKER_ENV: cluster.encode(), STDIO_FDS_ENV: f"{fds[0]},{fds[1]}"})
     try:
         child = subprocess.Popen(
             [sys.executable, "-m", "jaxattn.cli", *argv],
             env=env,
+            stdout=log,
             stderr=log,
-            pass_fds=(err_fd,),
+            pass_fds=fds,
             preexec_fn=_die_with_parent,
         )
         try:
@@ -182,19 +184,20 @@ def supervise(argv: list[str], cluster: Cluster) -> int:
         print(f"error: {_cause(text, cluster, rc)}", file=sys.stderr)
         return EXIT_FAILED
     finally:
-        os.close(err_fd)
+        for fd in fds:
+            os.close(fd)
         log.close()
 
 
 def _cause(log: str, cluster: Cluster, rc: int) -> str:
     who = f"process {cluster.process_id} of {cluster.num_processes}"
     hint = f" (set {RUNTIME_LOG_ENV}=FILE to keep the JAX runtime's log)"
-    if "RegisterTask" in log or "Barrier timed out" in log and "Connect" in log:
-        return (
-            f"{who}: no answer from the coordinator at {cluster.coordinator} within "
-            f"{init_timeout_s()} s ({INIT_TIMEOUT_ENV}){hint}"
-        )
-    if "heartbeat" in log.lower() or "Gloo" in log or "fatal errors" in log:
+    if "RegisterTask" in log or "DEADLINE_EXCEEDED" in log and "connect" in log.lower():
+        waited = f"within {init_timeout_s()} s ({INIT_TIMEOUT_ENV})"
+        if cluster.process_id == 0:
+            return f"{who}: not every process joined at {cluster.coordinator} {waited}{hint}"
+        return f"{who}: no answer from the coordinator at {cluster.coordinator} {waited}{hint}"
+    if rc == -signal.SIGABRT and "distributed service detected fatal errors" in log:
         return f"{who}: lost a peer process or the coordinator; the run stopped{hint}"
     how = f"signal {-rc}" if rc < 0 else f"exit code {rc}"
     return f"{who}: ended by {how}{hint}"
@@ -209,11 +212,14 @@ def worker_cluster() -> Cluster | None:
     return Cluster.decode(raw) if raw else None
 
 
-def adopt_supervisor_stderr() -> None:
-    """Point Python's ``sys.stderr`` at the supervisor's stderr (fd 2 holds the runtime log)."""
-    fd = os.environ.get(STDERR_FD_ENV)
-    if fd:
-        sys.stderr = os.fdopen(int(fd), "w", buffering=1, closefd=False)
+def adopt_supervisor_stdio() -> None:
+    """Point Python's ``sys.stdout`` and ``sys.stderr`` at the supervisor's (file descriptors 1
+    and 2 of this process hold the runtime's log)."""
+    fds = os.environ.get(STDIO_FDS_ENV)
+    if fds:
+        out, err = (int(fd) for fd in fds.split(","))
+        sys.stdout = os.fdopen(out, "w", buffering=1, closefd=False)
+        sys.stderr = os.fdopen(err, "w", buffering=1, closefd=False)
 
 
 def join(cluster: Cluster) -> None:
@@ -249,9 +255,9 @@ def is_primary() -> bool:
 
 
 def label() -> str:
-    """`` [process i/n]`` in a multi-process run (for progress bars), else ``""``."""
+    """`` [process i of n]`` in a multi-process run (for progress bars), else ``""``."""
     n = process_count()
-    return f" [process {process_index()}/{n}]" if n > 1 else ""
+    return f" [process {process_index()} of {n}]" if n > 1 else ""
 
 
 def gather(x):
