@@ -209,19 +209,22 @@ class StateSaver:
         return True
 
 
-CRASH_ENV = "JAXATTN_TEST_CRASH_AFTER_TRIAL"  # tests only: every process dies (SIGKILL) here
+CRASH_ENV = "JAXATTN_TEST_CRASH_AFTER_TRIAL"  # tests only: "TRIAL" or "TRIAL:PROCESS"
 
 
 def _test_crash(trial: int) -> None:
-    """For the resume test: once the train state of ``$JAXATTN_TEST_CRASH_AFTER_TRIAL`` trials
-    is saved, every process of the run kills itself (as ``kill -9`` would), after a barrier so
+    """For the tests: once the train state of ``TRIAL`` trials is saved, every process of the
+    run (or process ``PROCESS`` alone) kills itself, as ``kill -9`` would, after a barrier so
     that process 0's save is complete."""
-    if os.environ.get(CRASH_ENV) == str(trial):
-        import signal
+    at, _, who = os.environ.get(CRASH_ENV, "").partition(":")
+    if at != str(trial):
+        return
+    import signal
 
-        from jaxattn import distributed
+    from jaxattn import distributed
 
-        distributed.agree(True)
+    distributed.agree(True)
+    if who in ("", str(distributed.process_index())):
         os.kill(os.getpid(), signal.SIGKILL)
 
 

@@ -328,7 +328,7 @@ def _cluster(args):
     """The processes of a ``reproduce`` run, sets ``--cpu-devices``; None for one process."""
     from jaxattn import distributed
 
-    if args.command != "reproduce" or args.experiment not in ("capture", "guiding"):
+    if "coordinator" not in vars(args):  # a command without _add_cluster_args
         return None
     if args.cpu_devices is not None and not 1 <= args.cpu_devices <= 4096:
         raise UsageError(f"jaxattn: --cpu-devices {args.cpu_devices}: must be in 1..4096")

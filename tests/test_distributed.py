@@ -7,7 +7,8 @@ capture sweep (4 sets x 60 trials x 2 sweep values, chunks of 20, a train state 
    processes of 1 device each that kill themselves (SIGKILL, every process) right after the
    train state of trial 40 is saved; a process whose coordinator never answers.
 2. the killed pair resumed by both processes; a single process trying to resume a copy of the
-   pair's train state (another process count).
+   pair's train state (another process count); a pair whose process 1 dies after trial 40;
+   the first pair again without --force (process 0 refuses the existing folder).
 
 Each spawned process is a full JAX start (about 10 s on 2 cores).
 """
@@ -127,8 +128,14 @@ def _runs(d: Path) -> dict:
     shutil.copytree(d / "crash", d / "crash_copy")
     other_count = _spawn(["reproduce", "capture", "--resume", str(d / "crash_copy")])
     resumed = _pair([d / "crash", d / "crash_p1"], ["reproduce", "capture", "--no-progress"])
+    orphaned = _pair(
+        [d / "orphan", d / "orphan_p1"], JAXATTN_TEST_CRASH_AFTER_TRIAL=f"{CRASH_TRIAL}:1"
+    )
+    existing = _pair([d / "pair", d / "pair_p1"])  # no --force: process 0 refuses, all stop
     r["resumed"] = _finish(resumed)
+    r["existing"] = _finish(existing)
     r["other_count"] = _finish([other_count])[0]
+    r["orphaned"] = _finish(orphaned)
     r["wall_s"] = time.monotonic() - t0
     return r
 
@@ -212,3 +219,27 @@ def test_unanswered_coordinator_exits_2_in_time_and_writes_nothing(runs):
     assert f"within {NEVER_TIMEOUT_S} s" in err
     assert runs["never_s"] < NEVER_BOUND_S
     assert not (runs["dir"] / "never").exists()
+
+
+def test_a_dead_peer_stops_the_other_process_in_time(runs):
+    d = runs["dir"]
+    (rc0, out0, err0, s0), (rc1, _, err1, _) = runs["orphaned"]
+    assert rc1 == 2 and "process 1 of 2: ended by signal 9" in err1, err1
+    lines = err0.strip().splitlines()
+    assert rc0 == 2 and len(lines) == 1 and out0 == "", (out0, err0)
+    assert lines[0].startswith("error: process 0 of 2: lost a peer process"), err0
+    # nothing written after the failure: the train state of trial 40 stays, no metrics
+    assert ckpt.read_meta(d / "orphan" / "checkpoints" / "train_state")["trial"] == CRASH_TRIAL
+    assert not list((d / "orphan").rglob("metrics.json")) and not (d / "orphan_p1").exists()
+
+
+def test_an_error_of_process_0_stops_every_process(runs):
+    d = runs["dir"]
+    (rc0, _, err0, _), (rc1, _, err1, _) = runs["existing"]
+    line = (
+        f"error: {d / 'pair'} exists and is not empty: pass --force to overwrite it, "
+        f"or --resume {d / 'pair'} to continue it"
+    )
+    assert rc0 == 2 and err0.strip() == line, err0
+    assert rc1 == 2 and err1.strip() == err0.strip().replace("error: ", "error: process 0: ")
+    assert not (d / "pair_p1").exists()
