@@ -17,12 +17,13 @@ multi-process run as a child of a small supervisor (:func:`supervise`), which ke
 runtime's log off the terminal, and turns any such end into one line and exit code 2. Bounds:
 
 * coordinator unreachable: ``JAXATTN_INIT_TIMEOUT_S`` (default 120 s) after the start;
-* a peer dies: at once when its sockets close (same host, or a crashed process on a live host),
-  else after ``JAXATTN_HEARTBEAT_TIMEOUT_S`` (default 60 s) without heartbeats.
+* a peer dies: at its next collective when its sockets close (a crashed process on a live
+  host), else about ``JAXATTN_HEARTBEAT_TIMEOUT_S`` (default 60 s) after its last heartbeat.
 
-Both stay well under 5 minutes; the tests set them to a few seconds.
+Both are capped at 300 s (5 minutes); the tests shorten them.
 
-Every function here is a no-op (or the identity) in a single-process run.
+The collectives here (:func:`gather`, :func:`broadcast`, :func:`agree`, :func:`on_primary`) are
+plain local calls in a single-process run.
 """
 
 from __future__ import annotations
@@ -172,10 +173,9 @@ def supervise(argv: list[str], cluster: Cluster) -> int:
         )
         try:
             rc = child.wait()
-        except KeyboardInterrupt:
+        except KeyboardInterrupt:  # the child got the terminal's SIGINT too, and says so
             child.send_signal(signal.SIGINT)
             child.wait()
-            print("interrupted", file=sys.stderr)
             return 130
         if rc in (0, 1, 2, 130):  # the child's own result; it printed its own line
             return rc

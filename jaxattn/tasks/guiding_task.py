@@ -34,6 +34,7 @@ from flax import struct
 from jaxattn import estimator as E
 from jaxattn.mesh import Mesh, cell_index
 from jaxattn.tasks import guiding as G
+from jaxattn.tasks.guiding.env import make_template
 
 # Bins over [0, 1] of each Table II feature (chosen: coarse, so the tables can be learned from a
 # few hundred episodes; see the README). 0 bins means the feature is always detected.
@@ -109,6 +110,7 @@ class GuidingTask:
             raise ValueError("GuidingTask.time_limit must equal the env params' time_limit")
         if G.max_segments(env) != self.max_steps:
             raise ValueError("the env params' durations or control period change the segments")
+        make_template(env)
         return GuidingTaskParams(env=env, estimator=jnp.asarray(estimator_table, jnp.float32))
 
     # -- the trainer's protocol ---------------------------------------------------------------

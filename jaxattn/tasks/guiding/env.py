@@ -133,7 +133,15 @@ def ticks_per_primitive(params: GuidingParams) -> tuple[int, ...]:
 @functools.lru_cache(maxsize=8)
 def _template(geometry: ArenaGeometry, physics: PhysicsConfig) -> mjx.Data:
     with jax.ensure_compile_time_eval():
-        return mjx.make_data(mjx_model(geometry, physics))
+        return mjx.make_data(
+            mjx_model(geometry, physics), impl="jax", device=jax.local_devices()[0]
+        )
+
+
+def make_template(params: GuidingParams) -> None:
+    """Build (and cache) the arena's MJX data template now, on this process's first device
+    and outside any trace (the trainer's ``shard_map`` over a multi-process mesh)."""
+    _template(params.geometry, params.physics)
 
 
 def _qpos(guide_xy, guide_yaw, neck, other_xy, other_yaw) -> jax.Array:

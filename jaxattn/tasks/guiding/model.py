@@ -294,10 +294,13 @@ def mj_model(
 
 @functools.lru_cache(maxsize=8)
 def mjx_model(geometry: ArenaGeometry = GEOMETRY, physics: PhysicsConfig = PhysicsConfig()):
-    """The same model put on the default JAX device with the pure-JAX MJX implementation.
+    """The same model put on this process's first JAX device with the pure-JAX MJX
+    implementation (MJX's default, ``jax.devices()[0]``, belongs to process 0 alone in a
+    multi-process run).
 
     Cached, and built eagerly even when first asked for inside a trace, so that the cached
     arrays are concrete constants and never leaked tracers.
     """
     with jax.ensure_compile_time_eval():
-        return mjx.put_model(mj_model(geometry, physics), impl="jax")
+        model = mj_model(geometry, physics)
+        return mjx.put_model(model, impl="jax", device=jax.local_devices()[0])
