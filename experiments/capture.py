@@ -103,11 +103,11 @@ def run(
         )
     # Process 0 writes the files; the others wait for it, and fail if it fails.
     return distributed.on_primary(
-        _write, cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers
+        _write, cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers, spent
     )
 
 
-def _write(cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers) -> dict:
+def _write(cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers, spent) -> dict:
     from experiments import qtables
     from jaxattn import plots
 

@@ -46,6 +46,7 @@ from tqdm import tqdm
 from experiments import common
 from experiments.common import versions, write_json
 from jaxattn import config as C
+from jaxattn import distributed
 from jaxattn.analysis import moving_average
 
 # The grid (chosen): six sigma^2 from 0.01 to 0.3, roughly evenly spaced in log sigma^2 and
@@ -178,7 +179,7 @@ def run(
     def on_chunk(p):
         bar.update(p.trial - bar.n)
 
-    label = f"depth ({len(sigma2)} σ² x {len(flip_every)} n)"
+    label = f"depth ({len(sigma2)} σ² x {len(flip_every)} n)" + distributed.label()
     with tqdm(total=cfg.run.trials, desc=label, unit="trial", disable=not progress) as bar:
         result = train_configs(cfg, cfgs, on_chunk=on_chunk, snapshot_trials=())
     success = result.success  # [W, S, runs, T]
@@ -203,6 +204,10 @@ def run(
         },
         "versions": versions(),
     }
-    write_json(out / "depth.json", record)
-    plots.depth_diagram(record, out / "depth.png")
+
+    def write():  # process 0 alone; the others wait for it, and fail if it fails
+        write_json(out / "depth.json", record)
+        plots.depth_diagram(record, out / "depth.png")
+
+    distributed.on_primary(write)
     return record

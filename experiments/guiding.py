@@ -143,7 +143,6 @@ def run(
     estimator_dir: Path | None = None,
 ) -> dict:
     """Pre-learn (or reuse) the estimator, train, then write the files. Returns the metrics."""
-
     cfg = C.validate_guiding(cfg)
     out = Path(out)
     ident = identity(cfg)

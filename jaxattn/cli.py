@@ -1,7 +1,8 @@
 """``jaxattn``: reproduce the paper's figures, show the arena, benchmark.
 
     jaxattn reproduce capture [--sets N] [--trials T] [--out DIR] [--set F=V ...] [--sweep F=V1,V2]
-    jaxattn reproduce capture|guiding ... --coordinator HOST:PORT --num-processes N --process-id I
+    jaxattn reproduce capture|guiding|depth ... --coordinator HOST:PORT --num-processes N
+                                                --process-id I [--cpu-devices N]
     jaxattn reproduce guiding [--sets N] [--episodes E] [--out DIR] [--set F=V ...] [--resume DIR]
     jaxattn reproduce depth [--sets N] [--trials T] [--out DIR] [--set F=V ...] [--no-progress]
     jaxattn reproduce generalize [--sets N] [--episodes E] [--out DIR]
@@ -110,6 +111,7 @@ def _parser() -> argparse.ArgumentParser:
     dp.add_argument("--set", dest="sets_", action="append", default=[], metavar="FIELD=VALUE")
     dp.add_argument("--no-progress", action="store_true")
     dp.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
+    _add_cluster_args(dp)
     gen = rsub.add_parser(
         "generalize", help="sarsa1, sarsa2, proposed on gymnax's MountainCar, CartPole, Acrobot"
     )
@@ -164,11 +166,11 @@ def _reproduce_capture(args) -> int:
     return 0
 
 
-def _print_wrote(out) -> None:
+def _print_wrote(out, detail: str = "") -> None:
     from jaxattn import distributed
 
     if distributed.is_primary():
-        print(f"wrote {out}")
+        print(f"wrote {out}{detail}")
     else:
         n = distributed.process_count()
         print(f"process {distributed.process_index()} of {n}: done; process 0 wrote {out}")
@@ -220,7 +222,7 @@ def _reproduce_depth(args) -> int:
     rec = depth.run(_depth_config(args), args.out, progress=not args.no_progress, force=args.force)
     t = rec["timing"]
     ran = f"compile {t['compile_s']:.1f} s, train {t['run_s']:.1f} s, {t['chunk_backend']}"
-    print(f"wrote {args.out} ({ran}, {t['device']})")
+    _print_wrote(args.out, f" ({ran}, {t['device']})")
     return 0
 
 
