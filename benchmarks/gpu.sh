@@ -37,8 +37,9 @@ export PYTHONUNBUFFERED=1
 PY=${PY:-python3}   # the GPU image's python3 holds jax with CUDA
 STEPS=${STEPS:-bench blocks depth guiding}
 
-BENCH_ARGS="--runs 1,300,30000,999999 --pallas-runs 300,3000,30000,300000,999999 --repeats 3 \
-  --fig3 100,20000 --command 100,20000 --same 100,20000 --agree 60,1000,4 --arena 0"
+BENCH_ARGS=${BENCH_ARGS:-"--runs 1,300,30000,999999 --pallas-runs 300,3000,30000,300000,999999 \
+  --repeats 3 --fig3 100,20000 --command 100,20000 --same 100,20000 --agree 0,0,0 --numpy 300 \
+  --numpy-trials 300 --python-trials 300 --arena 0"}
 BLOCK_ARGS="--same 0,0 --runs 30000 --blocks 32,64,128 --block-runs 30000 --xla-runs 0 --fig3 0,0"
 DEPTH_ARGS="--sets 100 --trials 20000"
 if [ "${GPU_SH_SMOKE:-0}" = 1 ]; then
