@@ -48,16 +48,21 @@ def metrics_record(
         "sets": sets,
         "trials": trials,
         **success_metrics(success, result.run_names, window),
-        "timing": {
-            "compile_s": result.compile_s,
-            "run_s": result.run_s,
-            **timing,
-            "backend": result.backend,
-            "chunk_backend": result.chunk_backend,
-            "device": result.device,
-            "resumed_from_trial": start,
-        },
+        "timing": timing_record(result, **timing, resumed_from_trial=start),
         "versions": versions(),
+    }
+
+
+def timing_record(result, **extra) -> dict:
+    """The ``timing`` block of a result file: compile and run seconds of the train call,
+    ``extra``, and where it ran (platform, chunk backend, devices)."""
+    return {
+        "compile_s": result.compile_s,
+        "run_s": result.run_s,
+        **extra,
+        "backend": result.backend,
+        "chunk_backend": result.chunk_backend,
+        "device": result.device,
     }
 
 

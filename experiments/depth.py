@@ -195,13 +195,7 @@ def run(
         "grid": ident["grid"],
         "config": C.to_dict(cfg),
         "cells": cells,
-        "timing": {
-            "compile_s": result.compile_s,
-            "run_s": result.run_s,
-            "backend": result.backend,
-            "chunk_backend": result.chunk_backend,
-            "device": result.device,
-        },
+        "timing": common.timing_record(result),
         "versions": versions(),
     }
 

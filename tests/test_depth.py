@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from reference_numpy import Capture, Learner, run_trial
+from test_learners import _params
 
 from jaxattn import config as C
 from jaxattn import draws as D
@@ -16,16 +17,6 @@ from jaxattn.cli import main
 from jaxattn.mesh import Mesh
 from jaxattn.runs import build_capture, capture_task, train_capture
 from jaxattn.tasks.capture import CaptureParams, CaptureTask
-
-
-def _params(alpha, lam, eps=0.1, gamma=0.9, bias=0.007):
-    return L.LearnerParams(
-        jnp.asarray(alpha, jnp.float32),
-        jnp.asarray(lam, jnp.float32),
-        jnp.float32(eps),
-        jnp.float32(gamma),
-        jnp.float32(bias),
-    )
 
 
 @pytest.mark.parametrize("jit", [False, True])

@@ -1,11 +1,10 @@
 """``jaxattn reproduce generalize``: the summary's numbers, one compile per environment, files."""
 
 import json
-import logging
 
-import jax
 import numpy as np
 import pytest
+from compiles import count_chunk_compiles
 
 from experiments import generalize
 from jaxattn import cli
@@ -36,33 +35,13 @@ def test_summary_numbers_by_hand():
     assert len(lr["proposed"]["success_curve"]) == 10
 
 
-def _chunk_compiles(fn):
-    names = []
-
-    class Handler(logging.Handler):
-        def emit(self, record):
-            msg = record.getMessage()
-            if msg.startswith("Finished XLA compilation of jit(") and "chunk" in msg:
-                names.append(msg)
-
-    handler = Handler()
-    logger = logging.getLogger("jax")
-    logger.addHandler(handler)
-    try:
-        with jax.log_compiles(True):
-            out = fn()
-    finally:
-        logger.removeHandler(handler)
-    return out, len(names)
-
-
 def test_cli_small_run_one_compile_per_environment(tmp_path, capsys):
     """The command at a small size (3 chunks of the default 100 episodes an environment): one
     compiled chunk function per environment, the JSON's curves and the figure written, returns
     within each task's bounds."""
     out = tmp_path / "gen"
     argv = ["reproduce", "generalize", "--sets", "2", "--episodes", "250", "--out", str(out)]
-    rc, n = _chunk_compiles(lambda: cli.main(argv + ["--no-progress"]))
+    rc, n = count_chunk_compiles(lambda: cli.main(argv + ["--no-progress"]))
     assert rc == 0 and n == 3
     rec = json.loads((out / "generalize.json").read_text())
     assert (out / "generalize.png").stat().st_size > 10_000

@@ -1,7 +1,6 @@
 """The one-call trainer: NumPy reference, compile count, chunking and batch invariance."""
 
 import json
-import logging
 import os
 import subprocess
 import sys
@@ -9,6 +8,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+from compiles import count_chunk_compiles
 from reference_numpy import Capture, Learner, run_trial
 
 from jaxattn import config as C
@@ -63,30 +63,10 @@ def test_trainer_matches_numpy_reference_with_same_draws(task):
     assert result.success[0, :, :3].any()  # learners did capture sometimes
 
 
-def _count_chunk_compiles(fn):
-    records = []
-
-    class Handler(logging.Handler):
-        def emit(self, record):
-            msg = record.getMessage()
-            if msg.startswith("Finished XLA compilation of jit(chunk_fn)"):
-                records.append(msg)
-
-    handler = Handler()
-    logger = logging.getLogger("jax")
-    logger.addHandler(handler)
-    try:
-        with jax.log_compiles(True):
-            out = fn()
-    finally:
-        logger.removeHandler(handler)
-    return out, len(records)
-
-
 def test_one_compile_chunking_and_batch_invariance():
     cfg = _cfg(sets=8, trials=50, seed=3, sigma2=0.0225)
-    whole, n_whole = _count_chunk_compiles(lambda: train_capture(cfg, chunk=50))
-    chunked, n_chunked = _count_chunk_compiles(lambda: train_capture(cfg, chunk=7))
+    whole, n_whole = count_chunk_compiles(lambda: train_capture(cfg, chunk=50))
+    chunked, n_chunked = count_chunk_compiles(lambda: train_capture(cfg, chunk=7))
     assert n_whole == 1 and n_chunked == 1  # 8 chunks (the last partial) from one compile
     np.testing.assert_array_equal(whole.success, chunked.success)
     for a, b in zip(whole.tables, chunked.tables, strict=True):
