@@ -44,6 +44,7 @@ LABELS = {
     "sarsa2": "SARSA2 (layer 2: Table II + estimated Ẏ)",
     "proposed": "proposed (layers 1 + 2)",
     "random": "random primitives",
+    "scripted": "scripted guiding (true poses, never learns)",
 }
 
 
@@ -63,6 +64,11 @@ def build(cfg: C.GuidingExperiment):
     )
     lparams = jax.tree.map(lambda x: x[None], stack_learners(learners))
     return task, layers, lparams, tuple(learners)
+
+
+def snapshot_episodes(episodes: int) -> tuple[int, ...]:
+    """Where the diagnosis snapshots the tables: a quarter, half and three quarters in."""
+    return tuple(sorted({episodes * k // 4 for k in (1, 2, 3)} - {0, episodes}))
 
 
 def env_params(cfg: C.GuidingExperiment) -> G.GuidingParams:
@@ -141,8 +147,13 @@ def run(
     force: bool = False,
     resume: bool = False,
     estimator_dir: Path | None = None,
+    diagnose_episodes: int = 0,
 ) -> dict:
-    """Pre-learn (or reuse) the estimator, train, then write the files. Returns the metrics."""
+    """Pre-learn (or reuse) the estimator, train, then write the files. Returns the metrics.
+
+    With ``diagnose_episodes`` > 0 the tables are also snapshotted at a quarter, half and three
+    quarters of the episodes, and ``DIR/diagnosis.json`` gets what they do on that many fresh
+    episodes per set and policy (:mod:`experiments.guiding_diagnosis`)."""
     cfg = C.validate_guiding(cfg)
     out = Path(out)
     ident = identity(cfg)
@@ -187,14 +198,17 @@ def run(
             on_chunk=on_chunk,
             tables=state.tables if state else None,
             start_trial=start,
+            snapshot_trials=snapshot_episodes(cfg.run.episodes) if diagnose_episodes else (),
         )
     # Process 0 writes the files; the others wait for it, and fail if it fails.
-    return distributed.on_primary(_write, cfg, out, state, result, estimator_s)
+    diagnose = (task, layers, tparams, lparams, diagnose_episodes)
+    return distributed.on_primary(_write, cfg, out, state, result, estimator_s, diagnose)
 
 
-def _write(cfg, out, state, result, estimator_s) -> dict:
+def _write(cfg, out, state, result, estimator_s, diagnose) -> dict:
     from jaxattn import plots
 
+    task, layers, tparams, lparams, diagnose_episodes = diagnose
     start = state.trial if state else 0
     success = common.join_success(state, result.success)
     metrics = common.metrics_record(
@@ -202,6 +216,14 @@ def _write(cfg, out, state, result, estimator_s) -> dict:
         MOVING_AVERAGE, start, estimator_s=estimator_s,
     )  # fmt: skip
     write_json(out / "metrics.json", metrics)
+    if diagnose_episodes:
+        from experiments.guiding_diagnosis import diagnosis
+
+        t0 = time.perf_counter()
+        diag = diagnosis(task, layers, tparams, lparams, result.run_names, result,
+                         success[0], diagnose_episodes, cfg.run.seed)  # fmt: skip
+        diag["eval_s_compile_included"] = time.perf_counter() - t0
+        write_json(out / "diagnosis.json", dict(diag, config=C.to_dict(cfg)))
     plots.success_curves(
         success[0],
         result.run_names,
@@ -209,6 +231,8 @@ def _write(cfg, out, state, result, estimator_s) -> dict:
         windows=(MOVING_AVERAGE, 1),
         title="guiding task (Fig. 8)",
         xlabel="episode",
+        dotted=("random", "scripted"),
         labels=LABELS,
+        band="se",
     )
     return metrics

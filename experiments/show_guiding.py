@@ -10,9 +10,10 @@
 - ``camera.png``: the guiding robot's 7 observation features (Table II) over the scripted
   episode's time, with the primitives and rewards.
 
-The scripted policy sees the true poses (a demonstration, not a learner): search when the
-guided robot is out of sight, orbit it until the guiding robot is on its far side from the
-cage, then move toward it.
+The scripted policy is the guiding experiment's ``scripted`` reference
+(:func:`jaxattn.tasks.guiding_task.scripted_action`): it sees the true poses (a demonstration,
+not a learner), searches when the guided robot is out of sight, orbits it until the guiding
+robot is on its far side from the cage, then moves toward it.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
-from jaxattn.tasks import guiding  # noqa: E402
+from jaxattn.tasks import guiding, guiding_task  # noqa: E402
 from jaxattn.tasks.guiding import guided  # noqa: E402
 
 __all__ = ["main", "scripted_action", "run_episode"]
@@ -109,19 +110,8 @@ def force_field_figure(params: guiding.GuidingParams, path: Path) -> Path:
 
 
 def scripted_action(state: guiding.GuidingState, params: guiding.GuidingParams) -> int:
-    """A hand-written guiding policy on the true poses (see the module docstring)."""
-    view = guiding.camera(state, params)
-    if not bool(view.other_visible):
-        return 5  # search for the target
-    q = np.asarray(state.data.qpos)
-    guide, other = q[0:2], q[4:6]
-    cage = np.asarray(params.geometry.cage_centre)
-    a_guide = math.atan2(guide[1] - other[1], guide[0] - other[0])
-    a_behind = math.atan2(other[1] - cage[1], other[0] - cage[0])
-    diff = (a_behind - a_guide + math.pi) % (2 * math.pi) - math.pi
-    if abs(diff) > 0.6:
-        return 3 if diff > 0 else 2  # orbit counter-clockwise / clockwise
-    return 1  # toward the target
+    """The guiding experiment's ``scripted`` reference (see the module docstring)."""
+    return int(guiding_task.scripted_action(state, params))
 
 
 def run_episode(params, key, policy, max_primitives: int) -> dict:

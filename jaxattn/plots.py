@@ -25,6 +25,7 @@ COLORS = {
     "reference1": "tab:gray",
     "reference2": "black",
     "random": "tab:gray",
+    "scripted": "black",
 }
 LABELS = {
     "sarsa1": "SARSA1 (layer 1: Δx, Δy)",
@@ -62,30 +63,42 @@ def success_curves(
     xlabel: str = "trial",
     dotted=("reference1", "reference2", "random"),
     labels: dict[str, str] | None = None,
+    band: str = "std",
 ) -> Path:
-    """The paper's Fig. 3 (and Fig. 8): one panel per moving-average window, mean ± std across
-    sets; references dotted. ``success``: [sets, runs, trials] (0/1)."""
+    """The paper's Fig. 3 (and Fig. 8): one panel per moving-average window, the mean across
+    sets with a band of ± ``band`` ("std": the standard deviation across sets, the paper's;
+    "se": the standard error of the mean across sets); references dotted. The y range fits the
+    curves and their bands. ``success``: [sets, runs, trials] (0/1)."""
     success = np.asarray(success, np.float64)
     n = success.shape[-1]
+    n_sets = success.shape[0]
+    if band not in ("std", "se"):
+        raise ValueError(f"band must be 'std' or 'se', got {band!r}")
     fig, axes = plt.subplots(1, len(windows), figsize=(6 * len(windows), 4.2), squeeze=False)
     x = np.arange(1, n + 1)
     for ax, w in zip(axes[0], windows, strict=True):
         w = min(w, n)
         ma = moving_average(success, w)  # [sets, runs, T]
+        top = 0.0
         for i, name in enumerate(names):
             m, s = ma[:, i].mean(0), ma[:, i].std(0)
+            if band == "se":
+                s = ma[:, i].std(0, ddof=1) / np.sqrt(n_sets) if n_sets > 1 else 0 * s
             style = ":" if name in dotted else "-"
             color = COLORS.get(name)
             label = (labels or LABELS).get(name, name)
             ax.plot(x, m, style, color=color, lw=1.6, label=label)
+            top = max(top, float(m.max()))
             if name not in dotted:
                 ax.fill_between(x, m - s, m + s, color=color, alpha=0.15, lw=0)
+                top = max(top, float((m + s).max()))
         ax.set_xlabel(xlabel)
         ax.set_ylabel(f"success rate ({w}-{xlabel} moving average)")
         ax.set_xlim(1, n)
-        ax.set_ylim(0, min(1.0, max(0.05, 1.1 * float(ma.mean(0).max()) + 0.05)))
+        ax.set_ylim(0, min(1.0, max(0.02, 1.08 * top)))
         ax.grid(alpha=0.3)
-        ax.set_title(f"{w}-{xlabel} moving average, mean ± std over sets")
+        what = "std" if band == "std" else "SE"
+        ax.set_title(f"{w}-{xlabel} moving average, mean ± {what} over {n_sets} sets")
     if title:
         fig.suptitle(title)
     axes[0][0].legend(loc="lower right", fontsize=8)

@@ -1,5 +1,7 @@
 """brax's wrappers reset and step the registered 'jaxattn_guiding' environment."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -49,3 +51,24 @@ def test_vmap_episode_autoreset_wrappers():
     state = step(state, jnp.full(worlds, 6, jnp.int32))  # A6 lasts 5 s
     np.testing.assert_allclose(np.asarray(state.pipeline_state.time), 5.0)
     assert np.asarray(state.info["steps"]).tolist() == [1.0] * worlds
+
+
+@pytest.mark.timeout(600)
+def test_brax_ppo_trains_on_the_arena(tmp_path):
+    """brax's own PPO trainer runs on 'jaxattn_guiding' (a CPU smoke run: 2 worlds, 3-primitive
+    episodes) and reports a success rate per evaluation."""
+    from experiments import guiding_ppo
+
+    rec = guiding_ppo.run(
+        tmp_path, seconds=1e9, envs=2, timesteps=8, episode_length=3, evals=2, eval_envs=2,
+        unroll_length=2, batch_size=2, minibatches=1,
+    )  # fmt: skip
+    assert rec["stopped"] == "timesteps"
+    saved = json.loads((tmp_path / "ppo.json").read_text())
+    assert saved["final_success"] == rec["final_success"]
+    steps = [r["env_steps"] for r in saved["evals"]]
+    assert len(steps) == 2 and steps[0] == 0 and steps[-1] >= 8
+    for r in saved["evals"]:
+        assert 0.0 <= r["episode_success"] <= 1.0
+        # each 3-primitive episode's return is a sum of the paper's rewards, at most 3 x 10
+        assert 0.0 <= r["episode_reward"] <= 30.0

@@ -89,7 +89,7 @@ def test_tiny_run_one_compile_valid_metrics(tmp_path):
     assert len(compiles) == 1
     saved = json.loads((tmp_path / "g" / "metrics.json").read_text())
     assert saved == json.loads(json.dumps(metrics))
-    names = ["sarsa1", "sarsa2", "proposed", "random"]
+    names = ["sarsa1", "sarsa2", "proposed", "random", "scripted"]
     assert list(saved) == [
         "task", "config", "sets", "trials", "success_rate", "success_std", "final_success",
         "timing", "versions",

@@ -35,6 +35,8 @@ from jaxattn import estimator as E
 from jaxattn.mesh import Mesh, cell_index
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding.env import make_template
+from jaxattn.tasks.guiding.model import QPOS
+from jaxattn.tasks.guiding.sensing import wrap_angle
 
 # Bins over [0, 1] of each Table II feature (chosen: coarse, so the tables can be learned from a
 # few hundred episodes; see the README). 0 bins means the feature is always detected.
@@ -94,7 +96,9 @@ class GuidingTask:
 
     @property
     def references(self):
-        return {}  # the random baseline is a learner preset (epsilon = 1, alpha = 0)
+        """Runs that never learn (the random baseline is a learner preset: epsilon = 1,
+        alpha = 0): ``scripted`` guides on the true poses, the ceiling of Fig. 8."""
+        return {"scripted": scripted_policy}
 
     @property
     def max_steps(self) -> int:
@@ -128,10 +132,15 @@ class GuidingTask:
         return G.decides(state.env)
 
     def step_from_noise(self, state: GuidingTaskState, action, noise, params: GuidingTaskParams):
+        new, reward, done, info = self.step_with_info(state, action, noise, params)
+        return new, reward, done, info["success"] & info["ended"]
+
+    def step_with_info(self, state: GuidingTaskState, action, noise, params: GuidingTaskParams):
+        """``step_from_noise`` with the arena's ``info`` (see ``G.async_step_with_noise``) in
+        place of the success flag: ``(state, reward, done, info)``."""
         env, _, reward, done, info = G.async_step_with_noise(noise, state.env, action, params.env)
         prev = jnp.where(info["decided"], jnp.asarray(action, jnp.int32), state.prev_action)
-        new = GuidingTaskState(env=env, prev_action=prev)
-        return new, reward, done, info["success"] & info["ended"]
+        return GuidingTaskState(env=env, prev_action=prev), reward, done, info
 
     def observe(self, state: GuidingTaskState, params: GuidingTaskParams) -> jnp.ndarray:
         """The 7 Table II features and the estimator's prediction Ẏ: float32 [8]."""
@@ -141,6 +150,36 @@ class GuidingTask:
         predicted = E.predict(params.estimator, cell, state.prev_action, current)
         ydot = jnp.where(current < 0, current, predicted)
         return jnp.concatenate([obs, ydot[None]]).astype(jnp.float32)
+
+
+# -- the scripted reference ----------------------------------------------------------------------
+
+SCRIPTED_TOLERANCE = 0.6  # rad: how far from "behind the guided robot" it orbits (chosen)
+
+
+def scripted_action(state: G.GuidingState, params: G.GuidingParams) -> jnp.ndarray:
+    """A hand-written guiding policy on the true poses (a demonstration, not a learner): search
+    (A5) while the guided robot is out of sight; orbit it (A3 counter-clockwise / A2 clockwise)
+    until the guiding robot is within ``SCRIPTED_TOLERANCE`` of the side of the guided robot
+    away from the cage; then move toward it (A1), pushing it into the cage. int32 ()."""
+    view = G.camera(state, params)
+    q = state.data.qpos
+    guide, other = (
+        q[QPOS["guide_x"] : QPOS["guide_y"] + 1],
+        q[QPOS["other_x"] : QPOS["other_y"] + 1],
+    )
+    cage = jnp.asarray(params.geometry.cage_centre, jnp.float32)
+    a_guide = jnp.arctan2(guide[1] - other[1], guide[0] - other[0])
+    a_behind = jnp.arctan2(other[1] - cage[1], other[0] - cage[0])
+    diff = wrap_angle(a_behind - a_guide)
+    orbit = jnp.where(diff > 0, 3, 2)
+    action = jnp.where(jnp.abs(diff) > SCRIPTED_TOLERANCE, orbit, 1)
+    return jnp.where(view.other_visible, action, 5).astype(jnp.int32)
+
+
+def scripted_policy(state: GuidingTaskState, params: GuidingTaskParams) -> jnp.ndarray:
+    """:func:`scripted_action` as a reference policy of the trainer."""
+    return scripted_action(state.env.env, params.env)
 
 
 # -- estimator pre-learning (paper §IV.A.2) -----------------------------------------------------
