@@ -72,7 +72,13 @@ def snapshot_episodes(episodes: int) -> tuple[int, ...]:
 
 
 def env_params(cfg: C.GuidingExperiment) -> G.GuidingParams:
-    return G.GuidingParams(time_limit=cfg.task.time_limit)
+    t = cfg.task
+    return G.GuidingParams(
+        time_limit=t.time_limit,
+        reward_overlap=t.reward_overlap,
+        reward_toward=t.reward_toward,
+        reward_success=t.reward_success,
+    )
 
 
 def estimator_segments(cfg: C.GuidingExperiment) -> int:
@@ -82,8 +88,10 @@ def estimator_segments(cfg: C.GuidingExperiment) -> int:
 
 
 def estimator_identity(cfg: C.GuidingExperiment) -> dict:
+    """The config fields the estimator depends on (the rewards are not among them)."""
     d = C.to_dict(cfg)
-    return {"task": d["task"], "estimator": d["estimator"]}
+    task = {k: v for k, v in d["task"].items() if not k.startswith("reward_")}
+    return {"task": task, "estimator": d["estimator"]}
 
 
 def estimator_table(cfg: C.GuidingExperiment, folder: Path):
@@ -228,11 +236,12 @@ def _write(cfg, out, state, result, estimator_s, diagnose) -> dict:
         success[0],
         result.run_names,
         out / "fig8.png",
-        windows=(MOVING_AVERAGE, 1),
+        windows=(MOVING_AVERAGE, MOVING_AVERAGE),
         title="guiding task (Fig. 8)",
         xlabel="episode",
         dotted=("random", "scripted"),
         labels=LABELS,
         band="se",
+        hide_in_last=("scripted",),
     )
     return metrics

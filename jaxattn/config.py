@@ -98,6 +98,9 @@ class GuidingConfig:
     # of its own for "not detected"
     feature_bins: tuple[int, ...] = (2, 3, 2, 2, 3, 1, 1)  # (chosen)
     ydot_bins: int = 3  # bins of the estimator's prediction over [0, 1] (chosen)
+    reward_overlap: float = 0.1  # guided robot and cage overlap in the image (paper)
+    reward_toward: float = 1.0  # from an overlap, the guiding robot moves toward it (paper)
+    reward_success: float = 10.0  # guided robot in the cage, seen there (paper)
 
 
 @dataclass(frozen=True)
@@ -457,6 +460,9 @@ def validate_guiding(cfg: GuidingExperiment) -> GuidingExperiment:
             "each must be an integer in [1, 64]",
         )
     _int_in(t.ydot_bins, "task.ydot_bins", 1, 64)
+    for name in ("reward_overlap", "reward_toward", "reward_success"):
+        v = getattr(t, name)
+        _check(_finite(v) and abs(v) <= 1e6, f"task.{name}", v, "must be a finite number")
     _validate_learner(cfg.learner, allowed_layers=(2,))  # the guiding task has two layers
     _check(
         _finite(e.hours) and 0 < e.hours <= 1000,

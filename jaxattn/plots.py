@@ -64,11 +64,13 @@ def success_curves(
     dotted=("reference1", "reference2", "random"),
     labels: dict[str, str] | None = None,
     band: str = "std",
+    hide_in_last: tuple[str, ...] = (),
 ) -> Path:
     """The paper's Fig. 3 (and Fig. 8): one panel per moving-average window, the mean across
     sets with a band of ± ``band`` ("std": the standard deviation across sets, the paper's;
     "se": the standard error of the mean across sets); references dotted. The y range fits the
-    curves and their bands. ``success``: [sets, runs, trials] (0/1)."""
+    curves and their bands; ``hide_in_last`` names runs left out of the last panel, which then
+    zooms in on the others. ``success``: [sets, runs, trials] (0/1)."""
     success = np.asarray(success, np.float64)
     n = success.shape[-1]
     n_sets = success.shape[0]
@@ -76,11 +78,14 @@ def success_curves(
         raise ValueError(f"band must be 'std' or 'se', got {band!r}")
     fig, axes = plt.subplots(1, len(windows), figsize=(6 * len(windows), 4.2), squeeze=False)
     x = np.arange(1, n + 1)
-    for ax, w in zip(axes[0], windows, strict=True):
+    for p, (ax, w) in enumerate(zip(axes[0], windows, strict=True)):
         w = min(w, n)
         ma = moving_average(success, w)  # [sets, runs, T]
         top = 0.0
+        hidden = hide_in_last if p == len(windows) - 1 else ()
         for i, name in enumerate(names):
+            if name in hidden:
+                continue
             m, s = ma[:, i].mean(0), ma[:, i].std(0)
             if band == "se":
                 s = ma[:, i].std(0, ddof=1) / np.sqrt(n_sets) if n_sets > 1 else 0 * s
@@ -98,9 +103,10 @@ def success_curves(
         ax.set_ylim(0, min(1.0, max(0.02, 1.08 * top)))
         ax.grid(alpha=0.3)
         what = "std" if band == "std" else "SE"
-        ax.set_title(f"{w}-{xlabel} moving average, mean ± {what} over {n_sets} sets")
+        zoom = f"\n(zoomed in: {', '.join(hidden)} not shown)" if hidden else ""
+        ax.set_title(f"{w}-{xlabel} moving average, mean ± {what} over {n_sets} sets{zoom}")
     if title:
-        fig.suptitle(title)
+        fig.suptitle(title, y=1.05 if hide_in_last else 0.98)
     axes[0][0].legend(loc="lower right", fontsize=8)
     return _save(fig, path)
 

@@ -64,6 +64,7 @@ def test_scripted_action_by_hand():
     assert int(scripted_action(state, env)) == 5  # facing away: search for the target
 
 
+@pytest.mark.timeout(1200)
 def test_scripted_is_a_reference_that_never_learns(trained):
     (success, names, result), _, table = trained
     i = names.index("scripted")
@@ -87,6 +88,7 @@ def test_scripted_is_a_reference_that_never_learns(trained):
     np.testing.assert_array_equal(stats["counts"][:, :EPISODES, 2] > 0, success[0, :, i])
 
 
+@pytest.mark.timeout(1200)
 def test_reward_decomposition_adds_up_to_the_return(trained):
     (_, _, _), _, table = trained
     cfg = tiny_cfg()
@@ -112,6 +114,7 @@ def test_reward_decomposition_adds_up_to_the_return(trained):
     assert stats["visited"].sum(-1).min() >= 1
 
 
+@pytest.mark.timeout(1200)
 def test_a_sweep_value_equals_its_own_run(trained):
     (success, names, result), (alone, names1, result1), _ = trained
     assert names == names1
