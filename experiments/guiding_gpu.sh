@@ -3,8 +3,8 @@
 #
 #   bash experiments/guiding_gpu.sh OUT STEP...     (.whl/ holding mujoco, mujoco-mjx, brax)
 #
-# STEP is one or more of: rerun ppo diag_old sweep_gamma sweep_bins sweep_time (in that order
-# of priority). Each step writes JSON (and PNGs) into OUT/<step>/ and has its own time limit
+# STEP is one or more of: rerun ppo diag_old long sweep_gamma sweep_bins sweep_time (in that
+# order of priority). Each step writes JSON (and PNGs) into OUT/<step>/ and has its own time limit
 # (LIMIT_<step> seconds; defaults below, all under 9 minutes); its stdout goes to OUT/<step>.log.
 set -u
 OUT=${1:?usage: guiding_gpu.sh OUT STEP...}
@@ -42,16 +42,19 @@ for step in "$@"; do
       # shellcheck disable=SC2086
       run_step diag_old "${LIMIT_diag_old:-540}" $STUDY diagnose "$OUT/diag_old" \
         --eval-episodes 10 $OLD ;;
+    long)  # this branch's defaults for 800 episodes, 32 sets: does success still grow?
+      run_step long "${LIMIT_long:-540}" $STUDY diagnose "$OUT/long" --sets 32 --episodes 800 \
+        --eval-episodes 4 ;;
     sweep_gamma)  # gamma, traced: one trainer call, 32 sets, this branch's defaults
       run_step sweep_gamma "${LIMIT_sweep_gamma:-540}" $STUDY sweep "$OUT/sweep_gamma" \
         --sets 32 --sweep learner.gamma=1,0.95,0.9,0.8 ;;
-    sweep_bins)  # layer-1 resolution, static: one call per value, 32 sets (the default's
-      # numbers are sweep_gamma's gamma = 1: the same sets and seed give the same bits)
+    sweep_bins)  # layer-1 resolution, static: one call per value, 32 sets (this branch's
+      # default is sweep_gamma's gamma = 1: the same sets and seed give the same bits)
       run_step sweep_bins "${LIMIT_sweep_bins:-540}" $STUDY sweep "$OUT/sweep_bins" \
-        --sets 32 --sweep "task.feature_bins=2,3,1,1,3,1,1;1,3,1,1,3,1,1" ;;
-    sweep_time)  # episode time limit, static: one call per value, 32 sets (150 s: sweep_gamma)
+        --sets 32 --sweep "task.feature_bins=2,3,1,1,3,1,1;1,2,1,1,2,1,1" ;;
+    sweep_time)  # episode time limit, static: one call per value, 32 sets x 100 episodes
       run_step sweep_time "${LIMIT_sweep_time:-540}" $STUDY sweep "$OUT/sweep_time" \
-        --sets 32 --sweep task.time_limit=30,60 ;;
+        --sets 32 --episodes 100 --sweep task.time_limit=30,60,150 ;;
     *) echo "unknown step $step"; exit 2 ;;
   esac
 done

@@ -2,8 +2,9 @@
 opinion on the guiding task's learnability, not a competitor to tune.
 
 One brax step is one primitive; the policy emits 8 scores whose argmax is the primitive (see
-:mod:`jaxattn.tasks.guiding.brax_env`); the episode ends on success or at the arena's time
-limit (``--episode-length`` primitives cap it too). PPO runs with brax's defaults except the
+:mod:`jaxattn.tasks.guiding.brax_env`); the arena is the guiding experiment's (its default
+config's rewards and time limit), and the episode ends on success or at that time limit
+(``episode_length`` primitives cap it too). PPO runs with brax's defaults except the
 batch shape and ``discounting`` (given, default 0.97: rewards come once a primitive), and stops
 after ``--seconds`` of wall time (checked at each evaluation). ``OUT/ppo.json`` is rewritten
 after every evaluation: environment steps, wall time, brax's ``eval/episode_reward`` and
@@ -27,12 +28,31 @@ class _OutOfTime(Exception):
     pass
 
 
+def brax_jax_compat() -> None:
+    """brax 0.14.2 (the newest) calls ``jax.device_put_replicated``, which jax 0.10 removed;
+    put back an equivalent (one stacked copy per device, for the ``pmap`` that brax applies to
+    it) if this jax lacks it."""
+    import jax
+    import jax.numpy as jnp
+
+    try:
+        jax.device_put_replicated  # noqa: B018
+        return
+    except AttributeError:
+        pass
+
+    def device_put_replicated(x, devices):  # pmap, which brax applies next, places the copies
+        return jax.tree.map(lambda a: jnp.stack([jnp.asarray(a)] * len(devices)), x)
+
+    jax.device_put_replicated = device_put_replicated
+
+
 def run(
     out: Path,
     seconds: float = 300.0,
     envs: int = 1024,
     timesteps: int = 20_000_000,
-    episode_length: int = 150,
+    episode_length: int | None = None,
     evals: int = 40,
     eval_envs: int = 128,
     unroll_length: int = 10,
@@ -46,11 +66,20 @@ def run(
     from brax.training.agents.ppo import train as ppo
 
     import jaxattn.tasks.guiding.brax_env as brax_env
+    from experiments import guiding
+    from jaxattn import config as C
 
+    brax_jax_compat()
     out = Path(out)
-    env = brax_env.GuidingBraxEnv()
+    params = guiding.env_params(C.GuidingExperiment())  # the guiding experiment's arena
+    env = brax_env.GuidingBraxEnv(params)
+    if episode_length is None:  # the most primitives an episode can have (each lasts >= 1 s)
+        from jaxattn.tasks import guiding as G
+
+        episode_length = G.max_segments(params)
     record = {
         "env": brax_env.ENV_NAME,
+        "time_limit_s": float(params.time_limit),
         "settings": {
             "seconds": seconds,
             "envs": envs,

@@ -92,11 +92,12 @@ class CaptureExperiment:
 class GuidingConfig:
     """The guiding learning task (SPEC §3; meshes chosen, see jaxattn.tasks.guiding_task)."""
 
-    time_limit: float = 150.0  # s of simulated time per episode (chosen)
+    # s of simulated time per episode (chosen by the issue-13 study; was 150, see the README)
+    time_limit: float = 30.0
     # bins over [0, 1] of the 7 Table II features (neck yaw; guided robot's image centre, cos,
     # sin; cage's image centre, left edge, right edge); each detectable one also gets a bin
-    # of its own for "not detected"
-    feature_bins: tuple[int, ...] = (2, 3, 2, 2, 3, 1, 1)  # (chosen)
+    # of its own for "not detected" (chosen by the issue-13 study; was (2, 3, 2, 2, 3, 1, 1))
+    feature_bins: tuple[int, ...] = (1, 3, 1, 1, 3, 1, 1)
     ydot_bins: int = 3  # bins of the estimator's prediction over [0, 1] (chosen)
     reward_overlap: float = 0.1  # guided robot and cage overlap in the image (paper)
     reward_toward: float = 1.0  # from an overlap, the guiding robot moves toward it (paper)
@@ -114,7 +115,7 @@ class EstimatorConfig:
 @dataclass(frozen=True)
 class GuidingRunConfig:
     sets: int = 100  # (paper)
-    episodes: int = 100  # (chosen: fits 60 min on the 2-core CPU and 10 on one H100, README)
+    episodes: int = 300  # (chosen: fits 30 min on the 2-core CPU and 10 on one H100, README)
     seed: int = 0
     chunk: int = 2  # episodes per compiled call (never changes a number)
 
