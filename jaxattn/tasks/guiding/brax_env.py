@@ -60,7 +60,9 @@ class GuidingBraxEnv(Env):
             action = jnp.argmax(action, axis=-1)
         k_step, k_next = jax.random.split(state.info["rng"])
         s, obs, reward, done, info = step(k_step, state.pipeline_state, action, self._params)
-        metrics = {name: info[name].astype(jnp.float32) for name in _METRICS}
+        # keep the metrics wrappers added (brax's EvalWrapper adds "reward"), as brax's envs do
+        metrics = dict(state.metrics)
+        metrics.update({name: info[name].astype(jnp.float32) for name in _METRICS})
         new_info = dict(state.info)
         new_info.update(rng=k_next, target_image_x=info["target_image_x"])
         return state.replace(
