@@ -238,7 +238,7 @@ def learnability(final_success: dict, success, names) -> float | None:
 
 def eval_keys(seed: int, sets: int):
     """Per set, the root of its fresh-episode keys (a stream the trainer never uses)."""
-    from jaxattn.train import set_keys
+    from jaxattn.draws import set_keys
 
     return jax.vmap(lambda k: jax.random.fold_in(k, EVAL_STREAM))(set_keys(seed, range(sets)))
 

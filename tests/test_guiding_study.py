@@ -16,7 +16,7 @@ from experiments import guiding, guiding_diagnosis, guiding_study
 from jaxattn import config as C
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding_task import scripted_action
-from jaxattn.train import set_keys
+from jaxattn.draws import set_keys
 
 SETS, EPISODES = 2, 2
 
