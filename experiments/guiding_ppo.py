@@ -73,6 +73,13 @@ def run(
     out = Path(out)
     params = guiding.env_params(C.GuidingExperiment())  # the guiding experiment's arena
     env = brax_env.GuidingBraxEnv(params)
+    # Build the cached MJX model and data template now, outside brax's pmap: built inside its
+    # first trace, their constants carry that trace's mesh and clash with the next trace's.
+    from jaxattn.tasks.guiding.env import make_template
+    from jaxattn.tasks.guiding.model import mjx_model
+
+    mjx_model(params.geometry, params.physics)
+    make_template(params)
     if episode_length is None:  # the most primitives an episode can have (each lasts >= 1 s)
         from jaxattn.tasks import guiding as G
 
