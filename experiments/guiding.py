@@ -243,5 +243,6 @@ def _write(cfg, out, state, result, estimator_s, diagnose) -> dict:
         labels=LABELS,
         band="se",
         hide_in_last=("scripted",),
+        legend_loc="center right",
     )
     return metrics

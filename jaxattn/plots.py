@@ -65,6 +65,7 @@ def success_curves(
     labels: dict[str, str] | None = None,
     band: str = "std",
     hide_in_last: tuple[str, ...] = (),
+    legend_loc: str = "lower right",
 ) -> Path:
     """The paper's Fig. 3 (and Fig. 8): one panel per moving-average window, the mean across
     sets with a band of ± ``band`` ("std": the standard deviation across sets, the paper's;
@@ -107,7 +108,7 @@ def success_curves(
         ax.set_title(f"{w}-{xlabel} moving average, mean ± {what} over {n_sets} sets{zoom}")
     if title:
         fig.suptitle(title, y=1.05 if hide_in_last else 0.98)
-    axes[0][0].legend(loc="lower right", fontsize=8)
+    axes[0][0].legend(loc=legend_loc, fontsize=8)
     return _save(fig, path)
 
 
