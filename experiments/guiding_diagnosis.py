@@ -143,7 +143,7 @@ def decomposition(stats: dict, env: G.GuidingParams) -> dict:
 # -- the numbers of diagnosis.json ---------------------------------------------------------------
 
 
-def mean_se(x, axis_sets: int = 0) -> dict:
+def mean_se(x) -> dict:
     """Mean and standard error across sets of per-set values ``x`` [sets, ...] (averaged over
     the other axes first)."""
     x = np.asarray(x, np.float64)

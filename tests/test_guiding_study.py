@@ -14,9 +14,9 @@ import pytest
 
 from experiments import guiding, guiding_diagnosis, guiding_study
 from jaxattn import config as C
+from jaxattn.draws import set_keys
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding_task import scripted_action
-from jaxattn.draws import set_keys
 
 SETS, EPISODES = 2, 2
 
