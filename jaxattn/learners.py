@@ -15,6 +15,8 @@ The paper's three systems are presets of that one learner (:func:`presets`): ``s
 ``proposed`` with ``alpha_2 = 0`` computes bit for bit what ``sarsa1`` computes.
 
 Everything here is a single-run pure function; the trainer (:mod:`jaxattn.train`) vmaps them.
+:func:`first_action` and :func:`transition` are the trainer's per-run step as two calls, for a
+task of one's own stepped in one's own loop (README, "The library").
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from jaxattn.mesh import Mesh, cell_index
@@ -46,6 +49,13 @@ class Layers:
     n_actions: int
 
     def __post_init__(self):
+        try:  # a list (or any sequence of whole numbers) is taken as the tuple it means
+            dims = tuple(int(d) for d in self.dims)
+        except (TypeError, ValueError):
+            raise ValueError(f"layers: dims {self.dims!r} must be a sequence of integers") from None
+        if any(d != d0 for d, d0 in zip(dims, self.dims, strict=True)):
+            raise ValueError(f"layers: dims {self.dims!r} must be a sequence of integers")
+        object.__setattr__(self, "dims", dims)
         if not self.dims or any(b <= a for a, b in zip(self.dims, self.dims[1:], strict=False)):
             raise ValueError(f"layers: dims {self.dims} must be non-empty and strictly increasing")
         if self.dims[0] < 1 or self.dims[-1] != self.mesh.ndim:
@@ -133,6 +143,13 @@ def presets(
     return out
 
 
+def stack_learners(learners: dict[str, LearnerParams]) -> LearnerParams:
+    """Stack named learner params along a leading L axis (in dict order): the ``lparams`` of
+    one sweep value for :func:`jaxattn.train.train` (``jax.tree.map(lambda x: x[None], ...)``
+    adds the sweep axis)."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *learners.values())
+
+
 def init(layers: Layers) -> Tables:
     """All tables start at zero (paper §III.A)."""
     return tuple(jnp.zeros((n, layers.n_actions), jnp.float32) for n in layers.sizes)
@@ -162,7 +179,34 @@ def total_value(rows: jnp.ndarray, params: LearnerParams) -> jnp.ndarray:
 
 
 def q_values(tables: Tables, cells: jnp.ndarray, params: LearnerParams) -> jnp.ndarray:
-    """Total action values ``Q(s, .)`` at layer cells ``cells``: float32 [n_actions]."""
+    """Total action values ``Q(s, .)`` at layer cells ``cells``: float32 [n_actions].
+
+    ``tables`` is the tuple of K tables ``[cells_k, n_actions]`` (:func:`init`), ``cells`` the
+    int [K] of :func:`layer_cells`, ``params.alpha`` and ``params.lam`` hold K values; other
+    shapes are refused (for a batch, ``jax.vmap`` this function).
+    """
+    tables = tuple(tables)
+    k = len(tables)
+    cells = jnp.asarray(cells)
+    if k == 0 or any(jnp.ndim(t) != 2 for t in tables):
+        shapes = [jnp.shape(t) for t in tables]
+        raise ValueError(
+            f"q_values: tables must be K >= 1 arrays [cells_k, n_actions], got {shapes}"
+        )
+    if len({jnp.shape(t)[1] for t in tables}) != 1:
+        shapes = [jnp.shape(t) for t in tables]
+        raise ValueError(f"q_values: tables {shapes} must share one n_actions (last axis)")
+    if cells.shape != (k,) or not jnp.issubdtype(cells.dtype, jnp.integer):
+        raise ValueError(
+            f"q_values: cells must be int [{k}] (one cell per layer, from layer_cells), "
+            f"got {cells.dtype} {cells.shape}"
+        )
+    for name in ("alpha", "lam"):
+        if jnp.shape(getattr(params, name)) != (k,):
+            raise ValueError(
+                f"q_values: params.{name} must hold {k} values (one per layer), "
+                f"got shape {jnp.shape(getattr(params, name))}"
+            )
     return total_value(layer_rows(tables, cells), params)
 
 
@@ -176,8 +220,41 @@ def act(u: jnp.ndarray, q: jnp.ndarray, epsilon: jnp.ndarray) -> jnp.ndarray:
 
     ``q`` is float32 ``[..., n_actions]``; :func:`act_columns` is the same rule over a sequence
     of per-action values (the form the fused GPU kernel uses, one vector of runs per action).
+
+    ``u`` is a float uniform (``jax.random.uniform(key, q.shape[:-1])``), one per decision:
+    a PRNG key (typed, or a raw uint32 key), an integer array, or a shape that does not broadcast
+    to ``q.shape[:-1]`` is refused with a ``TypeError`` / ``ValueError``.
     """
+    _check_uniform(u, q)
     return act_columns(u, [q[..., a] for a in range(q.shape[-1])], epsilon)
+
+
+def _check_uniform(u, q) -> None:
+    """Refuse what is not a float uniform of ``q``'s batch shape (a key, most often)."""
+    u_dtype = getattr(u, "dtype", None)
+    if u_dtype is not None and jnp.issubdtype(u_dtype, jax.dtypes.prng_key):
+        raise TypeError(
+            "act: u must be a float uniform in [0, 1), not a PRNG key; "
+            "draw it with jax.random.uniform(key, q.shape[:-1])"
+        )
+    if u_dtype is None:  # a Python number
+        u_dtype = jnp.result_type(u)
+    if not jnp.issubdtype(u_dtype, jnp.floating):
+        kind = " (a raw PRNG key?)" if jnp.shape(u)[-1:] == (2,) and u_dtype == jnp.uint32 else ""
+        raise TypeError(
+            f"act: u must be a float uniform in [0, 1), got {u_dtype}{kind}; "
+            "draw it with jax.random.uniform(key, q.shape[:-1])"
+        )
+    batch = jnp.shape(q)[:-1]
+    try:
+        ok = jnp.broadcast_shapes(jnp.shape(u), batch) == batch
+    except ValueError:
+        ok = False
+    if not ok:
+        raise ValueError(
+            f"act: u of shape {jnp.shape(u)} must broadcast to q's batch shape {batch} "
+            f"(q is [..., n_actions] = {jnp.shape(q)})"
+        )
 
 
 def act_columns(u: jnp.ndarray, q_columns, epsilon: jnp.ndarray) -> jnp.ndarray:
@@ -221,3 +298,64 @@ def update(
 ) -> Tables:
     """Eqs. 4-5: ``Q_k[s_k, a] += alpha_k * delta`` for every layer k, one shared TD error."""
     return add(tables, cells, action, params.alpha * delta)
+
+
+# -- one transition at a time, for a user's own task ---------------------------------------------
+
+
+class Transition(NamedTuple):
+    """What :func:`transition` returns (one run; ``jax.vmap`` it for many).
+
+    tables: the K tables after the update (eqs. 4-5), each float32 [cells_k, n_actions]
+    cells:  int32 [K]  the next observation's cell in every layer
+    action: int32 []   the epsilon-greedy action chosen there: the one to take next
+    delta:  float32 [] the TD error of the transition
+    """
+
+    tables: Tables
+    cells: jnp.ndarray
+    action: jnp.ndarray
+    delta: jnp.ndarray
+
+
+def first_action(
+    layers: Layers, tables: Tables, params: LearnerParams, obs: jnp.ndarray, u: jnp.ndarray
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """The first decision of a run: ``(cells int32 [K], action int32 [])`` of observation
+    ``obs`` [mesh.ndim], with one uniform ``u`` for :func:`act`."""
+    cells = layer_cells(layers, obs)
+    return cells, act(u, q_values(tables, cells, params), params.epsilon)
+
+
+def transition(
+    layers: Layers,
+    tables: Tables,
+    params: LearnerParams,
+    cells: jnp.ndarray,
+    action: jnp.ndarray,
+    reward: jnp.ndarray,
+    next_obs: jnp.ndarray,
+    terminal: jnp.ndarray,
+    u: jnp.ndarray,
+) -> Transition:
+    """One on-policy SARSA transition ``(s, a, r, s', a')`` of the K-layer learner, the step the
+    trainer takes for every run (paper §II; eqs. 4-5):
+
+    1. observe: the cells ``s'_k`` of ``next_obs`` in every layer (:func:`layer_cells`);
+    2. act: ``a'`` epsilon-greedy on ``Q(s', .) = sum_k lam_k Q_k[s'_k, .] + b`` (:func:`act`,
+       with the one uniform ``u`` in [0, 1));
+    3. TD error: ``delta = r + gamma * Q(s', a') - Q(s, a)``, or ``r - Q(s, a)`` if ``terminal``;
+    4. update: ``Q_k[s_k, a] += alpha_k * delta`` for every layer (eq. 4 for layer 1, eq. 5 for
+       layer 2, one shared delta).
+
+    ``cells`` and ``action`` are ``s`` and ``a``: those :func:`first_action` or the previous
+    transition returned. Both values and ``a'`` are read from the tables before this update, as
+    in the trainer. With a gymnax-style task that resets itself when an episode ends,
+    ``next_obs`` of a terminal step is the next episode's first observation: ``a'`` is then that
+    episode's first action, and the TD error ignores it.
+    """
+    q_sa = q_values(tables, cells, params)[action]
+    next_cells, next_action = first_action(layers, tables, params, next_obs, u)
+    q_next = q_values(tables, next_cells, params)[next_action]
+    delta = td_error(q_sa, reward, q_next, terminal, params.gamma)
+    return Transition(update(tables, cells, action, delta, params), next_cells, next_action, delta)

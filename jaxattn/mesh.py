@@ -37,6 +37,8 @@ class Mesh:
     names: tuple[str, ...] = ()
 
     def __post_init__(self):
+        for name in ("low", "high", "cells", "names"):  # lists are taken as the tuples they mean
+            object.__setattr__(self, name, tuple(getattr(self, name)))
         n = len(self.cells)
         if not (len(self.low) == len(self.high) == n) or (self.names and len(self.names) != n):
             raise ValueError("mesh: low, high, cells (and names) must have the same length")

@@ -37,7 +37,7 @@ from jaxattn import chunk_pallas, distributed
 from jaxattn.chunk_xla import XlaChunk
 from jaxattn.config import BACKENDS
 from jaxattn.draws import set_keys
-from jaxattn.learners import Layers, LearnerParams
+from jaxattn.learners import Layers, LearnerParams, stack_learners  # noqa: F401 (re-export)
 
 
 class NonFiniteError(FloatingPointError):
@@ -128,11 +128,6 @@ def replicated(shard):
     if isinstance(shard, jax.sharding.NamedSharding):
         return jax.sharding.NamedSharding(shard.mesh, jax.sharding.PartitionSpec())
     return shard
-
-
-def stack_learners(learners: dict[str, LearnerParams]) -> LearnerParams:
-    """Stack named learner params along a leading L axis (in dict order)."""
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *learners.values())
 
 
 def train(
