@@ -2,7 +2,8 @@
 
 Writes into the output folder ``metrics.json``, ``fig3.png`` and the Q-table snapshots
 ``checkpoints/trial_<t>/`` (one subfolder ``FIELD=VALUE/`` per sweep value, plus ``sweep.png``),
-and keeps a resumable train state in ``checkpoints/train_state/`` (see experiments.common).
+keeps a resumable train state in ``checkpoints/train_state/`` (see experiments.common), writes
+``config.json`` before compiling and ``summary.json`` (final success ± SE) last.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ def run(
     cfgs = [C.validate(c) for c in sweep_configs(cfg, sweep)]
     out = Path(out)
     ident = identity(cfg, sweep)
-    state = common.prepare_output(out, ident, force=force, resume=resume)
+    state = common.prepare_output(out, ident, force=force, resume=resume, total=cfg.run.trials)
     _, layers, _, _, names = build_capture(cfg, sweep)
     snapshot_trials = set(cfg.checkpoint.trials)
     saver = common.StateSaver(out, ident, cfg.checkpoint.every, state)
@@ -113,7 +114,7 @@ def _write(cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers,
 
     start = state.trial if state else 0
     success = common.join_success(state, result.success)
-    written = {}
+    written, by_value = {}, {}
     finals = {name: [] for name in result.run_names}
     for w, c in enumerate(cfgs):
         folder = sweep_folder(out, sweep, w)
@@ -143,8 +144,10 @@ def _write(cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers,
         for name in result.run_names:
             finals[name].append(metrics["final_success"][name])
         written[str(folder)] = metrics
+        by_value[format_value(sweep[1][w]) if sweep else ""] = metrics
     if sweep:
         plots.sweep_summary(
             sweep[0], [format_value(v) for v in sweep[1]], finals, out / "sweep.png"
         )
+    common.write_summary(out, "capture", sweep[0] if sweep else None, common.summary_rows(by_value))
     return written

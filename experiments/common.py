@@ -5,8 +5,9 @@ from __future__ import annotations
 import json
 import os
 import platform
+import secrets
 import shutil
-import tempfile
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,10 +16,15 @@ import numpy as np
 
 
 def write_json(path: Path, data) -> Path:
-    """Write JSON atomically: a temporary file in the same folder, then rename."""
+    """Write JSON atomically: a temporary file in the same folder, then rename.
+
+    The file gets the permissions of any other new file (``0o666`` less the umask, as the
+    figures get), not ``tempfile``'s private ``0o600``.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "w") as f:
             json.dump(data, f, indent=1, allow_nan=False)
@@ -97,7 +103,16 @@ class OutputError(RuntimeError):
     """The output folder cannot be used as asked (exists, or has nothing to resume)."""
 
 
+class RunComplete(Exception):
+    """``--resume`` of a run that has finished: nothing to do, and no file is changed."""
+
+    def __init__(self, out: Path, trial: int):
+        self.out, self.trial = Path(out), trial
+        super().__init__(f"{out}: the run is complete (at {trial} of {trial}); nothing to resume")
+
+
 STATE_DIR = ("checkpoints", "train_state")
+IDENTITY = "config.json"  # the resolved config and sweep, written before anything compiles
 AUTO_EVERY_S = 60.0  # checkpoint.every = 0: save the train state at most once a minute
 
 
@@ -112,37 +127,81 @@ def state_path(out: Path) -> Path:
     return Path(out).joinpath(*STATE_DIR)
 
 
-def _existing_state(out: Path) -> Path:
+def _resumable(out: Path) -> Path | None:
+    """The train state of ``out`` if it has one; ``None`` if it only has ``config.json`` (a run
+    stopped before its first save, which resumes from trial 0); else a one-line error."""
+    out = Path(out)
+    if not out.is_dir():
+        raise OutputError(
+            f"{out}: no such folder; --resume takes the --out folder of an earlier run"
+        )
     path = state_path(out)
-    if not path.exists():
-        raise OutputError(f"{out}: nothing to resume (no {'/'.join(STATE_DIR)})")
-    return path
+    if path.exists():
+        return path
+    if (out / IDENTITY).exists():
+        return None
+    raise OutputError(f"{out}: nothing to resume (no {IDENTITY} or {'/'.join(STATE_DIR)})")
+
+
+def can_resume(out: Path) -> bool:
+    """``out`` holds a run to continue: a train state, or the ``config.json`` of one stopped
+    before its first save."""
+    out = Path(out)
+    return state_path(out).exists() or (out / IDENTITY).exists()
 
 
 def saved_identity(out: Path) -> dict:
-    """The identity (config, sweep) of the run whose train state is in ``out`` (read by
-    process 0 of a multi-process run, which alone has the folder, and handed to all)."""
+    """The identity (config, sweep) of the run in ``out``: its train state's, or the
+    ``config.json`` it wrote before compiling (read by process 0 of a multi-process run, which
+    alone has the folder, and handed to all)."""
     from jaxattn import checkpoint as ckpt
     from jaxattn import distributed
 
-    return distributed.on_primary(lambda: ckpt.read_meta(_existing_state(out))["identity"])
+    def read():
+        path = _resumable(out)
+        if path is None:
+            return json.loads((Path(out) / IDENTITY).read_text())["identity"]
+        return ckpt.read_meta(path)["identity"]
+
+    return distributed.on_primary(read)
 
 
-def prepare_output(out: Path, ident: dict, force: bool, resume: bool) -> SavedState | None:
-    """Refuse to clobber a results folder; with ``resume`` load its train state. In a
-    multi-process run process 0 alone does this and hands the train state to every process."""
+def write_identity(out: Path, ident: dict) -> Path:
+    """``config.json``: what a resume needs to restart the run, written before compiling."""
+    return write_json(Path(out) / IDENTITY, {"identity": ident, "versions": versions()})
+
+
+def prepare_output(
+    out: Path, ident: dict, force: bool, resume: bool, total: int | None = None
+) -> SavedState | None:
+    """Refuse to clobber a results folder; with ``resume`` load its train state (``None``: a run
+    stopped before its first save, restarted from trial 0). Otherwise write ``config.json``.
+    In a multi-process run process 0 alone does this and hands the train state to every process.
+
+    A resume of a run whose train state is at its last trial (``total``) and which wrote its
+    :data:`SUMMARY` raises :class:`RunComplete` and changes nothing.
+    """
     from jaxattn import distributed
 
-    return distributed.on_primary(_prepare_output, out, ident, force, resume)
+    return distributed.on_primary(_prepare_output, out, ident, force, resume, total)
 
 
-def _prepare_output(out: Path, ident: dict, force: bool, resume: bool) -> SavedState | None:
+def _prepare_output(
+    out: Path, ident: dict, force: bool, resume: bool, total: int | None
+) -> SavedState | None:
     from jaxattn import checkpoint as ckpt
     from jaxattn import distributed
 
     out = Path(out)
     if resume:
-        saved = ckpt.load(_existing_state(out))
+        path = _resumable(out)
+        if path is None:
+            saved_ident = json.loads((out / IDENTITY).read_text())["identity"]
+            if saved_ident != ident:
+                diff = ckpt.first_difference(saved_ident, ident)
+                raise OutputError(f"{out}: cannot resume with a different config ({diff})")
+            return None
+        saved = ckpt.load(path)
         if saved.meta.get("identity") != ident:
             diff = ckpt.first_difference(saved.meta.get("identity"), ident)
             raise OutputError(f"{out}: cannot resume with a different config ({diff})")
@@ -152,6 +211,8 @@ def _prepare_output(out: Path, ident: dict, force: bool, resume: bool) -> SavedS
                 f"{out}: its train state was written by {processes} process(es); resume it "
                 f"with --num-processes {processes}, not {now}"
             )
+        if total is not None and saved.trial >= total and (out / SUMMARY).exists():
+            raise RunComplete(out, saved.trial)
         bits = saved.arrays["success_bits"]
         shape = tuple(saved.meta["success_shape"])
         success = np.unpackbits(bits, axis=-1, count=shape[-1]).astype(bool).reshape(shape)
@@ -166,6 +227,7 @@ def _prepare_output(out: Path, ident: dict, force: bool, resume: bool) -> SavedS
             )
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
+    write_identity(out, ident)
     return None
 
 
@@ -238,3 +300,65 @@ def join_success(state: SavedState | None, success: np.ndarray) -> np.ndarray:
     if state is None:
         return success
     return np.concatenate([state.success, success], axis=-1)
+
+
+# -- results at a glance: the table every reproduce command ends with ----------------------------
+
+SUMMARY = "summary.json"
+
+
+def summary_rows(metrics_by_value: dict[str, dict], unit: str = "trial") -> list[dict]:
+    """One row per sweep value (``""`` without a sweep) and run name: its final success (mean
+    over sets of the last 10 % of trials), the standard error across sets, and the sets."""
+    rows = []
+    for value, m in metrics_by_value.items():
+        for name, mean in m["final_success"].items():
+            se = m.get("final_success_se", {}).get(name)
+            rows.append({"value": value, "name": name, "final_success": mean, "se": se,
+                         "sets": m["sets"], "trials": m["trials"], "unit": unit})  # fmt: skip
+    return rows
+
+
+def write_summary(out: Path, task: str, field: str | None, rows: list[dict]) -> Path:
+    """``summary.json`` at the root of ``out``: the rows of :func:`summary_rows`. It is the last
+    file a finished run writes (a resume that finds it, with the train state at the last trial,
+    knows the run is complete)."""
+    return write_json(Path(out) / SUMMARY, {"task": task, "field": field, "rows": rows})
+
+
+def read_summary(out: Path) -> dict | None:
+    path = Path(out) / SUMMARY
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def format_summary(rows: list[dict], field: str | None = None) -> str:
+    """The rows as a small text table: one line per run name, one column per sweep value
+    (``field=value``; one column without a sweep), each ``mean ± SE``."""
+    names = list(dict.fromkeys(r["name"] for r in rows))
+    values = list(dict.fromkeys(r["value"] for r in rows))
+    cell = {(r["value"], r["name"]): r for r in rows}
+
+    def fmt(r):
+        if r is None:
+            return "-"
+        se = "" if r["se"] is None else f" ± {r['se']:.3f}"
+        return f"{r['final_success']:.3f}{se}"
+
+    heads = [f"{field}={v}" if field else (v or "final success") for v in values]
+    table = [[""] + heads] + [[n] + [fmt(cell.get((v, n))) for v in values] for n in names]
+    widths = [max(len(row[c]) for row in table) for c in range(len(table[0]))]
+    first = rows[0] if rows else {"sets": 0, "trials": 0, "unit": "trial"}
+    lines = [
+        f"final success (mean over {first['sets']} sets of the last 10 % of "
+        f"{first['trials']} {first.get('unit', 'trial')}s, ± standard error across sets):"
+    ]
+    for row in table:
+        lines.append(
+            "  " + "  ".join(x.ljust(w) for x, w in zip(row, widths, strict=True)).rstrip()
+        )
+    return "\n".join(lines)
+
+
+def print_summary(rows: list[dict], field: str | None = None, file=None) -> None:
+    """Print :func:`format_summary` (the CLI's last words after a reproduce command)."""
+    print(format_summary(rows, field), file=file or sys.stdout)

@@ -6,8 +6,9 @@
    quality on held-out episodes goes to ``DIR/estimator.json``.
 2. Training: ``sarsa1``, ``sarsa2``, ``proposed`` with the capture task's learner parameters
    (paper) and a ``random`` baseline, all sets in one compiled chunk function — the same trainer
-   as the capture task. ``DIR/metrics.json`` (capture schema, trials = episodes) and
-   ``DIR/fig8.png``.
+   as the capture task. ``DIR/metrics.json`` (capture schema, trials = episodes),
+   ``DIR/fig8.png``, ``DIR/config.json`` (written before compiling) and ``DIR/summary.json``
+   (final success ± SE, written last).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from jaxattn.tasks.guiding_task import (
     random_primitives,
     table2_mesh,
 )
-from jaxattn.train import stack_learners, train
+from jaxattn.train import train
 
 MOVING_AVERAGE = 10  # episodes, the window of success_std and of Fig. 8's left panel
 LABELS = {
@@ -61,7 +62,7 @@ def build(cfg: C.GuidingExperiment):
         gamma=jnp.float32(lc.gamma),
         bias=jnp.float32(0.0),
     )
-    lparams = jax.tree.map(lambda x: x[None], stack_learners(learners))
+    lparams = jax.tree.map(lambda x: x[None], L.stack_learners(learners))
     return task, layers, lparams, tuple(learners)
 
 
@@ -146,7 +147,7 @@ def run(
     cfg = C.validate_guiding(cfg)
     out = Path(out)
     ident = identity(cfg)
-    state = common.prepare_output(out, ident, force=force, resume=resume)
+    state = common.prepare_output(out, ident, force=force, resume=resume, total=cfg.run.episodes)
     task, layers, lparams, names = build(cfg)
     t0 = time.perf_counter()
 
@@ -211,4 +212,6 @@ def _write(cfg, out, state, result, estimator_s) -> dict:
         xlabel="episode",
         labels=LABELS,
     )
+    rows = common.summary_rows({"": metrics}, unit="episode")
+    common.write_summary(out, "guiding", None, rows)
     return metrics

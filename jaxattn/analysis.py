@@ -26,17 +26,23 @@ def success_metrics(success: np.ndarray, names, window: int = 2000) -> dict:
 
     success_rate: mean over sets of each trial's success (T floats);
     success_std: standard deviation across sets of the ``window``-trial moving average (T floats);
-    final_success: mean over sets and over the last ceil(T/10) trials.
+    final_success: mean over sets and over the last ceil(T/10) trials;
+    final_success_se: its standard error across sets, std(ddof=1) / sqrt(sets) of each set's
+      mean over those trials (None with one set).
     """
     success = np.asarray(success, np.float64)
     n_trials = success.shape[-1]
     last = max(1, math.ceil(n_trials / 10))
     ma = moving_average(success, window)
-    out = {"success_rate": {}, "success_std": {}, "final_success": {}}
+    out = {"success_rate": {}, "success_std": {}, "final_success": {}, "final_success_se": {}}
+    sets = success.shape[0]
     for i, name in enumerate(names):
         out["success_rate"][name] = success[:, i].mean(axis=0).tolist()
         out["success_std"][name] = ma[:, i].std(axis=0).tolist()
-        out["final_success"][name] = float(success[:, i, -last:].mean())
+        per_set = success[:, i, -last:].mean(axis=1)
+        out["final_success"][name] = float(per_set.mean())
+        se = float(per_set.std(ddof=1) / math.sqrt(sets)) if sets > 1 else None
+        out["final_success_se"][name] = se
     return out
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import textwrap
 import traceback
 from pathlib import Path
 
@@ -29,8 +30,42 @@ class UsageError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message):  # one line, exit 2, no traceback
         raise UsageError(f"{self.prog}: {message}")
+
+
+SET_HELP = (
+    "set one config field; repeat for more. A list field takes its values comma-separated with "
+    "no spaces; a per-layer field (learner.alpha, learner.lam) takes one value per layer, or "
+    "one value for every layer. E.g. --set task.sigma2=0.0225 --set learner.alpha=0.08,0. "
+    "Every field and its default: jaxattn/config.py (default: none, the paper's values)"
+)
+SWEEP_HELP = (
+    "train every value of one traced field in the same compiled call, one subfolder "
+    "DIR/FIELD=VALUE per value, plus DIR/sweep.png and DIR/summary.json. Values are "
+    "comma-separated with no spaces: --sweep task.sigma2=0.15,0.0225. A per-layer field "
+    "separates values with ';' and layers with ',' (quote it): --sweep 'learner.alpha=0.08;0.04' "
+    "sweeps both layers together, --sweep 'learner.alpha=0.08,0;0,0.08' per-layer pairs. "
+    "Sweepable: {fields} (default: no sweep)"
+)
+CAPTURE_EXAMPLES = """\
+examples:
+  jaxattn reproduce capture --sets 8 --trials 2000 --out results/quick
+  jaxattn reproduce capture --sweep task.sigma2=0.15,0.0225 --out results/sigma2
+  jaxattn reproduce capture --set learner.epsilon=0.05 --set learner.alpha=0.08,0 --out results/eps
+  jaxattn reproduce capture --sweep 'learner.alpha=0.08;0.04' --sets 20 --out results/alpha
+  jaxattn reproduce capture --resume results/sigma2     # continue (or finish) an interrupted run
+"""
+GUIDING_EXAMPLES = """\
+examples:
+  jaxattn reproduce guiding --sets 4 --episodes 10 --out results/guiding_quick
+  jaxattn reproduce guiding --set estimator.hours=1 --out results/guiding_1h
+  jaxattn reproduce guiding --resume results/guiding
+"""
 
 
 def _use_all_cores(cpu_devices: int | None = None) -> None:
@@ -58,16 +93,30 @@ def _add_cluster_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group(
         "several processes (jax.distributed; none given: SLURM and the clusters JAX detects)"
     )
-    g.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address, free port")
-    g.add_argument("--num-processes", type=int, metavar="N", help="processes in the run")
-    g.add_argument("--process-id", type=int, metavar="I", help="this process, 0..N-1")
+    g.add_argument(
+        "--coordinator", metavar="HOST:PORT",
+        help="process 0's address, free port (default: none, one process or a detected cluster)",
+    )  # fmt: skip
+    g.add_argument(
+        "--num-processes", type=int, metavar="N", help="processes in the run (default: 1)"
+    )
+    g.add_argument("--process-id", type=int, metavar="I", help="this process, 0..N-1 (default: 0)")
     g.add_argument(
         "--cpu-devices", type=int, metavar="N", help="CPU devices of this process (default: cores)"
     )
 
 
+def _wrap(text: str) -> str:  # descriptions are raw (for the examples epilog): wrap them here
+    return textwrap.fill(text, 88)
+
+
+PROGRESS_HELP = "no progress bar on stderr (default: shown)"
+FORCE_HELP = "overwrite an existing non-empty --out folder (default: refuse it)"
+
+
 def _parser() -> argparse.ArgumentParser:
     from jaxattn.config import (  # plain dataclasses: no jax import
+        SWEEPABLE,
         GeneralizeRunConfig,
         GuidingRunConfig,
         RunConfig,
@@ -80,56 +129,168 @@ def _parser() -> argparse.ArgumentParser:
 
     rep = sub.add_parser("reproduce", help="train and write a figure's files")
     rsub = rep.add_subparsers(dest="experiment", required=True, parser_class=_Parser)
-    cap = rsub.add_parser("capture", help="Fig. 3 (and Fig. 4) of the paper")
+    cap = rsub.add_parser(
+        "capture",
+        help="Fig. 3 (and Fig. 4) of the paper",
+        description=_wrap(
+            "Train sarsa1, sarsa2 and proposed (and run the two references) on the capture "
+            "task; write metrics.json, fig3.png, fig4.png, dominance.json, policy.png and "
+            "Q-table snapshots into --out, and print final success ± SE."
+        ),
+        epilog=CAPTURE_EXAMPLES,
+    )
     cap.add_argument("--sets", type=int, help=f"sets (seeds) per learner (default {cap_run.sets})")
     cap.add_argument("--trials", type=int, help=f"trials per set (default {cap_run.trials})")
-    cap.add_argument("--out", type=Path, default=Path("results/capture"))
-    cap.add_argument("--set", dest="sets_", action="append", default=[], metavar="FIELD=VALUE")
-    cap.add_argument("--sweep", action="append", default=[], metavar="FIELD=V1,V2,...")
-    cap.add_argument("--no-progress", action="store_true")
-    cap.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
+    cap.add_argument(
+        "--out", type=Path, default=Path("results/capture"),
+        help="output folder (default: %(default)s)",
+    )  # fmt: skip
+    cap.add_argument(
+        "--set", dest="sets_", action="append", default=[], metavar="FIELD=VALUE", help=SET_HELP
+    )
+    cap.add_argument(
+        "--sweep", action="append", default=[], metavar="FIELD=V1,V2,...",
+        help=SWEEP_HELP.format(fields=", ".join(sorted(SWEEPABLE))),
+    )  # fmt: skip
+    cap.add_argument("--no-progress", action="store_true", help=PROGRESS_HELP)
+    cap.add_argument("--force", action="store_true", help=FORCE_HELP)
     cap.add_argument(
         "--resume",
         type=Path,
         metavar="DIR",
-        help="continue the interrupted run in DIR (its saved config, or the same flags)",
+        help="continue the interrupted run in DIR with its saved config (flags given too must "
+        "not change it); a finished run is left as it is (default: start afresh in --out)",
     )
     _add_cluster_args(cap)
-    gd = rsub.add_parser("guiding", help="Fig. 8: the guiding task, estimator pre-learning")
+    gd = rsub.add_parser(
+        "guiding",
+        help="Fig. 8: the guiding task, estimator pre-learning",
+        description=_wrap(
+            "Pre-learn the estimator, then train sarsa1, sarsa2, proposed and random primitives "
+            "on the MJX guiding arena; write metrics.json, fig8.png, estimator.json into --out, "
+            "and print final success ± SE."
+        ),
+        epilog=GUIDING_EXAMPLES,
+    )
     gd.add_argument("--sets", type=int, help=f"sets (seeds) per learner (default {gd_run.sets})")
     gd.add_argument("--episodes", type=int, help=f"episodes per set (default {gd_run.episodes})")
-    gd.add_argument("--out", type=Path, default=Path("results/guiding"))
-    gd.add_argument("--set", dest="sets_", action="append", default=[], metavar="FIELD=VALUE")
-    gd.add_argument("--no-progress", action="store_true")
-    gd.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
-    gd.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR")
+    gd.add_argument(
+        "--out", type=Path, default=Path("results/guiding"),
+        help="output folder (default: %(default)s)",
+    )  # fmt: skip
+    gd.add_argument(
+        "--set", dest="sets_", action="append", default=[], metavar="FIELD=VALUE", help=SET_HELP
+    )
+    gd.add_argument("--no-progress", action="store_true", help=PROGRESS_HELP)
+    gd.add_argument("--force", action="store_true", help=FORCE_HELP)
+    gd.add_argument(
+        "--resume",
+        type=Path,
+        metavar="DIR",
+        help="continue the interrupted run in DIR with its saved config; a finished run is left "
+        "as it is (default: start afresh in --out)",
+    )
     _add_cluster_args(gd)
     dp = rsub.add_parser("depth", help="when does attentive depth pay? a (σ², n) phase diagram")
     dp.add_argument("--sets", type=int, help=f"sets (seeds) per cell (default {depth_sets})")
     dp.add_argument("--trials", type=int, help=f"trials per set (default {depth_trials})")
-    dp.add_argument("--out", type=Path, default=Path("results/depth"))
-    dp.add_argument("--set", dest="sets_", action="append", default=[], metavar="FIELD=VALUE")
-    dp.add_argument("--no-progress", action="store_true")
-    dp.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
+    dp.add_argument(
+        "--out", type=Path, default=Path("results/depth"),
+        help="output folder (default: %(default)s)",
+    )  # fmt: skip
+    dp.add_argument(
+        "--set", dest="sets_", action="append", default=[], metavar="FIELD=VALUE",
+        help=SET_HELP + "; the grid's axes task.sigma2 and task.flip_every are not settable",
+    )  # fmt: skip
+    dp.add_argument("--no-progress", action="store_true", help=PROGRESS_HELP)
+    dp.add_argument("--force", action="store_true", help=FORCE_HELP)
     _add_cluster_args(dp)
     gen = rsub.add_parser(
         "generalize", help="sarsa1, sarsa2, proposed on gymnax's MountainCar, CartPole, Acrobot"
     )
     gen.add_argument("--sets", type=int, help=f"sets (seeds) per learner (default {gen_run.sets})")
     gen.add_argument("--episodes", type=int, help=f"episodes per set (default {gen_run.episodes})")
-    gen.add_argument("--out", type=Path, default=Path("results/generalize"))
-    gen.add_argument("--no-progress", action="store_true")
-    gen.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
+    gen.add_argument(
+        "--out", type=Path, default=Path("results/generalize"),
+        help="output folder (default: %(default)s)",
+    )  # fmt: skip
+    gen.add_argument("--no-progress", action="store_true", help=PROGRESS_HELP)
+    gen.add_argument("--force", action="store_true", help=FORCE_HELP)
     show = sub.add_parser("show", help="pictures of a task")
     ssub = show.add_subparsers(dest="what", required=True, parser_class=_Parser)
     sg = ssub.add_parser("guiding", help="force field, episodes and camera features of the arena")
-    sg.add_argument("--out", type=Path, default=Path("results/guiding_show"))
+    sg.add_argument(
+        "--out", type=Path, default=Path("results/guiding_show"),
+        help="output folder (default: %(default)s)",
+    )  # fmt: skip
+    sg.add_argument("--no-progress", action="store_true", help=PROGRESS_HELP)
     sub.add_parser("bench", help="throughput benchmarks: jaxattn bench [--quick] [--out DIR]")
-    allp = rsub.add_parser("all", help="every figure, paper scale")
-    allp.add_argument("--out", type=Path, default=Path("results"))
-    allp.add_argument("--no-progress", action="store_true")
-    allp.add_argument("--force", action="store_true", help="overwrite existing result folders")
+    allp = rsub.add_parser(
+        "all",
+        help="every figure, paper scale",
+        description=_wrap(
+            "The capture sweep over σ² = 0.15, 0.0225, then the guiding experiment, at paper "
+            "scale (what `make reproduce` runs). Given again, it continues an interrupted "
+            "experiment and leaves a finished one as it is."
+        ),
+    )
+    allp.add_argument(
+        "--out", type=Path, default=Path("results"),
+        help="parent folder of capture/ and guiding/ (default: %(default)s)",
+    )  # fmt: skip
+    allp.add_argument("--no-progress", action="store_true", help=PROGRESS_HELP)
+    allp.add_argument(
+        "--force", action="store_true",
+        help="start both experiments afresh, overwriting their folders (default: continue them)",
+    )  # fmt: skip
     return p
+
+
+_LIST_OPTIONS = {
+    "--set": "--set takes one word FIELD=VALUE, list values comma-separated with no spaces",
+    "--sweep": "--sweep takes one word FIELD=V1,V2,..., values comma-separated with no spaces",
+}
+
+
+def _slip_hint(argv: list[str], extras: list[str]) -> str:
+    """``unrecognized arguments`` with, where the extras follow a --set or --sweep value, how
+    to write them as one word (``--sweep task.sigma2=0.1 0.2`` -> ``task.sigma2=0.1,0.2``)."""
+    message = f"unrecognized arguments: {' '.join(extras)}"
+    for i, token in enumerate(argv):
+        opt, inline, value = token.partition("=")
+        if opt not in _LIST_OPTIONS:
+            continue
+        if not inline:
+            if i + 1 >= len(argv):
+                continue
+            value = argv[i + 1]
+        j = i + 1 if inline else i + 2
+        tail = []
+        while j < len(argv) and argv[j] in extras:
+            tail.append(argv[j])
+            j += 1
+        if not tail:
+            continue
+        name, eq, rest = value.partition("=")
+        parts = [rest] if eq else []
+        for t in tail:
+            if not eq and t.startswith("="):  # --set task.sigma2 =0.1 / --set task.sigma2 = 0.1
+                t, eq = t[1:], "="
+            parts.append(t)
+        joined = ",".join(x.strip(",") for x in parts if x.strip(","))
+        return f"{message}; {_LIST_OPTIONS[opt]}: {opt} {name.strip()}={joined}"
+    return message
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    parser = _parser()
+    args, extras = parser.parse_known_args(argv)
+    if extras:
+        prog = parser.prog
+        if getattr(args, "command", None) == "reproduce":
+            prog = f"jaxattn reproduce {args.experiment}"
+        raise UsageError(f"{prog}: {_slip_hint(argv, extras)}")
+    return args
 
 
 def _capture_config(args, base=None, base_sweep=None):
@@ -149,6 +310,27 @@ def _capture_config(args, base=None, base_sweep=None):
     return cfg, sweep
 
 
+def _finish(out: Path) -> None:
+    """What every reproduce command prints at its end: the summary table (process 0, which
+    wrote it) and the folder."""
+    from experiments import common
+    from jaxattn import distributed
+
+    summary = common.read_summary(out) if distributed.is_primary() else None
+    if summary is not None:
+        common.print_summary(summary["rows"], summary["field"])
+    _print_wrote(out)
+
+
+def _complete(err) -> None:
+    from experiments import common
+
+    print(err)
+    summary = common.read_summary(err.out)
+    if summary is not None:
+        common.print_summary(summary["rows"], summary["field"])
+
+
 def _reproduce_capture(args) -> int:
     from experiments import capture, common
 
@@ -159,10 +341,15 @@ def _reproduce_capture(args) -> int:
     if args.resume:  # the saved config; flags given too must not change it
         base, base_sweep = capture.config_from_identity(common.saved_identity(out))
     cfg, sweep = _capture_config(args, base, base_sweep)
-    capture.run(
-        cfg, out, sweep, progress=not args.no_progress, force=args.force, resume=bool(args.resume)
-    )
-    _print_wrote(out)
+    try:
+        capture.run(
+            cfg, out, sweep, progress=not args.no_progress, force=args.force,
+            resume=bool(args.resume),
+        )  # fmt: skip
+    except common.RunComplete as err:
+        _complete(err)
+        return 0
+    _finish(out)
     return 0
 
 
@@ -192,8 +379,14 @@ def _reproduce_guiding(args) -> int:
     if args.episodes is not None:
         cfg = C.set_field(cfg, "run.episodes", args.episodes)
     C.validate_guiding(cfg)
-    guiding.run(cfg, out, progress=not args.no_progress, force=args.force, resume=bool(args.resume))
-    _print_wrote(out)
+    try:
+        guiding.run(
+            cfg, out, progress=not args.no_progress, force=args.force, resume=bool(args.resume)
+        )
+    except common.RunComplete as err:
+        _complete(err)
+        return 0
+    _finish(out)
     return 0
 
 
@@ -253,44 +446,38 @@ def _reproduce_generalize(args) -> int:
 
 def _reproduce_all(args) -> int:
     """Every figure at paper scale. Re-running continues each experiment from its train state
-    (a finished one just rewrites its files); a folder holding another config's run is refused
-    unless --force."""
+    (or restarts one stopped before its first save) and leaves a finished one as it is; a folder
+    holding another config's run is refused unless --force."""
     _needs_gymnax()  # before hours of work, not after
     from experiments import capture, common, depth, generalize, guiding
     from jaxattn import config as C
 
-    def resuming(out):  # a train state to continue, else start afresh (nothing finished is lost)
-        return not args.force and common.state_path(out).exists()
+    def resuming(out):  # something to continue, else start afresh (nothing finished is lost)
+        return not args.force and common.can_resume(out)
 
-    out = args.out / "capture"
-    resume = resuming(out)
-    capture.run(
-        C.CaptureExperiment(),
-        out,
-        ("task.sigma2", [0.15, 0.0225]),
-        progress=not args.no_progress,
-        force=not resume,
-        resume=resume,
-    )
+    def resumable(name, run, cfg, **extra):
+        out = args.out / name
+        resume = resuming(out)
+        try:
+            run(cfg, out, progress=not args.no_progress, force=not resume, resume=resume, **extra)
+        except common.RunComplete as err:
+            _complete(err)
+            return
+        _finish(out)
+
+    resumable("capture", capture.run, C.CaptureExperiment(), sweep=("task.sigma2", [0.15, 0.0225]))
     out, cfg = args.out / "depth", depth.default_config()
     if args.force or not depth.finished(out, cfg):  # a finished grid is not trained again
         depth.run(cfg, out, progress=not args.no_progress, force=True)
-    out = args.out / "guiding"
-    resume = resuming(out)
-    guiding.run(
-        C.GuidingExperiment(),
-        out,
-        progress=not args.no_progress,
-        force=not resume,
-        resume=resume,
-    )
+    print(f"wrote {out}")
+    resumable("guiding", guiding.run, C.GuidingExperiment())
     generalize.run(
         C.GeneralizeExperiment(),
         args.out / "generalize",
         progress=not args.no_progress,
         force=True,  # minutes, not hours: no train state to continue
     )
-    print(f"wrote {args.out}")
+    print(f"wrote {args.out / 'generalize'}")
     return 0
 
 
@@ -305,7 +492,7 @@ def main(argv: list[str] | None = None) -> int:
     worker = distributed.worker_cluster()  # a process of a multi-process run (supervised)
     if worker is None:
         try:
-            args = _parser().parse_args(argv)
+            args = _parse(argv)
             cluster = _cluster(args)
         except (UsageError, distributed.DistributedError) as err:
             print(f"error: {err}", file=sys.stderr)
@@ -349,7 +536,7 @@ def _run(argv: list[str], worker=None) -> int:
 
     usage = (UsageError, ConfigError, OutputError, distributed.DistributedError)
     try:
-        args = _parser().parse_args(argv)
+        args = _parse(argv)
         if worker is not None:
             _use_all_cores(args.cpu_devices)
             distributed.join(worker)
@@ -366,7 +553,7 @@ def _run(argv: list[str], worker=None) -> int:
         if args.command == "show" and args.what == "guiding":
             from experiments import show_guiding
 
-            for path in show_guiding.main(args.out):
+            for path in show_guiding.main(args.out, progress=not args.no_progress):
                 print(f"wrote {path}")
             return 0
         raise UsageError(f"jaxattn: unknown command {args.command}")

@@ -315,9 +315,11 @@ def apply_sets(cfg, assignments: list[str]):
 def parse_sweep(cfg, text: str) -> tuple[str, list]:
     """``FIELD=V1,V2,...`` -> (field, values).
 
-    A per-layer field takes one value per sweep entry (``learner.alpha=0.05,0.08`` sweeps both
-    layers together), or ``;`` between per-layer tuples (``learner.alpha=0.08,0;0,0.08``), or
-    bracketed tuples (``learner.alpha=[0.08,0],[0,0.08]``). The whole list may be bracketed too
+    A per-layer field (``learner.alpha``, ``learner.lam``) separates its sweep values with
+    ``;`` and the layers of one value with ``,`` (``learner.alpha=0.05;0.08`` sweeps every layer
+    together, 0.05 then 0.08; ``learner.alpha=0.08,0;0,0.08`` sweeps per-layer tuples), or
+    brackets its tuples (``learner.alpha=[0.08,0],[0,0.08]``). ``learner.alpha=0.05,0.08``
+    could mean either, so it is refused with that hint. The whole list may be bracketed too
     (``task.flip_every=[1,2]``).
     """
     name, eq, rest = text.partition("=")
@@ -329,6 +331,16 @@ def parse_sweep(cfg, text: str) -> tuple[str, list]:
     if name not in SWEEPABLE:
         raise ConfigError(
             name, rest, f"not sweepable (static shape); sweepable: {', '.join(sorted(SWEEPABLE))}"
+        )
+    per_layer = name.startswith("learner.") and isinstance(get_field(cfg, name), tuple)
+    if per_layer and "," in rest and ";" not in rest and "[" not in rest:
+        one = ";".join(p.strip() for p in rest.split(","))
+        raise ConfigError(
+            name,
+            rest,
+            f"ambiguous for a per-layer field: separate sweep values with ';' and layers with "
+            f"',' (quote it): '{name}={one}' sweeps every layer together, "
+            f"--set {name}={rest} sets one value per layer",
         )
     items = _sweep_items(name, rest, isinstance(get_field(cfg, name), tuple))
     if not items or any(not p.strip() for p in items):

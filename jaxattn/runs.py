@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from jaxattn import config as C
 from jaxattn import learners as L
 from jaxattn.tasks.capture import CaptureParams, CaptureTask
-from jaxattn.train import TrainResult, stack_learners, train
+from jaxattn.train import TrainResult, train
 
 
 def capture_task(tc: C.CaptureConfig, n_layers: int = 2) -> CaptureTask:
@@ -78,7 +78,7 @@ def build_configs(cfg: C.CaptureExperiment, cfgs: Sequence[C.CaptureExperiment])
     tparams = jax.tree.map(lambda *xs: jnp.stack(xs), *tps)
     lps = [learner_params(c.learner, layers.n_layers) for c in cfgs]
     names = tuple(lps[0])
-    lparams = jax.tree.map(lambda *xs: jnp.stack(xs), *[stack_learners(p) for p in lps])
+    lparams = jax.tree.map(lambda *xs: jnp.stack(xs), *[L.stack_learners(p) for p in lps])
     return task, layers, tparams, lparams, names
 
 

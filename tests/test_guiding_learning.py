@@ -92,6 +92,7 @@ def test_tiny_run_one_compile_valid_metrics(tmp_path):
     names = ["sarsa1", "sarsa2", "proposed", "random"]
     assert list(saved) == [
         "task", "config", "sets", "trials", "success_rate", "success_std", "final_success",
+        "final_success_se",
         "timing", "versions",
     ]  # fmt: skip
     assert saved["task"] == "guiding" and saved["trials"] == 20 and saved["sets"] == 2

@@ -84,7 +84,7 @@ def test_bad_commands(tmp_path, capsys):
     assert main(["reproduce", "nope"]) == 2
     assert "invalid choice: 'nope'" in capsys.readouterr().err
     assert main(["reproduce", "capture", "--resume", str(tmp_path / "none")]) == 2
-    assert "nothing to resume" in capsys.readouterr().err
+    assert "none: no such folder; --resume takes the --out folder" in capsys.readouterr().err
     assert main(["reproduce", "capture", "--resume", str(tmp_path), "--force"]) == 2
     assert "--resume and --force exclude each other" in capsys.readouterr().err
 
