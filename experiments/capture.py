@@ -23,6 +23,20 @@ from jaxattn.runs import build_capture, sweep_configs, train_capture
 MOVING_AVERAGE = 2000  # trials, the window of success_std (paper Fig. 3 left)
 
 
+def fig3(success, names, path: Path, cfg: C.CaptureExperiment, with_n: bool = False) -> Path:
+    """``fig3.png`` of one config (the notebook draws its curves with this too); ``with_n``:
+    the title names the flip period too (a sweep's folders)."""
+    from jaxattn import plots
+
+    return plots.success_curves(
+        success,
+        names,
+        path,
+        title=f"σ² = {cfg.task.sigma2:g}" + (f", n = {cfg.task.flip_every}" if with_n else ""),
+        labels=plots.learner_labels(cfg.learner.layers),
+    )
+
+
 def sweep_folder(out: Path, sweep, w: int) -> Path:
     return out / f"{sweep[0]}={format_value(sweep[1][w])}" if sweep else out
 
@@ -116,6 +130,7 @@ def _write(cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers,
     success = common.join_success(state, result.success)
     written, by_value = {}, {}
     finals = {name: [] for name in result.run_names}
+    errors = {name: [] for name in result.run_names}
     for w, c in enumerate(cfgs):
         folder = sweep_folder(out, sweep, w)
         folder.mkdir(parents=True, exist_ok=True)
@@ -124,13 +139,7 @@ def _write(cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers,
             MOVING_AVERAGE, start, backend_requested=cfg.run.backend, **spent,
         )  # fmt: skip
         write_json(folder / "metrics.json", metrics)
-        plots.success_curves(
-            success[w],
-            result.run_names,
-            folder / "fig3.png",
-            title=f"σ² = {c.task.sigma2:g}" + (f", n = {c.task.flip_every}" if sweep else ""),
-            labels=plots.learner_labels(layers.n_layers),
-        )
+        fig3(success[w], result.run_names, folder / "fig3.png", c, with_n=bool(sweep))
         snapshots = {}
         for trial in sorted(snapshot_trials):
             if trial in result.snapshots:  # taken in this call: already in memory
@@ -143,11 +152,13 @@ def _write(cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers,
         qtables.write_outputs(folder, snapshots, names, c, layers)
         for name in result.run_names:
             finals[name].append(metrics["final_success"][name])
+            errors[name].append(metrics["final_success_se"][name])
         written[str(folder)] = metrics
         by_value[format_value(sweep[1][w]) if sweep else ""] = metrics
     if sweep:
         plots.sweep_summary(
-            sweep[0], [format_value(v) for v in sweep[1]], finals, out / "sweep.png"
-        )
+            sweep[0], [format_value(v) for v in sweep[1]], finals, out / "sweep.png", se=errors,
+            title=f"capture task: final success, mean ± SE over {cfg.run.sets} sets",
+        )  # fmt: skip
     common.write_summary(out, "capture", sweep[0] if sweep else None, common.summary_rows(by_value))
     return written

@@ -221,6 +221,8 @@ class Explored(NamedTuple):
     cfg: Any
     layers: Any
     metrics: dict | None
+    success: Any = None  # bool [sets, runs, trials] when trained here (fig3.png's input)
+    folder: Path | None = None  # the output folder it was loaded from
 
 
 def _layers(cfg):
@@ -255,7 +257,7 @@ def load_outputs(path) -> Explored:
     metrics = None
     if (root / "metrics.json").is_file():
         metrics = json.loads((root / "metrics.json").read_text())
-    return Explored(snaps.snapshots, snaps.names, cfg, _layers(cfg), metrics)
+    return Explored(snaps.snapshots, snaps.names, cfg, _layers(cfg), metrics, folder=root)
 
 
 def train_small(
@@ -288,4 +290,29 @@ def train_small(
         "trials": trials,
         **A.success_metrics(result.success[0], result.run_names),
     }
-    return Explored(A.snapshots_at(result.snapshots, 0), names, cfg, _layers(cfg), metrics)
+    return Explored(
+        A.snapshots_at(result.snapshots, 0), names, cfg, _layers(cfg), metrics, result.success[0]
+    )
+
+
+def learning_curves(run: Explored, path) -> Path | None:
+    """The learning curves of ``run`` as ``fig3.png`` shows them: drawn as the experiment draws
+    them when trained here, that folder's own ``fig3.png`` when loaded, else from
+    ``metrics.json`` alone (same layout, a band only where it records one); ``None`` without
+    metrics."""
+    import shutil
+
+    from experiments.capture import fig3
+    from jaxattn import plots
+
+    path = Path(path)
+    if run.success is not None:
+        return fig3(run.success, run.metrics and list(run.metrics["final_success"]), path, run.cfg)
+    if run.folder is not None and (run.folder / "fig3.png").is_file():
+        shutil.copyfile(run.folder / "fig3.png", path)
+        return path
+    if run.metrics is None:
+        return None
+    return plots.success_curves_from_metrics(
+        run.metrics, path, title=f"σ² = {run.cfg.task.sigma2:g}"
+    )

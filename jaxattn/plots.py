@@ -53,6 +53,56 @@ def _save(fig, path) -> Path:
     return path
 
 
+def _curve_title(w: int, n: int, xlabel: str, spread: str) -> str:
+    """A panel's title; one of a run shorter than the window says so: its curve is the running
+    mean from the first trial (the moving average's expanding start)."""
+    if n < w:
+        return (
+            f"{w}-{xlabel} moving average{spread}\nthe run ({n} {xlabel}s) is shorter than the "
+            "window: running mean"
+        )
+    return f"{w}-{xlabel} moving average{spread}"
+
+
+def _curve_legend(fig, axes) -> None:
+    """One legend for the figure, below the panels, off the curves."""
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(
+        handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=min(len(labels), 3),
+        fontsize=9, frameon=False,
+    )  # fmt: skip
+
+
+def _curve_panels(curves, n, windows, path, title, xlabel, dotted, labels) -> Path:
+    """Shared drawing of Fig. 3 / Fig. 8: ``curves(w) -> [(name, mean, std or None)]`` per
+    moving-average window ``w``."""
+    fig, axes = plt.subplots(
+        1, len(windows), figsize=(6 * len(windows), 4.2), squeeze=False, layout="constrained"
+    )
+    x = np.arange(1, n + 1)
+    for ax, w in zip(axes[0], windows, strict=True):
+        top, banded = 0.0, False
+        for name, m, s in curves(w):
+            style = ":" if name in dotted else "-"
+            color = COLORS.get(name)
+            ax.plot(x, m, style, color=color, lw=1.6, label=(labels or LABELS).get(name, name))
+            if s is not None and name not in dotted:
+                ax.fill_between(x, m - s, m + s, color=color, alpha=0.15, lw=0)
+                banded = True
+            top = max(top, float(np.max(m)))
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(f"success rate ({w}-{xlabel} moving average)")
+        ax.set_xlim(1, n)
+        ax.set_ylim(0, min(1.0, max(0.05, 1.1 * top + 0.05)))
+        ax.grid(alpha=0.3)
+        spread = ", mean ± std over sets" if banded else ", mean over sets"
+        ax.set_title(_curve_title(w, n, xlabel, spread), fontsize=11)
+    if title:
+        fig.suptitle(title)
+    _curve_legend(fig, axes)
+    return _save(fig, path)
+
+
 def success_curves(
     success: np.ndarray,
     names,
@@ -64,47 +114,60 @@ def success_curves(
     labels: dict[str, str] | None = None,
 ) -> Path:
     """The paper's Fig. 3 (and Fig. 8): one panel per moving-average window, mean ± std across
-    sets; references dotted. ``success``: [sets, runs, trials] (0/1)."""
+    sets; references dotted; the legend below the panels. A run shorter than a window draws
+    the run-long average and its panel's title says so. ``success``: [sets, runs, trials]."""
     success = np.asarray(success, np.float64)
     n = success.shape[-1]
-    fig, axes = plt.subplots(1, len(windows), figsize=(6 * len(windows), 4.2), squeeze=False)
-    x = np.arange(1, n + 1)
-    for ax, w in zip(axes[0], windows, strict=True):
-        w = min(w, n)
-        ma = moving_average(success, w)  # [sets, runs, T]
-        for i, name in enumerate(names):
-            m, s = ma[:, i].mean(0), ma[:, i].std(0)
-            style = ":" if name in dotted else "-"
-            color = COLORS.get(name)
-            label = (labels or LABELS).get(name, name)
-            ax.plot(x, m, style, color=color, lw=1.6, label=label)
-            if name not in dotted:
-                ax.fill_between(x, m - s, m + s, color=color, alpha=0.15, lw=0)
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel(f"success rate ({w}-{xlabel} moving average)")
-        ax.set_xlim(1, n)
-        ax.set_ylim(0, min(1.0, max(0.05, 1.1 * float(ma.mean(0).max()) + 0.05)))
-        ax.grid(alpha=0.3)
-        ax.set_title(f"{w}-{xlabel} moving average, mean ± std over sets")
-    if title:
-        fig.suptitle(title)
-    axes[0][0].legend(loc="lower right", fontsize=8)
-    return _save(fig, path)
+
+    def curves(w):
+        ma = moving_average(success, w)  # [sets, runs, T]; expanding for its first w - 1
+        return [(name, ma[:, i].mean(0), ma[:, i].std(0)) for i, name in enumerate(names)]
+
+    return _curve_panels(curves, n, windows, path, title, xlabel, dotted, labels)
 
 
-def sweep_summary(field: str, values, final: dict[str, list[float]], path) -> Path:
-    """Final success of each learner / reference against the sweep values."""
-    fig, ax = plt.subplots(figsize=(6, 4.2))
+# The quantity each sweepable field is, for axis labels (SPEC symbols and units).
+QUANTITIES = {
+    "task.sigma2": "σ² [m²], variance of the agent's step",
+    "task.u0": "u₀ [m], the agent's drift",
+    "task.robot_radius": "R [m], robot radius",
+    "task.move": "Δ [m], robot step",
+    "task.flip_every": "n, steps between flips of u",
+    "task.random_start_sign": "random sign of u at the start",
+    "learner.alpha": "α per layer (learning rate)",
+    "learner.lam": "λ per layer (weight)",
+    "learner.bias": "b (optimistic bias)",
+    "learner.epsilon": "ε (exploration rate)",
+    "learner.gamma": "γ (discount)",
+}
+
+
+def sweep_summary(
+    field: str,
+    values,
+    final: dict[str, list[float]],
+    path,
+    se: dict[str, list[float | None]] | None = None,
+    title: str = "",
+) -> Path:
+    """Final success of each learner / reference against the sweep values, ± the standard
+    error across sets (``se``, same layout as ``final``) as error bars."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.4), layout="constrained")
     labels = [str(v) for v in values]
     n = len(final)
     width = 0.8 / max(n, 1)
     for i, (name, ys) in enumerate(final.items()):
         xs = np.arange(len(values)) + (i - (n - 1) / 2) * width
-        ax.bar(xs, ys, width, color=COLORS.get(name), label=LABELS.get(name, name))
+        err = None
+        if se is not None:
+            err = [np.nan if e is None else e for e in se[name]]
+        ax.bar(xs, ys, width, yerr=err, capsize=3, color=COLORS.get(name),
+               label=LABELS.get(name, name), error_kw={"lw": 1.2, "ecolor": "0.55"})  # fmt: skip
     ax.set_xticks(np.arange(len(values)), labels)
-    ax.set_xlabel(field)
+    ax.set_xlabel(QUANTITIES.get(field, field))
     ax.set_ylabel("final success (last 10 % of trials)")
-    ax.legend(fontsize=8)
+    ax.set_title(title or f"final success against {field}, mean ± SE over sets", fontsize=11)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=3, frameon=False)
     ax.grid(alpha=0.3, axis="y")
     return _save(fig, path)
 
@@ -246,13 +309,14 @@ def policy_maps(
     ticks: dict | None = None,
     vmin: float = -1.0,
     vmax: float = 1.0,
+    over: str = "mean over sets",
 ) -> Path:
     """Greedy choice maps: one row per ``(label, images [n_extra, Δy, Δx])``, one column per
     cell of the mesh's dimensions after (Δx, Δy) (e.g. each ẏ cell); ``mesh`` the deepest mesh.
 
     ``images`` is ``analysis.policy_map(...).mean``; ``ticks`` names colour-bar values (default
     -1: left, 0: stay, +1: right): purple left, white stay, green right; dark grey: no set
-    touched the cell.
+    touched the cell. ``over`` says what the colour bar's value is of (``"set 0"`` for one set).
     """
     ticks = {-1.0: "left", 0.0: "stay", 1.0: "right"} if ticks is None else ticks
     cols = extra_labels(mesh)
@@ -282,7 +346,7 @@ def policy_maps(
     bar = fig.colorbar(im, ax=axes.ravel().tolist(), location="right", shrink=0.6)
     bar.set_ticks(list(ticks))
     bar.set_ticklabels(list(ticks.values()))
-    bar.set_label(f"{value_label} (mean over sets; dark grey: untouched)")
+    bar.set_label(f"{value_label} ({over}; dark grey: untouched)")
     if title:
         fig.suptitle(title)
     return _save(fig, path)
@@ -303,7 +367,7 @@ def q_slices(tables, meshes, path, action_names=("left", "stay", "right"), title
         imgs = imgs.reshape((imgs.shape[0], -1) + imgs.shape[-2:])
         scale = float(np.nanmax(np.abs(imgs))) or 1.0
         for e, lab in enumerate(extra_labels(m)):
-            rows.append((f"Q{k + 1}" + (f"\n{lab}" if lab else ""), imgs[:, e], m, scale))
+            rows.append((f"Q{k + 1}", lab, imgs[:, e], m, scale))
     n_a = len(action_names)
     fig, axes = plt.subplots(
         len(rows),
@@ -312,15 +376,24 @@ def q_slices(tables, meshes, path, action_names=("left", "stay", "right"), title
         squeeze=False,
         layout="constrained",
     )
-    for r, (label, imgs, m, scale) in enumerate(rows):
+    names = m.names or ("x0", "x1")
+    x_label = f"{SYMBOLS.get(names[0], names[0])} [{UNITS.get(names[0], '')}]"
+    y_label = f"{SYMBOLS.get(names[1], names[1])} [{UNITS.get(names[1], '')}]"
+    for r, (table, extra, imgs, m, scale) in enumerate(rows):
         for a in range(n_a):
             ax = axes[r][a]
             im = _image(ax, imgs[a], m, "RdBu_r", -scale, scale)
             if r == 0:
                 ax.set_title(action_names[a], fontsize=10)
-            ax.set_ylabel(label if a == 0 else "", fontsize=8)
+            if a == 0:
+                head = f"{table}, {extra}" if extra else table
+                ax.set_ylabel(f"{head}\n{y_label}", fontsize=8)
+            if r == len(rows) - 1:
+                ax.set_xlabel(x_label, fontsize=8)
             ax.tick_params(labelsize=7)
-        fig.colorbar(im, ax=list(axes[r]), shrink=0.9)
+        bar = fig.colorbar(im, ax=list(axes[r]), shrink=0.9)
+        bar.set_label(f"{table}(s, a)", fontsize=8)
+        bar.ax.tick_params(labelsize=7)
     if title:
         fig.suptitle(title)
     return _save(fig, path)
@@ -333,31 +406,24 @@ def success_curves_from_metrics(
     std_window: int = 2000,
     title: str = "",
     dotted=("reference1", "reference2", "random"),
+    xlabel: str = "trial",
 ) -> Path:
-    """Fig. 3 from ``metrics.json`` alone: moving averages of the mean-over-sets success rate
-    (the mean of the sets' moving averages), with the ± std band where ``metrics`` records it
-    (``success_std``, of the ``std_window``-trial moving average)."""
+    """Fig. 3 from ``metrics.json`` alone, drawn as :func:`success_curves` draws it: moving
+    averages of the mean-over-sets success rate (the mean of the sets' moving averages), with
+    the ± std band where ``metrics`` records it (``success_std``, of the ``std_window``-trial
+    moving average; the other panels have no band)."""
     rates = {k: np.asarray(v, np.float64) for k, v in metrics["success_rate"].items()}
     stds = {k: np.asarray(v, np.float64) for k, v in metrics.get("success_std", {}).items()}
     n = len(next(iter(rates.values())))
-    fig, axes = plt.subplots(1, len(windows), figsize=(6 * len(windows), 4.2), squeeze=False)
-    x = np.arange(1, n + 1)
-    for ax, w in zip(axes[0], windows, strict=True):
-        for name, rate in rates.items():
-            m = moving_average(rate, min(w, n))
-            style = ":" if name in dotted else "-"
-            color = COLORS.get(name)
-            ax.plot(x, m, style, color=color, lw=1.6, label=LABELS.get(name, name))
-            if w == std_window and name in stds and name not in dotted:
-                ax.fill_between(x, m - stds[name], m + stds[name], color=color, alpha=0.15, lw=0)
-        band = " ± std" if w == std_window and stds else ""
-        ax.set_xlabel("trial")
-        ax.set_ylabel(f"success rate, mean over sets{band}")
-        ax.set_xlim(1, n)
-        ax.grid(alpha=0.3)
-        ax.set_title(f"{title}  {w}-trial moving average".strip())
-    axes[0][0].legend(loc="lower right", fontsize=8)
-    return _save(fig, path)
+
+    def curves(w):
+        band = w == std_window or (n < w and n < std_window)  # same clipped window
+        return [
+            (name, moving_average(rate, w), stds.get(name) if band else None)
+            for name, rate in rates.items()
+        ]
+
+    return _curve_panels(curves, n, windows, path, title, xlabel, dotted, None)
 
 
 # -- the depth phase diagram (jaxattn reproduce depth) ----------------------------------------

@@ -3,6 +3,7 @@ and loading a `reproduce capture` folder), and writes the same numbers the exper
 
 import json
 import sys
+import tempfile
 from pathlib import Path
 
 import nbformat
@@ -29,8 +30,8 @@ def _kernel_manager(tmp_path):
     return KernelManager(kernel_name="python3", kernel_spec_manager=ksm)
 
 
-def _execute(tmp_path, **params):
-    """Run the notebook with ``params`` injected after its parameters cell; return it."""
+def _execute(tmp_path, cwd=ROOT, **params):
+    """Run the notebook in ``cwd`` with ``params`` injected after its parameters cell."""
     from nbclient import NotebookClient
 
     nb = nbformat.read(NOTEBOOK, as_version=4)
@@ -43,7 +44,7 @@ def _execute(tmp_path, **params):
         nb,
         km=_kernel_manager(tmp_path),
         timeout=240,
-        resources={"metadata": {"path": str(ROOT)}},
+        resources={"metadata": {"path": str(cwd)}},
     )
     client.execute()  # raises CellExecutionError if any cell errors
     return nb
@@ -79,12 +80,15 @@ def test_notebook_trains_and_loads_with_the_experiments_numbers(tmp_path):
     want3 = json.loads((folder3 / "dominance.json").read_text())
     assert "d2_mean" in want3["snapshots"][-1]
 
+    temp = set(Path(tempfile.gettempdir()).glob("explore_qtables_*"))
     for mode, params in {
-        "train": dict(TINY, CHECKPOINT=None),
-        "load": {"CHECKPOINT": str(folder), "DEPTH_CHECKPOINT": str(folder3)},
+        "train": dict(TINY, CHECKPOINT=None, OUT=str(tmp_path / "out_train")),
+        "load": {"CHECKPOINT": str(folder), "DEPTH_CHECKPOINT": str(folder3)},  # OUT: default
     }.items():
-        out = tmp_path / f"out_{mode}"
-        nb = _execute(tmp_path / mode, OUT=str(out), COMPARE_SETS=2, **params)
+        cwd = tmp_path / f"cwd_{mode}"
+        cwd.mkdir()
+        nb = _execute(tmp_path / mode, cwd=cwd, COMPARE_SETS=2, **params)
+        out = Path(params.get("OUT", cwd / "results" / "explore_qtables"))
         # curves, Q slices, one set's policy, Fig. 4, all policies, single-set maps; Q3 slices
         # and the three-layer Fig. 4
         assert _images(nb) == 8, mode
@@ -94,3 +98,6 @@ def test_notebook_trains_and_loads_with_the_experiments_numbers(tmp_path):
         assert got3 == want3, mode
         for name in ("fig4.png", "policy.png", "curves.png", "q_slices.png", "fig4_sets.png"):
             assert (out / name).read_bytes()[:4] == b"\x89PNG", (mode, name)
+        # the learning curves are fig3.png's, pixel for pixel, trained here or loaded
+        assert (out / "curves.png").read_bytes() == (folder / "fig3.png").read_bytes(), mode
+    assert set(Path(tempfile.gettempdir()).glob("explore_qtables_*")) == temp  # nothing in /tmp
