@@ -27,7 +27,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.colors import ListedColormap, Normalize  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 from jaxattn.tasks import guiding  # noqa: E402
 from jaxattn.tasks.guiding import guided  # noqa: E402
@@ -80,30 +82,40 @@ def force_field_figure(params: guiding.GuidingParams, path: Path) -> Path:
     offset = jnp.array([0.0, -0.25])  # guiding robot 0.25 m below: "approaching from below"
     far = jax.vmap(lambda p: guided.force_field(p, p + offset, jnp.bool_(False), gp))(points)
     near = jax.vmap(lambda p: guided.force_field(p, p + offset, jnp.bool_(True), gp))(points)
-    fig, axes = plt.subplots(1, 2, figsize=(12, 6))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 6.4), layout="constrained")
     titles = (
         f"guiding robot farther than {gp.near_radius} m: flow to the centre",
-        f"guiding robot within {gp.near_radius} m, below: flee flow",
+        f"guiding robot within {gp.near_radius} m (here 0.25 m below): flee flow",
     )
-    for ax, field, title in zip(axes, (far, near), titles, strict=True):
+    # One dark-to-green scale for both panels (no pale yellow on white): arrow colour and
+    # length are the guided robot's commanded speed |F|.
+    cmap = ListedColormap(plt.get_cmap("viridis")(np.linspace(0.0, 0.62, 256)))
+    speeds = [np.linalg.norm(np.asarray(f), axis=1) for f in (far, near)]
+    norm = Normalize(0.0, max(float(s.max()) for s in speeds))
+    quiver = None
+    for ax, field, speed, title in zip(axes, (far, near), speeds, titles, strict=True):
         _draw_arena(ax, params)
         f = np.asarray(field)
-        speed = np.linalg.norm(f, axis=1)
-        ax.quiver(px.ravel(), py.ravel(), f[:, 0], f[:, 1], speed, cmap="viridis",
-                  scale=2.5, width=0.004)  # fmt: skip
+        quiver = ax.quiver(px.ravel(), py.ravel(), f[:, 0], f[:, 1], speed, cmap=cmap,
+                           norm=norm, scale=2.0, width=0.004)  # fmt: skip
         ax.set_title(title, fontsize=10)
     for x, y in ((-0.4, -0.3), (0.4, -0.3)):  # the same relative position in two places
-        axes[1].plot([x, x], [y, y - 0.25], "r:", lw=1)
-        axes[1].plot(x, y - 0.25, "rs", ms=6)
-    axes[1].text(0.0, -0.72, "red squares: guiding robot 0.25 m below (two examples)",
-                 ha="center", fontsize=8, color="r")  # fmt: skip
+        axes[1].plot([x, x], [y, y - 0.25], "r:", lw=1.2)
+        axes[1].plot(
+            x, y - 0.25, "rs", ms=7, label="guiding robot (two examples)" if x < 0 else None
+        )
+        axes[1].plot(x, y, "o", mfc="none", mec="r", ms=9,
+                     label="guided robot there" if x < 0 else None)  # fmt: skip
+    axes[1].legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=2, fontsize=8,
+                   frameon=False)  # fmt: skip
+    bar = fig.colorbar(quiver, ax=list(axes), location="right", shrink=0.75)
+    bar.set_label("guided robot's commanded speed |F| [m/s] (arrow colour and length)")
     fig.suptitle(
         "Guided robot's force field, F = v_home (c-p)/max(|c-p|, ρ) far; "
         f"v_flee R(φ(p)) (p-q)/|p-q| near, φ = {gp.flee_max_angle:.2f}·clip(x/{gp.flee_angle_scale}, ±1)",  # noqa: E501
         fontsize=10,
     )
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 
@@ -124,9 +136,12 @@ def scripted_action(state: guiding.GuidingState, params: guiding.GuidingParams) 
     return 1  # toward the target
 
 
-def run_episode(params, key, policy, max_primitives: int) -> dict:
-    """One episode with the per-tick trace; ``policy(state, key) -> int``."""
-    step = jax.jit(lambda k, s, a: guiding.step_with_trace(k, s, a, params))
+def run_episode(params, key, policy, max_primitives: int, step=None, on_primitive=None) -> dict:
+    """One episode with the per-tick trace; ``policy(state, key) -> int``. ``step``: a jitted
+    ``(key, state, action) -> step_with_trace(...)`` to share between episodes;
+    ``on_primitive()`` is called after each primitive (progress)."""
+    if step is None:
+        step = jax.jit(lambda k, s, a: guiding.step_with_trace(k, s, a, params))
     k_reset, key = jax.random.split(key)
     state = guiding.reset(k_reset, params)
     qpos, obs = [np.asarray(state.data.qpos)], [np.asarray(guiding.observe(state, params))]
@@ -145,6 +160,8 @@ def run_episode(params, key, policy, max_primitives: int) -> dict:
         actions.append((t0, a))
         rewards.append((float(state.time), float(reward)))
         success = bool(info["success"])
+        if on_primitive is not None:
+            on_primitive()
         if bool(done):
             break
     return {
@@ -158,7 +175,8 @@ def run_episode(params, key, policy, max_primitives: int) -> dict:
 
 
 def episode_figure(params, episodes: dict, path: Path) -> Path:
-    fig, axes = plt.subplots(1, len(episodes), figsize=(6 * len(episodes), 6))
+    fig, axes = plt.subplots(1, len(episodes), figsize=(6 * len(episodes), 6.4),
+                             layout="constrained")  # fmt: skip
     for ax, (name, ep) in zip(np.atleast_1d(axes), episodes.items(), strict=True):
         _draw_arena(ax, params)
         q = ep["qpos"]
@@ -173,8 +191,7 @@ def episode_figure(params, episodes: dict, path: Path) -> Path:
                      f"return {ret:.1f}, {outcome}", fontsize=10)  # fmt: skip
         ax.legend(loc="lower left", fontsize=8)
     fig.suptitle("Top-down trajectories (faint hull: start, solid: end; arrow = heading)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 
@@ -205,31 +222,56 @@ def camera_figure(params, ep: dict, path: Path) -> Path:
     ax.set_ylabel("primitive,\nreward", rotation=0, ha="right", fontsize=8)
     ax.set_xlabel("simulated time [s]")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 
 
-def main(out_dir: Path, seed: int = 0) -> list[Path]:
+PRIMITIVES = {"random primitives": 40, "scripted guiding": 80}  # at most, per episode
+
+
+def main(out_dir: Path, seed: int = 0, progress: bool = False) -> list[Path]:
+    """Write the three pictures into ``out_dir``; ``progress``: a bar on stderr through the
+    compiling (most of the first step), the two episodes and the figures."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     params = guiding.GuidingParams()
     key_random, key_good = jax.random.split(jax.random.PRNGKey(seed))
+    step = jax.jit(lambda k, s, a: guiding.step_with_trace(k, s, a, params))
 
     def random_policy(state, key):
         return int(jax.random.randint(key, (), 0, guiding.N_ACTIONS))
 
-    episodes = {
-        "random primitives": run_episode(params, key_random, random_policy, max_primitives=40),
-        "scripted guiding": run_episode(
-            params, key_good, lambda s, k: scripted_action(s, params), max_primitives=80
-        ),
+    policies = {
+        "random primitives": random_policy,
+        "scripted guiding": lambda s, k: scripted_action(s, params),
     }
-    return [
-        force_field_figure(params, out_dir / "force_field.png"),
-        episode_figure(params, episodes, out_dir / "episode.png"),
-        camera_figure(params, episodes["scripted guiding"], out_dir / "camera.png"),
-    ]
+    keys = {"random primitives": key_random, "scripted guiding": key_good}
+    total = sum(PRIMITIVES.values()) + 3
+    episodes, done = {}, 0
+    with tqdm(total=total, desc="show guiding", unit="step", disable=not progress) as bar:
+        bar.set_postfix_str("compiling the arena step (about a minute on a CPU)")
+        for name, policy in policies.items():
+
+            def tick(name=name):
+                bar.set_postfix_str(name)
+                bar.update()
+
+            episodes[name] = run_episode(
+                params, keys[name], policy, PRIMITIVES[name], step=step, on_primitive=tick
+            )
+            done += PRIMITIVES[name]
+            bar.update(done - bar.n)  # an episode that ended early skips its remaining steps
+        paths = []
+        for name, draw in (
+            ("force_field.png", lambda p: force_field_figure(params, p)),
+            ("episode.png", lambda p: episode_figure(params, episodes, p)),
+            ("camera.png", lambda p: camera_figure(params, episodes["scripted guiding"], p)),
+        ):
+            bar.set_postfix_str(name)
+            paths.append(draw(out_dir / name))
+            bar.update()
+    return paths
 
 
 if __name__ == "__main__":
