@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import jaxattn
 from jaxattn import chunk_pallas
 from jaxattn import config as C
 from jaxattn.draws import set_keys
@@ -36,7 +37,7 @@ from jaxattn.tasks.capture import CaptureTask
 from jaxattn.train import chunk_runner, sharded_chunk_fn
 
 LEARNERS = ("sarsa1", "sarsa2", "proposed")
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(jaxattn.__file__).resolve().parents[1]  # holds jaxattn: a checkout or site-packages
 
 
 @dataclass(frozen=True)
@@ -289,7 +290,7 @@ def whole_command(sets: int = 100, trials: int = 20_000, timeout_s: float = 900)
         if out.returncode != 0:
             return {"sets": sets, "trials": trials, "error": out.stderr.strip()[-2000:]}
         timing = json.loads(Path(f"{tmp}/capture/metrics.json").read_text())["timing"]
-    modules = "jaxattn.cli, experiments.capture, experiments.qtables, jaxattn.plots"
+    modules = "jaxattn.cli, jaxattn.experiments.capture, jaxattn.experiments.qtables, jaxattn.plots"
     imp = [sys.executable, "-c", f"import jax; jax.devices(); import {modules}"]
     t0 = time.perf_counter()
     subprocess.run(imp, cwd=ROOT, env=env, capture_output=True, check=False, timeout=timeout_s)
@@ -318,7 +319,7 @@ def _peak_rss_bytes() -> int:
 
 def _fig3_child(sets: int, trials: int, backend: str = "auto") -> dict:
     """Runs inside the subprocess: time ``train_capture`` at ``sets`` x ``trials``."""
-    from experiments.common import versions
+    from jaxattn.experiments.common import versions
 
     rss0 = _peak_rss_bytes()
     cfg = C.CaptureExperiment(run=C.RunConfig(sets=sets, trials=trials, backend=backend))
@@ -357,7 +358,8 @@ def fig3_paper_scale(
 ) -> dict:
     """Wall time of ``train_capture`` at ``sets`` x ``trials``, compile included, in a fresh
     process (same environment, so the same XLA device count); plus its peak memory."""
-    cmd = [sys.executable, "-m", "benchmarks.capture", "--fig3", str(sets), str(trials), backend]
+    cmd = [sys.executable, "-m", "jaxattn.benchmarks.capture", "--fig3", str(sets), str(trials)]
+    cmd.append(backend)
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
     t0 = time.perf_counter()

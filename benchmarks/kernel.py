@@ -26,9 +26,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from benchmarks.capture import throughput
 from jaxattn import config as C
 from jaxattn.runs import train_capture
+
+from .capture import throughput
 
 
 def same_numbers(sets: int, trials: int, chunk: int = 1000, seed: int = 0) -> dict:

@@ -37,7 +37,9 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+import jaxattn
+
+ROOT = Path(jaxattn.__file__).resolve().parents[1]  # holds jaxattn: a checkout or site-packages
 SCHEMA = 1
 CPU_RUNS = (1, 30, 300, 3_000, 30_000)
 GPU_RUNS = CPU_RUNS + (300_000, 1_000_000)
@@ -246,12 +248,12 @@ def _scaling_line(r: dict) -> str:
 
 
 def _arena(worlds, quick: bool, timeout: float) -> dict:
-    if not (ROOT / "benchmarks" / "arena.py").exists():
+    if not Path(__file__).with_name("arena.py").exists():
         return {"skipped": "benchmarks/arena.py does not exist yet"}
     if not worlds:
         return {"skipped": "no worlds asked for"}
     code = (
-        "import json, sys; from benchmarks import arena; "
+        "import json, sys; from jaxattn.benchmarks import arena; "
         f"r = arena.run(worlds={tuple(worlds)!r}, quick={quick!r}); "
         "print(json.dumps({str(k): v for k, v in r.items()}))"
     )
@@ -501,10 +503,11 @@ def main(argv: list[str]) -> int:
     import jax
     import numpy as np
 
-    from benchmarks import capture as bc
-    from benchmarks import numpy_baseline as nb
-    from benchmarks import python_baseline as pb
-    from experiments.common import versions, write_json
+    from jaxattn.experiments.common import versions, write_json
+
+    from . import capture as bc
+    from . import numpy_baseline as nb
+    from . import python_baseline as pb
 
     backend = jax.default_backend()
     gpu = backend != "cpu"
@@ -561,7 +564,7 @@ def main(argv: list[str]) -> int:
         scaling += _scaling(jax, bc, runs, devices, s, log, backend=b)
         save()
     if s["same"] and "pallas" in s["backends"]:
-        from benchmarks.kernel import same_numbers
+        from .kernel import same_numbers
 
         sets, trials = s["same"]
         log(f"same numbers: xla and pallas, {sets} sets x {trials} trials, one seed")

@@ -13,12 +13,13 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from experiments import common
-from experiments.common import format_value, versions, write_json
 from jaxattn import checkpoint as ckpt
 from jaxattn import config as C
 from jaxattn import distributed
 from jaxattn.runs import build_capture, sweep_configs, train_capture
+
+from . import common
+from .common import format_value, versions, write_json
 
 MOVING_AVERAGE = 2000  # trials, the window of success_std (paper Fig. 3 left)
 
@@ -123,8 +124,9 @@ def run(
 
 
 def _write(cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers, spent) -> dict:
-    from experiments import qtables
     from jaxattn import plots
+
+    from . import qtables
 
     start = state.trial if state else 0
     success = common.join_success(state, result.success)

@@ -43,11 +43,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from experiments import common
-from experiments.common import versions, write_json
 from jaxattn import config as C
 from jaxattn import distributed
 from jaxattn.analysis import moving_average
+
+from . import common
+from .common import versions, write_json
 
 # The grid (chosen): six sigma^2 from 0.01 to 0.3, roughly evenly spaced in log sigma^2 and
 # holding the paper's 0.15 and the 0.0225 where our reproduction saw depth pay; n = 1 (paper),

@@ -22,13 +22,14 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from experiments import common
-from experiments.common import versions, write_json
 from jaxattn import config as C
 from jaxattn import learners as L
 from jaxattn.analysis import moving_average
 from jaxattn.tasks import classic_control as CC
 from jaxattn.train import stack_learners, train
+
+from . import common
+from .common import versions, write_json
 
 LEARNERS = ("sarsa1", "sarsa2", "proposed")
 PAIRS = (("proposed", "sarsa1"), ("proposed", "sarsa2"), ("sarsa2", "sarsa1"))

@@ -22,8 +22,6 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from experiments import common
-from experiments.common import versions, write_json
 from jaxattn import checkpoint as ckpt
 from jaxattn import config as C
 from jaxattn import distributed
@@ -38,6 +36,9 @@ from jaxattn.tasks.guiding_task import (
     table2_mesh,
 )
 from jaxattn.train import train
+
+from . import common
+from .common import versions, write_json
 
 MOVING_AVERAGE = 10  # episodes, the window of success_std and of Fig. 8's left panel
 LABELS = {

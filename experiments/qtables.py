@@ -33,9 +33,10 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from experiments.common import write_json
 from jaxattn import analysis as A
 from jaxattn.tasks.capture import LEFT, RIGHT, STAY
+
+from .common import write_json
 
 DOMINANT = "proposed"  # the learner whose D1 is mapped (the only one with two active layers)
 
@@ -302,8 +303,9 @@ def learning_curves(run: Explored, path) -> Path | None:
     metrics."""
     import shutil
 
-    from experiments.capture import fig3
     from jaxattn import plots
+
+    from .capture import fig3
 
     path = Path(path)
     if run.success is not None:

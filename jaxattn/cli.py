@@ -313,8 +313,8 @@ def _capture_config(args, base=None, base_sweep=None):
 def _finish(out: Path) -> None:
     """What every reproduce command prints at its end: the summary table (process 0, which
     wrote it) and the folder."""
-    from experiments import common
     from jaxattn import distributed
+    from jaxattn.experiments import common
 
     summary = common.read_summary(out) if distributed.is_primary() else None
     if summary is not None:
@@ -323,7 +323,7 @@ def _finish(out: Path) -> None:
 
 
 def _complete(err) -> None:
-    from experiments import common
+    from jaxattn.experiments import common
 
     print(err)
     summary = common.read_summary(err.out)
@@ -332,7 +332,7 @@ def _complete(err) -> None:
 
 
 def _reproduce_capture(args) -> int:
-    from experiments import capture, common
+    from jaxattn.experiments import capture, common
 
     out = args.resume or args.out
     if args.resume and args.force:
@@ -364,8 +364,8 @@ def _print_wrote(out, detail: str = "") -> None:
 
 
 def _reproduce_guiding(args) -> int:
-    from experiments import common, guiding
     from jaxattn import config as C
+    from jaxattn.experiments import common, guiding
 
     out = args.resume or args.out
     if args.resume and args.force:
@@ -391,8 +391,8 @@ def _reproduce_guiding(args) -> int:
 
 
 def _depth_config(args):
-    from experiments import depth
     from jaxattn import config as C
+    from jaxattn.experiments import depth
 
     for a in args.sets_:
         name = a.partition("=")[0].strip()
@@ -410,7 +410,7 @@ def _depth_config(args):
 
 
 def _reproduce_depth(args) -> int:
-    from experiments import depth
+    from jaxattn.experiments import depth
 
     rec = depth.run(_depth_config(args), args.out, progress=not args.no_progress, force=args.force)
     t = rec["timing"]
@@ -436,7 +436,7 @@ def _reproduce_generalize(args) -> int:
     if args.episodes is not None:
         cfg = C.set_field(cfg, "run.episodes", args.episodes)
     C.validate_generalize(cfg)
-    from experiments import generalize
+    from jaxattn.experiments import generalize
 
     record = generalize.run(cfg, args.out, progress=not args.no_progress, force=args.force)
     print("\n".join(generalize.summary_lines(record)))
@@ -449,8 +449,8 @@ def _reproduce_all(args) -> int:
     (or restarts one stopped before its first save) and leaves a finished one as it is; a folder
     holding another config's run is refused unless --force."""
     _needs_gymnax()  # before hours of work, not after
-    from experiments import capture, common, depth, generalize, guiding
     from jaxattn import config as C
+    from jaxattn.experiments import capture, common, depth, generalize, guiding
 
     def resuming(out):  # something to continue, else start afresh (nothing finished is lost)
         return not args.force and common.can_resume(out)
@@ -484,7 +484,7 @@ def _reproduce_all(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["bench"]:  # the benchmark runner sets its own flags before jax starts
-        from benchmarks import run as bench_run
+        from jaxattn.benchmarks import run as bench_run
 
         return bench_run.main(argv[1:])
     from jaxattn import distributed
@@ -528,10 +528,10 @@ def _cluster(args):
 def _run(argv: list[str], worker=None) -> int:
     """Parse and run a command; ``worker``: the cluster this process joins first."""
     _use_all_cores()
-    from experiments.common import OutputError
     from jaxattn import distributed
     from jaxattn.checkpoint import CheckpointError
     from jaxattn.config import ConfigError
+    from jaxattn.experiments.common import OutputError
     from jaxattn.train import NonFiniteError
 
     usage = (UsageError, ConfigError, OutputError, distributed.DistributedError)
@@ -551,7 +551,7 @@ def _run(argv: list[str], worker=None) -> int:
         if args.command == "reproduce" and args.experiment == "all":
             return _reproduce_all(args)
         if args.command == "show" and args.what == "guiding":
-            from experiments import show_guiding
+            from jaxattn.experiments import show_guiding
 
             for path in show_guiding.main(args.out, progress=not args.no_progress):
                 print(f"wrote {path}")

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmarks import numpy_baseline as nb
-from benchmarks import python_baseline as pb
-from benchmarks.run import Z_TOLERANCE, agreement
+from jaxattn.benchmarks import numpy_baseline as nb
+from jaxattn.benchmarks import python_baseline as pb
+from jaxattn.benchmarks.run import Z_TOLERANCE, agreement
 from jaxattn.config import CaptureExperiment, set_field
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -37,7 +37,7 @@ def bench_json(tmp_path_factory):
         PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")])),
     )
     cmd = [
-        sys.executable, "-m", "benchmarks.run", "--quick", "--out", str(out),
+        sys.executable, "-m", "jaxattn.benchmarks.run", "--quick", "--out", str(out),
         "--runs", "1,30", "--single-device-runs", "30", "--repeats", "2",
         "--target-steps", "2e4", "--fig3", "6,40", "--agree", "6,40,2",
         "--numpy", "30", "--numpy-trials", "4", "--python-trials", "4", "--arena", "0",
@@ -125,7 +125,7 @@ SETS, TRIALS, PY_SETS = 40, 300, 6
 
 @pytest.fixture(scope="module")
 def jax_runs():
-    from benchmarks.capture import jax_success
+    from jaxattn.benchmarks.capture import jax_success
 
     return jax_success(SETS, TRIALS, seed=3)
 

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import common
 from jaxattn import config as C
 from jaxattn.analysis import success_metrics
 from jaxattn.cli import _parser, main
+from jaxattn.experiments import common
 
 R = ["reproduce", "capture", "--no-progress", "--out"]
 SMALL = ["--sets", "3", "--trials", "300"]

@@ -282,7 +282,7 @@ def test_reproduce_depth_writes_its_files(tmp_path, capsys):
     assert main(argv + ["--out", str(out)]) == 2  # an existing folder is not overwritten
     assert "exists and is not empty" in capsys.readouterr().err
     # `reproduce all` does not train a finished grid of the same config again
-    from experiments import depth
+    from jaxattn.experiments import depth
 
     assert depth.finished(out, depth.default_config(3, 40))
     assert not depth.finished(out, depth.default_config(3, 50))
@@ -290,7 +290,7 @@ def test_reproduce_depth_writes_its_files(tmp_path, capsys):
 
 
 def test_cell_record_by_hand():
-    from experiments.depth import cell_record, trials_to_reach
+    from jaxattn.experiments.depth import cell_record, trials_to_reach
 
     names = ["sarsa1", "sarsa2", "sarsa3", "proposed", "proposed2", "reference1", "reference2"]
     # 2 sets, 10 trials (window 1: the last trial); per-set final successes chosen by hand
@@ -334,7 +334,7 @@ def test_three_layer_dominance_and_policy_by_hand():
     6 ydot_prev refinements and is untouched (all tie) in the other 3, so D2(s2) =
     (3 * |{right}| / |{left, stay, right}| + 3 * 1) / 6 = 2/3; D1 there is untouched (null).
     The policy map, pooled over ydot_prev, moves right (+1) where touched: half the pairs."""
-    from experiments import qtables
+    from jaxattn.experiments import qtables
 
     cfg = _cfg3()
     _, layers, _, _, _ = build_capture(cfg)

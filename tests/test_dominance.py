@@ -234,7 +234,7 @@ def test_policy_map_is_the_mean_greedy_move_over_touched_sets():
 def test_write_outputs_dominance_json(tmp_path):
     """dominance.json holds Δy rows x Δx columns, mean and std over the sets that touched each
     cell, null where none did; fig4.png and policy.png are written beside it."""
-    from experiments import qtables
+    from jaxattn.experiments import qtables
 
     layers = _capture_layers()
     cfg = C.resolve(C.CaptureExperiment(run=C.RunConfig(sets=2, trials=2000)))

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from compiles import count_chunk_compiles
 
-from experiments import generalize
 from jaxattn import cli
+from jaxattn.experiments import generalize
 
 
 def test_summary_numbers_by_hand():

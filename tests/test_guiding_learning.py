@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import guiding
 from jaxattn import config as C
+from jaxattn.experiments import guiding
 from jaxattn.mesh import cell_index, parent_cell
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding_task import GuidingTask, table2_mesh

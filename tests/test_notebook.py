@@ -61,8 +61,8 @@ def _images(nb) -> int:
 
 @pytest.mark.timeout(480)
 def test_notebook_trains_and_loads_with_the_experiments_numbers(tmp_path):
-    from experiments import capture
     from jaxattn import config as C
+    from jaxattn.experiments import capture
 
     cfg = C.CaptureExperiment(
         task=C.CaptureConfig(sigma2=TINY["SIGMA2"]),

@@ -4,7 +4,7 @@ is stubbed (the real command takes a minute or more: it is run by hand, README).
 
 from pathlib import Path
 
-from experiments import show_guiding as S
+from jaxattn.experiments import show_guiding as S
 
 
 def _stub(monkeypatch, calls):
