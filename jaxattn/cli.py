@@ -10,7 +10,9 @@
     jaxattn show guiding [--out DIR]
     jaxattn bench [--quick] [--out DIR]
 
-Bad input is one line on stderr naming the field, the value and what is allowed, and exit code 2.
+``jaxattn COMMAND --help`` explains every option and its default. Bad input is one line on stderr
+naming the field, the value and what is allowed (with the fix for the common slips), exit code 2.
+Every reproduce command ends by printing its final success table (``summary.json``).
 """
 
 from __future__ import annotations
