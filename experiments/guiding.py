@@ -6,8 +6,9 @@
    quality on held-out episodes goes to ``DIR/estimator.json``.
 2. Training: ``sarsa1``, ``sarsa2``, ``proposed`` with the capture task's learner parameters
    (paper) and a ``random`` baseline, all sets in one compiled chunk function — the same trainer
-   as the capture task. ``DIR/metrics.json`` (capture schema, trials = episodes) and
-   ``DIR/fig8.png``.
+   as the capture task. ``DIR/metrics.json`` (capture schema, trials = episodes),
+   ``DIR/fig8.png``, ``DIR/config.json`` (written before compiling) and ``DIR/summary.json``
+   (final success ± SE, written last).
 """
 
 from __future__ import annotations
@@ -21,8 +22,6 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from experiments import common
-from experiments.common import versions, write_json
 from jaxattn import checkpoint as ckpt
 from jaxattn import config as C
 from jaxattn import distributed
@@ -36,7 +35,10 @@ from jaxattn.tasks.guiding_task import (
     random_primitives,
     table2_mesh,
 )
-from jaxattn.train import stack_learners, train
+from jaxattn.train import train
+
+from . import common
+from .common import versions, write_json
 
 MOVING_AVERAGE = 10  # episodes, the window of success_std and of Fig. 8's left panel
 LABELS = {
@@ -62,7 +64,7 @@ def build(cfg: C.GuidingExperiment):
         gamma=jnp.float32(lc.gamma),
         bias=jnp.float32(0.0),
     )
-    lparams = jax.tree.map(lambda x: x[None], stack_learners(learners))
+    lparams = jax.tree.map(lambda x: x[None], L.stack_learners(learners))
     return task, layers, lparams, tuple(learners)
 
 
@@ -165,7 +167,7 @@ def run(
     cfg = C.validate_guiding(cfg)
     out = Path(out)
     ident = identity(cfg)
-    state = common.prepare_output(out, ident, force=force, resume=resume)
+    state = common.prepare_output(out, ident, force=force, resume=resume, total=cfg.run.episodes)
     task, layers, lparams, names = build(cfg)
     t0 = time.perf_counter()
 
@@ -225,7 +227,7 @@ def _write(cfg, out, state, result, estimator_s, diagnose) -> dict:
     )  # fmt: skip
     write_json(out / "metrics.json", metrics)
     if diagnose_episodes:
-        from experiments.guiding_diagnosis import diagnosis
+        from .guiding_diagnosis import diagnosis
 
         t0 = time.perf_counter()
         diag = diagnosis(task, layers, tparams, lparams, result.run_names, result,
@@ -243,6 +245,7 @@ def _write(cfg, out, state, result, estimator_s, diagnose) -> dict:
         labels=LABELS,
         band="se",
         hide_in_last=("scripted",),
-        legend_loc="center right",
     )
+    rows = common.summary_rows({"": metrics}, unit="episode")
+    common.write_summary(out, "guiding", None, rows)
     return metrics

@@ -32,9 +32,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import guiding
-from experiments.common import versions, write_json
-from experiments.guiding_diagnosis import learnability, paired
+from . import guiding
+from .common import versions, write_json
+from .guiding_diagnosis import learnability, paired
 from jaxattn import config as C
 from jaxattn.analysis import success_metrics
 from jaxattn.train import train

@@ -57,7 +57,7 @@ def test_vmap_episode_autoreset_wrappers():
 def test_brax_ppo_trains_on_the_arena(tmp_path):
     """brax's own PPO trainer runs on 'jaxattn_guiding' (a CPU smoke run: 2 worlds, 3-primitive
     episodes) and reports a success rate per evaluation."""
-    from experiments import guiding_ppo
+    from jaxattn.experiments import guiding_ppo
 
     rec = guiding_ppo.run(
         tmp_path, seconds=1e9, envs=2, timesteps=8, episode_length=3, evals=2, eval_envs=2,

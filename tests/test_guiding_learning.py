@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import guiding
 from jaxattn import config as C
+from jaxattn.experiments import guiding
 from jaxattn.mesh import cell_index, parent_cell
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding_task import GuidingTask, table2_mesh
@@ -92,6 +92,7 @@ def test_tiny_run_one_compile_valid_metrics(tmp_path):
     names = ["sarsa1", "sarsa2", "proposed", "random", "scripted"]
     assert list(saved) == [
         "task", "config", "sets", "trials", "success_rate", "success_std", "final_success",
+        "final_success_se",
         "timing", "versions",
     ]  # fmt: skip
     assert saved["task"] == "guiding" and saved["trials"] == 20 and saved["sets"] == 2

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import guiding, guiding_diagnosis, guiding_study
+from jaxattn.experiments import guiding, guiding_diagnosis, guiding_study
 from jaxattn import config as C
 from jaxattn.draws import set_keys
 from jaxattn.tasks import guiding as G
