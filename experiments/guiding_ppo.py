@@ -66,8 +66,9 @@ def run(
     from brax.training.agents.ppo import train as ppo
 
     import jaxattn.tasks.guiding.brax_env as brax_env
-    from . import guiding
     from jaxattn import config as C
+
+    from . import guiding
 
     brax_jax_compat()
     out = Path(out)

@@ -32,12 +32,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import guiding
-from .common import versions, write_json
-from .guiding_diagnosis import learnability, paired
 from jaxattn import config as C
 from jaxattn.analysis import success_metrics
 from jaxattn.train import train
+
+from . import guiding
+from .common import versions, write_json
+from .guiding_diagnosis import learnability, paired
 
 TRACED_PREFIXES = ("learner.", "task.reward_")
 

@@ -12,9 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxattn.experiments import guiding, guiding_diagnosis, guiding_study
 from jaxattn import config as C
 from jaxattn.draws import set_keys
+from jaxattn.experiments import guiding, guiding_diagnosis, guiding_study
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding_task import scripted_action
 
