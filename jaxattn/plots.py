@@ -343,15 +343,21 @@ def policy_maps(
     ticks = {-1.0: "left", 0.0: "stay", 1.0: "right"} if ticks is None else ticks
     cols = extra_labels(mesh)
     nr, nc = len(rows), len(cols)
-    fig, axes = plt.subplots(
-        nr,
-        nc,
-        figsize=(2.1 * nc + 1.2, 2.3 * nr + 0.8),
-        squeeze=False,
-        sharex=True,
-        sharey=True,
-        layout="constrained",
-    )
+    # A fixed grid with a colour-bar column, not the constrained layout: with one panel per
+    # (row, ydot cell) the layout engine took most of the capture command's figure time.
+    height = 2.3 * nr + 0.8
+    fig = plt.figure(figsize=(2.1 * nc + 1.6, height))
+    grid = fig.add_gridspec(
+        nr, nc + 1, width_ratios=[1.0] * nc + [0.08], wspace=0.12, hspace=0.25,
+        top=1 - 0.8 / height, bottom=0.45 / height, left=0.08, right=0.95,
+    )  # fmt: skip
+    axes = np.empty((nr, nc), dtype=object)
+    for r in range(nr):
+        for c in range(nc):
+            share = axes[0][0] if (r or c) else None
+            axes[r][c] = fig.add_subplot(grid[r, c], sharex=share, sharey=share)
+            axes[r][c].tick_params(labelleft=c == 0, labelbottom=r == nr - 1)
+    cax = fig.add_subplot(grid[max(0, nr // 2 - 1) : nr // 2 + 1, nc])
     im = None
     for r, (label, imgs) in enumerate(rows):
         imgs = np.asarray(imgs).reshape((nc,) + np.shape(imgs)[-2:])
@@ -365,12 +371,12 @@ def policy_maps(
             if r == nr - 1:
                 ax.set_xlabel(f"{SYMBOLS.get(mesh.names[0], 'x')} [m]", fontsize=9)
             ax.tick_params(labelsize=7)
-    bar = fig.colorbar(im, ax=axes.ravel().tolist(), location="right", shrink=0.6)
+    bar = fig.colorbar(im, cax=cax)
     bar.set_ticks(list(ticks))
     bar.set_ticklabels(list(ticks.values()))
     bar.set_label(f"{value_label} ({over}; dark grey: untouched)")
     if title:
-        fig.suptitle(title)
+        fig.suptitle(title, y=1 - 0.2 / height)
     return _save(fig, path)
 
 
