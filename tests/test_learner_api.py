@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_learners import _params as learner_params
 
 from jaxattn import learners as L
 from jaxattn import train as T
@@ -23,13 +24,7 @@ def _layers(dims=(1, 2)):
 
 
 def _params(alpha=(0.5, 0.25), lam=(1.0, 1.0), eps=0.0, gamma=0.9, bias=0.007):
-    return L.LearnerParams(
-        jnp.asarray(alpha, jnp.float32),
-        jnp.asarray(lam, jnp.float32),
-        jnp.float32(eps),
-        jnp.float32(gamma),
-        jnp.float32(bias),
-    )
+    return learner_params(alpha, lam, eps, gamma, bias)  # test_learners' helper, other defaults
 
 
 def test_act_refuses_a_key_in_place_of_the_uniform():
