@@ -80,14 +80,14 @@ class Batch:
     table_bytes: int
 
     def call(self, trial0: int):
-        """One chunk from trial ``trial0``; returns the chunk's success array (and keeps the
-        tables). Whatever else ``chunk_fn`` returns (the finiteness flags) is dropped."""
+        """One chunk from trial ``trial0``; keeps the tables and returns the chunk's per-trial
+        outputs (``chunk_fn``'s dict: ``success``, ``finite``)."""
         out = self.compiled(
             self.tables, self.keys, jnp.int32(trial0), jnp.int32(self.chunk), self.lparams,
             self.tparams,
         )  # fmt: skip
         self.tables = out[0]
-        return out[1:]
+        return out[1]
 
 
 def build(
@@ -177,7 +177,7 @@ def throughput(
         succ = b.call(trial)
         jax.block_until_ready((succ, b.tables))
         times.append(time.perf_counter() - t0)
-        succ_sum += float(np.asarray(succ[0]["success"]).mean())
+        succ_sum += float(np.asarray(succ["success"]).mean())
         trial += chunk
     sec = float(np.median(times))
     steps = b.runs * chunk * b.n_steps
