@@ -13,6 +13,9 @@
 #   timeline python -m benchmarks.timeline: where the whole paper-scale `jaxattn reproduce
 #            capture` command's time goes (imports, tracing, compile, run, each file, exit);
 #            then benchmarks.kernel --compile-split: the chunk's compile, draws apart, -O2/-O1
+#   traincall python -m benchmarks.train_call: the paper-scale train call's stages, and its
+#            compile taken apart (draws, threefry's GPU kernel lowering, the kernel alone,
+#            compiler options, runs per GPU program), each variant in a fresh process
 #   guiding  the lines of GPU_GUIDING (default benchmarks/gpu_guiding.lines: the paper-scale
 #            guiding command, brax PPO), each a shell command writing into $R/...
 # Writes into $OUT: gpu.txt (card, versions), gpu.log (this script's output), bench.txt, and
@@ -42,6 +45,7 @@ PY=${PY:-python3}   # the GPU image's python3 holds jax with CUDA
 STEPS=${STEPS:-bench timeline blocks depth guiding}
 TIMELINE_ARGS=""
 COMPILE_SPLIT=100,1000
+TRAIN_CALL_ARGS=""
 
 BENCH_ARGS=${BENCH_ARGS:-"--runs 1,300,30000,999999 --pallas-runs 300,3000,30000,300000,999999 \
   --repeats 3 --fig3 100,20000 --command 100,20000 --same 100,20000 --agree 0,0,0 --numpy 300 \
@@ -57,6 +61,7 @@ if [ "${GPU_SH_SMOKE:-0}" = 1 ]; then
   DEPTH_ARGS="--sets 2 --trials 40"
   TIMELINE_ARGS="-- reproduce capture --sets 2 --trials 20"
   COMPILE_SPLIT=2,10
+  TRAIN_CALL_ARGS="--sets 2 --trials 40 --chunk 20"
 fi
 
 if ls .whl/*.whl >/dev/null 2>&1; then
@@ -98,6 +103,11 @@ for step in $STEPS; do
       until_mark "${MARK_TIMELINE:-360}" "$PY" -m benchmarks.kernel --out "$R/compile" --same 0,0 \
         --runs 0 --xla-runs 0 --fig3 0,0 --compile-split $COMPILE_SPLIT >"$R/compile.log" 2>&1
       echo "== compile split exit $? at $(elapsed) s"; tail -2 "$R/compile.log" | cut -c1-900 ;;
+    traincall)
+      # shellcheck disable=SC2086
+      until_mark "${MARK_TRAINCALL:-300}" "$PY" -m benchmarks.train_call --out "$R/train_call" \
+        $TRAIN_CALL_ARGS >"$R/train_call.log" 2>&1
+      echo "== train_call exit $? at $(elapsed) s"; cut -c1-300 "$R/train_call.log" | tail -40 ;;
     blocks)
       # shellcheck disable=SC2086
       until_mark "${MARK_BLOCKS:-400}" "$PY" -m benchmarks.kernel --out "$R/blocks" $BLOCK_ARGS \

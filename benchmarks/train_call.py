@@ -1,0 +1,254 @@
+"""Where the paper-scale train call's time goes, and what its compile is made of.
+
+    python -m benchmarks.train_call --out DIR [--sets 100] [--trials 20000] [--chunk 1000]
+
+Every variant runs in a fresh process of its own, so that no compile is served by a cache that
+an earlier variant filled (XLA keeps compiled GPU kernels for a process's life):
+
+* ``call``: ``jaxattn.runs.train_capture`` at the default config (``run.backend=auto``), with a
+  mark at each stage of :func:`jaxattn.train.train`: building the parameters, the set keys and
+  zero tables, tracing and lowering the chunk, XLA's compile, the first chunk, the other
+  chunks, and the copies back to the host.
+* ``draws`` / ``draws_rng_kernel``: the chunk's random draws alone
+  (:func:`jaxattn.draws.chunk_draws`) with JAX's default lowering of threefry and with its GPU
+  kernel lowering (``jax_threefry_gpu_kernel_lowering``); lowering, compile and a warm call
+  apart, and whether the two give the same bits.
+* ``chunk`` / ``chunk_rng_kernel`` / ``kernel_only``: the capture chunk of ``sets`` x the three
+  learners on one device, each path's whole chunk function; ``kernel_only`` is the fused
+  kernel with its draws replaced by zeros (what the kernel itself costs to compile).
+* ``chunk_opts``: the chunk compiled with XLA options that might shorten a GPU compile.
+* ``blocks``: the fused chunk with 32, 64 and 128 runs per GPU program (the paper-scale call has
+  few programs, so its run time is one program's latency).
+
+Writes ``DIR/train_call.json`` and prints a table. On a CPU the same variants run (the kernel
+interpreted), which checks the script; only GPU times answer its question.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+VARIANTS = ("call", "draws", "draws_rng_kernel", "chunk", "chunk_rng_kernel", "kernel_only",
+            "chunk_opts", "blocks")  # fmt: skip
+BLOCKS = (32, 64, 128)
+OPTION_SETS = {
+    "autotune 0": {"xla_gpu_autotune_level": 0},
+    "LLVM -O1": {"xla_backend_optimization_level": 1},
+}
+
+
+def _rng_kernel(on: bool):
+    """JAX's ``jax_threefry_gpu_kernel_lowering`` for what is lowered inside (a context)."""
+    from jax._src import config as jax_config
+
+    state = getattr(jax_config, "threefry_gpu_kernel_lowering", None)
+    return state(on) if state is not None else contextlib.nullcontext()
+
+
+def _warm_ms(fn, *args, repeats: int = 5) -> float:
+    import jax
+
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return round(1e3 * sorted(times)[len(times) // 2], 3)
+
+
+def call(sets: int, trials: int, chunk: int) -> dict:
+    """The train call with a mark at each stage (seconds from the call)."""
+    import jax
+
+    import jaxattn.train as T
+    from jaxattn import config as C
+    from jaxattn import runs
+
+    marks: list[tuple[str, float]] = []
+    t0 = time.perf_counter()
+
+    def mark(name):
+        marks.append((name, round(time.perf_counter() - t0, 4)))
+
+    def wrap(owner, name, label):
+        f = getattr(owner, name)
+
+        def wrapped(*a, **k):
+            mark(f"{label} start")
+            out = f(*a, **k)
+            mark(f"{label} end")
+            return out
+
+        setattr(owner, name, wrapped)
+        return f
+
+    wrap(runs, "build_configs", "build params")
+    wrap(T, "sharded_chunk_fn", "chunk object")
+    wrap(jax.stages.Traced, "lower", "lower")
+    wrap(jax.stages.Lowered, "compile", "compile")
+    cfg = C.CaptureExperiment(run=C.RunConfig(sets=sets, trials=trials, chunk=chunk))
+    n_chunks = [0]
+
+    def on_chunk(p):
+        n_chunks[0] += 1
+        if n_chunks[0] == 1:
+            mark("first chunk done")
+
+    r = runs.train_capture(cfg, on_chunk=on_chunk)
+    mark("returned")
+    return {"marks": marks, "compile_s": r.compile_s, "run_s": r.run_s, "ran": r.chunk_backend,
+            "device": r.device, "chunks": n_chunks[0]}  # fmt: skip
+
+
+def draws(sets: int, chunk: int, rng_kernel: bool) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxattn import config as C
+    from jaxattn.draws import chunk_draws, set_keys
+    from jaxattn.runs import build_capture
+
+    task, _, tparams, _, names = build_capture(C.CaptureExperiment())
+    keys = set_keys(0, range(sets))
+    fn = lambda k, t: chunk_draws(task, k, t, chunk, tparams, len(names))  # noqa: E731
+    t0 = time.perf_counter()
+    with _rng_kernel(rng_kernel):
+        lowered = jax.jit(fn).lower(keys, jnp.int32(0))
+    lower_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    out = {"lower_s": lower_s, "compile_s": time.perf_counter() - t1,
+           "run_ms": _warm_ms(compiled, keys, jnp.int32(0))}  # fmt: skip
+    if rng_kernel:  # the same bits as the default lowering? (after the timing)
+        with _rng_kernel(False):
+            ref = jax.jit(fn)(keys, jnp.int32(0))
+        mine = compiled(keys, jnp.int32(0))
+        out["bits_equal"] = all(
+            bool(np.array_equal(np.asarray(a), np.asarray(b)))
+            for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(mine), strict=True)
+        )
+    return out
+
+
+def chunk_compile(sets: int, chunk: int, variant: str) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from jaxattn import chunk_pallas
+
+    from .capture import build
+
+    rows = {}
+    plain = [(None, {})]
+    cases = {"chunk": plain, "chunk_rng_kernel": plain, "kernel_only": plain, "blocks": plain,
+             "chunk_opts": list(OPTION_SETS.items())}[variant]  # fmt: skip
+    if variant == "kernel_only":  # the kernel's inputs, without computing them
+        real = chunk_pallas.chunk_draws
+
+        def zero_draws(*a, **k):
+            shapes = jax.eval_shape(lambda: real(*a, **k))
+            return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+        chunk_pallas.chunk_draws = zero_draws
+    backends = {"chunk": ("pallas", "xla"), "blocks": [f"pallas, block {b}" for b in BLOCKS]}
+    for label, options in cases:
+        for backend in backends.get(variant, ("pallas",)):
+            key = backend if label is None else f"{backend}, {label}"
+            block = int(backend.split()[-1]) if "block" in backend else chunk_pallas.BLOCK
+            try:
+                with _rng_kernel(variant == "chunk_rng_kernel"):
+                    b = build(3 * sets, chunk, jax.local_devices()[:1], None, backend.split(",")[0],
+                              block=block, compiler_options=options or None)  # fmt: skip
+                run_ms = _warm_ms(lambda: b.call(0), repeats=3)
+                rows[key] = {"lower_s": b.lower_s, "compile_s": b.compile_s - b.lower_s,
+                             "run_ms": run_ms}  # fmt: skip
+            except Exception as err:  # an unknown option or a lowering error is a result
+                rows[key] = {"error": f"{type(err).__name__}: {err}"[:400]}
+    return rows
+
+
+def child(variant: str, sets: int, trials: int, chunk: int) -> dict:
+    t0 = time.perf_counter()
+    import jax
+
+    jax.devices()
+    ready = time.perf_counter() - t0
+    if variant == "call":
+        out = call(sets, trials, chunk)
+    elif variant.startswith("draws"):
+        out = draws(sets, chunk, variant == "draws_rng_kernel")
+    else:
+        out = chunk_compile(sets, chunk, variant)
+    dev = jax.devices()[0]
+    return {"variant": variant, "device": dev.device_kind, "platform": dev.platform,
+            "jax": jax.__version__, "import_and_devices_s": round(ready, 3), **out}  # fmt: skip
+
+
+def _table(rows: list[dict]) -> str:
+    lines = []
+    for r in rows:
+        v = r.get("variant")
+        if "error" in r and len(r) <= 2:
+            lines.append(f"{v:<18} error: {r['error'][:200]}")
+        elif v == "call":
+            m = dict(r["marks"])
+            lines.append(f"{v:<18} {r['ran']} on {r['device']}, {r['chunks']} chunks, returned at "
+                         f"{m.get('returned')} s; compile_s {r['compile_s']:.3f}, run_s "
+                         f"{r['run_s']:.3f}")  # fmt: skip
+            lines += [f"{'':<20}{t:8.3f} s  {name}" for name, t in r["marks"]]
+        elif v.startswith("draws"):
+            extra = f", bits equal {r['bits_equal']}" if "bits_equal" in r else ""
+            lines.append(f"{v:<18} lower {r['lower_s']:.3f} s, compile {r['compile_s']:.3f} s, "
+                         f"warm call {r['run_ms']} ms{extra}")  # fmt: skip
+        else:
+            for key, x in r.items():
+                if isinstance(x, dict):
+                    body = (x["error"][:200] if "error" in x else
+                            f"lower {x['lower_s']:.3f} s, compile {x['compile_s']:.3f} s, "
+                            f"warm call {x['run_ms']} ms")  # fmt: skip
+                    lines.append(f"{v:<18} {key:<22} {body}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> list[dict]:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.train_call")
+    p.add_argument("--out", type=Path, default=Path("results/train_call"))
+    p.add_argument("--sets", type=int, default=100)
+    p.add_argument("--trials", type=int, default=20_000)
+    p.add_argument("--chunk", type=int, default=1000)
+    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        print(json.dumps(child(args.child, args.sets, args.trials, args.chunk)))
+        return []
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for v in args.variants.split(","):
+        cmd = [sys.executable, "-m", "benchmarks.train_call", "--child", v, "--sets",
+               str(args.sets), "--trials", str(args.trials), "--chunk", str(args.chunk)]  # fmt: skip
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
+        wall = round(time.perf_counter() - t0, 3)
+        try:
+            row = json.loads(proc.stdout.strip().splitlines()[-1])
+        except (IndexError, json.JSONDecodeError):
+            row = {"variant": v, "error": proc.stderr[-600:]}
+        row["process_wall_s"] = wall
+        rows.append(row)
+        print(_table([row]), flush=True)
+        (args.out / "train_call.json").write_text(json.dumps(rows, indent=1))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
