@@ -168,7 +168,7 @@ def chunk_compile(sets: int, chunk: int, variant: str) -> dict:
                 with _rng_kernel(variant == "chunk_rng_kernel"):
                     b = build(3 * sets, chunk, jax.local_devices()[:1], None, backend.split(",")[0],
                               block=block, compiler_options=options or None)  # fmt: skip
-                run_ms = _warm_ms(lambda: b.call(0), repeats=3)
+                run_ms = _warm_ms(b.call, 0, repeats=3)
                 rows[key] = {"lower_s": b.lower_s, "compile_s": b.compile_s - b.lower_s,
                              "run_ms": run_ms}  # fmt: skip
             except Exception as err:  # an unknown option or a lowering error is a result
@@ -234,8 +234,8 @@ def main(argv=None) -> list[dict]:
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for v in args.variants.split(","):
-        cmd = [sys.executable, "-m", "benchmarks.train_call", "--child", v, "--sets",
-               str(args.sets), "--trials", str(args.trials), "--chunk", str(args.chunk)]  # fmt: skip
+        sizes = ["--sets", str(args.sets), "--trials", str(args.trials), "--chunk", str(args.chunk)]
+        cmd = [sys.executable, "-m", "benchmarks.train_call", "--child", v, *sizes]
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
         wall = round(time.perf_counter() - t0, 3)
