@@ -80,6 +80,21 @@ def _instrument() -> None:
     cap._write = files
     _wrap(cap, "_write")
     _wrap(jax.stages.Lowered, "compile")
+    # JAX starts its backends (CUDA context, allocator) at their first use: mark that call.
+    from jax._src import xla_bridge
+
+    first = xla_bridge.backends
+
+    def backends():
+        if xla_bridge.backends_are_initialized():
+            return first()
+        mark("backend init start")
+        try:
+            return first()
+        finally:
+            mark("backend init end")
+
+    xla_bridge.backends = backends
 
 
 def phases(marks: list[tuple[float, str]], exit_s: float | None) -> dict[str, float]:
@@ -105,6 +120,7 @@ def phases(marks: list[tuple[float, str]], exit_s: float | None) -> dict[str, fl
 
     out = {
         "imports": at.get("imports done"),
+        "backend init (devices; on a GPU, the CUDA context)": spent.get("backend init"),
         "build params": spent.get("build_configs"),
         "trace and lower (from the mesh to the compile)": gap("sharded_chunk_fn", "compile"),
         "compile": spent.get("compile"),

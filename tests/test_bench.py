@@ -198,6 +198,8 @@ def test_timeline_phases_from_marks():
 
     marks = [
         (1.0, "imports done"),
+        (1.25, "backend init start"),
+        (1.375, "backend init end"),
         (1.5, "build_configs start"),
         (1.75, "build_configs end"),
         (2.0, "build_configs start"),
@@ -214,6 +216,7 @@ def test_timeline_phases_from_marks():
     got = phases(marks, exit_s=0.5)
     assert got == {
         "imports": 1.0,
+        "backend init (devices; on a GPU, the CUDA context)": 0.125,
         "build params": 0.375,
         "trace and lower (from the mesh to the compile)": 0.875,
         "compile": 2.25,
