@@ -347,9 +347,12 @@ def _kernel(*refs, spec: _Spec):
 
         def step_body(k, carry):
             state, alive, succ, finite, ret, pend = carry
+            # This step's draws first: their loads do not depend on the state, so issued
+            # here their latency overlaps the table gathers' instead of adding to the chain.
+            u = u_ref[t, k, choice_i]
+            z = spec.step[0].unflatten(typed([r[t, k, noise_i] for r in step_refs], spec.step[1]))
             cells = prefix_cells(layers.mesh, task.features(state, tp), layers.dims)
             rows = layer_values(cells)
-            u = u_ref[t, k, choice_i]
             q = [L.total_value([rows[j][a] for j in range(k_layers)], lp) for a in range(n_actions)]
             a = L.act_columns(u, q, lp.epsilon)
             for p, fn in enumerate(refs_fns):
@@ -374,7 +377,6 @@ def _kernel(*refs, spec: _Spec):
                           vals[j] + inc[j], vals[j])
                 for j in range(k_layers)
             ]  # fmt: skip
-            z = spec.step[0].unflatten(typed([r[t, k, noise_i] for r in step_refs], spec.step[1]))
             new_state, r, done, success = task.step_from_noise(state, a, z, tp)
             state = jax.tree.map(
                 lambda x, y: jnp.where(alive, _lanes(x, block), y), new_state, state
