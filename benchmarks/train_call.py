@@ -17,6 +17,9 @@ an earlier variant filled (XLA keeps compiled GPU kernels for a process's life):
   learners on one device, each path's whole chunk function; ``kernel_only`` is the fused
   kernel with its draws replaced by zeros (what the kernel itself costs to compile).
 * ``chunk_opts``: the chunk compiled with XLA options that might shorten a GPU compile.
+* ``split``: the draws and the kernel as two programs, compiled one after the other and then
+  on two threads at once (XLA's compile releases the interpreter), to see whether a chunk
+  compiled as two programs takes the longer of the two compiles instead of their sum.
 * ``blocks``: the fused chunk with 32, 64 and 128 runs per GPU program (the paper-scale call has
   few programs, so its run time is one program's latency).
 
@@ -36,7 +39,7 @@ import time
 from pathlib import Path
 
 VARIANTS = ("call", "draws", "draws_rng_kernel", "chunk", "chunk_rng_kernel", "kernel_only",
-            "chunk_opts", "blocks")  # fmt: skip
+            "chunk_opts", "blocks", "split")  # fmt: skip
 BLOCKS = (32, 64, 128)
 OPTION_SETS = {
     "autotune 0": {"xla_gpu_autotune_level": 0},
@@ -176,6 +179,80 @@ def chunk_compile(sets: int, chunk: int, variant: str) -> dict:
     return rows
 
 
+def split(sets: int, chunk: int) -> dict:
+    """The chunk as two programs (draws, then the kernel on them): compiled in turn, then
+    concurrently, each time as new functions (``jax.jit`` of a new function: no cache hit)."""
+    import jax
+
+    from .capture import build
+
+    b = build(3 * sets, chunk, jax.local_devices()[:1], None, "pallas")
+    out = {"whole_chunk": {"lower_s": b.lower_s, "compile_s": b.compile_s - b.lower_s}}
+    for mode in ("in turn", "concurrently"):
+        out[mode] = _two_programs(b, chunk, mode == "concurrently")
+    return out
+
+
+def _two_programs(b, chunk: int, concurrently: bool) -> dict:
+    import threading
+
+    import jax
+
+    from jaxattn import chunk_pallas
+    from jaxattn import config as C
+    from jaxattn.runs import build_capture
+
+    from .capture import learners_only
+
+    task, layers, tparams, _, names = build_capture(C.CaptureExperiment())
+    task = learners_only(task)
+    trainer = chunk_pallas.PallasChunk(task=task, layers=layers, chunk=chunk,
+                                       interpret=jax.default_backend() != "gpu")  # fmt: skip
+    real = chunk_pallas.chunk_draws
+    draws_fn = jax.jit(lambda k, t: real(task, k, t, chunk, tparams, len(names)))
+    given = {}
+
+    def kernel(tables, keys, trial0, n_valid, lp, tp, draws):
+        given["draws"] = draws
+        return trainer.chunk_fn(tables, keys, trial0, n_valid, lp, tp)
+
+    t0 = jax.numpy.int32(0)
+    args = (b.keys, t0, jax.numpy.int32(chunk), b.lparams, b.tparams)
+    start = time.perf_counter()
+    lowered_d = draws_fn.lower(b.keys, t0)
+    chunk_pallas.chunk_draws = lambda *a, **k: given["draws"]
+    try:
+        shapes = jax.eval_shape(draws_fn, b.keys, t0)
+        lowered_k = jax.jit(kernel, donate_argnums=0).lower(b.tables, *args, shapes)
+    finally:
+        chunk_pallas.chunk_draws = real
+    lower_s = time.perf_counter() - start
+    done = {}
+
+    def compile_one(name, lowered):
+        t = time.perf_counter()
+        done[name] = lowered.compile()
+        done[name + "_s"] = time.perf_counter() - t
+
+    start = time.perf_counter()
+    if concurrently:
+        thread = threading.Thread(target=compile_one, args=("draws", lowered_d))
+        thread.start()
+        compile_one("kernel", lowered_k)
+        thread.join()
+    else:
+        compile_one("draws", lowered_d)
+        compile_one("kernel", lowered_k)
+    wall = time.perf_counter() - start
+
+    def step():
+        b.tables, per = done["kernel"](b.tables, *args, done["draws"](b.keys, t0))
+        return per
+
+    return {"lower_s": lower_s, "compile_wall_s": wall, "draws_s": done["draws_s"],
+            "kernel_s": done["kernel_s"], "run_ms": _warm_ms(step)}  # fmt: skip
+
+
 def child(variant: str, sets: int, trials: int, chunk: int) -> dict:
     t0 = time.perf_counter()
     import jax
@@ -184,6 +261,8 @@ def child(variant: str, sets: int, trials: int, chunk: int) -> dict:
     ready = time.perf_counter() - t0
     if variant == "call":
         out = call(sets, trials, chunk)
+    elif variant == "split":
+        out = split(sets, chunk)
     elif variant.startswith("draws"):
         out = draws(sets, chunk, variant == "draws_rng_kernel")
     else:
@@ -197,7 +276,7 @@ def _table(rows: list[dict]) -> str:
     lines = []
     for r in rows:
         v = r.get("variant")
-        if "error" in r and len(r) <= 2:
+        if "error" in r:
             lines.append(f"{v:<18} error: {r['error'][:200]}")
         elif v == "call":
             m = dict(r["marks"])
@@ -209,6 +288,15 @@ def _table(rows: list[dict]) -> str:
             extra = f", bits equal {r['bits_equal']}" if "bits_equal" in r else ""
             lines.append(f"{v:<18} lower {r['lower_s']:.3f} s, compile {r['compile_s']:.3f} s, "
                          f"warm call {r['run_ms']} ms{extra}")  # fmt: skip
+        elif v == "split":
+            w = r["whole_chunk"]
+            lines.append(f"{v:<18} one program: lower {w['lower_s']:.3f} s, compile "
+                         f"{w['compile_s']:.3f} s")  # fmt: skip
+            for mode in ("in turn", "concurrently"):
+                x = r[mode]
+                lines.append(f"{v:<18} two programs {mode}: lower {x['lower_s']:.3f} s, compile "
+                             f"wall {x['compile_wall_s']:.3f} s (draws {x['draws_s']:.3f}, kernel "
+                             f"{x['kernel_s']:.3f}), warm call {x['run_ms']} ms")  # fmt: skip
         else:
             for key, x in r.items():
                 if isinstance(x, dict):
