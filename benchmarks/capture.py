@@ -34,7 +34,7 @@ from jaxattn import config as C
 from jaxattn.draws import set_keys
 from jaxattn.runs import build_capture, capture_task, train_capture
 from jaxattn.tasks.capture import CaptureTask
-from jaxattn.train import chunk_runner, sharded_chunk_fn
+from jaxattn.train import chunk_runner, lowering, sharded_chunk_fn
 
 LEARNERS = ("sarsa1", "sarsa2", "proposed")
 ROOT = Path(jaxattn.__file__).resolve().parents[1]  # holds jaxattn: a checkout or site-packages
@@ -133,7 +133,8 @@ def build(
         tparams = jax.device_put(tparams, devices[0])
     t0 = time.perf_counter()
     args = (jnp.int32(0), jnp.int32(chunk), lp, tparams)
-    lowered = jax.jit(fn, donate_argnums=0).lower(tables, keys, *args)
+    with lowering(trainer):
+        lowered = jax.jit(fn, donate_argnums=0).lower(tables, keys, *args)
     lower_s = time.perf_counter() - t0
     compiled = lowered.compile(compiler_options=compiler_options)
     compile_s = time.perf_counter() - t0

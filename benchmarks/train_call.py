@@ -9,13 +9,17 @@ an earlier variant filled (XLA keeps compiled GPU kernels for a process's life):
   mark at each stage of :func:`jaxattn.train.train`: building the parameters, the set keys and
   zero tables, tracing and lowering the chunk, XLA's compile, the first chunk, the other
   chunks, and the copies back to the host.
+* ``call_xla_rng``: the same with the fused chunk's draws lowered to XLA's own ops (JAX's
+  default) instead of threefry's GPU kernel (:data:`jaxattn.chunk_pallas.RNG_KERNEL_LOWERING`).
 * ``draws`` / ``draws_rng_kernel``: the chunk's random draws alone
   (:func:`jaxattn.draws.chunk_draws`) with JAX's default lowering of threefry and with its GPU
   kernel lowering (``jax_threefry_gpu_kernel_lowering``); lowering, compile and a warm call
   apart, and whether the two give the same bits.
 * ``chunk`` / ``chunk_rng_kernel`` / ``kernel_only``: the capture chunk of ``sets`` x the three
-  learners on one device, each path's whole chunk function; ``kernel_only`` is the fused
-  kernel with its draws replaced by zeros (what the kernel itself costs to compile).
+  learners on one device, each path's whole chunk function: ``chunk`` with the draws lowered
+  to XLA's ops (both paths), ``chunk_rng_kernel`` the fused chunk as the library lowers it
+  (threefry's GPU kernel); ``kernel_only`` is the fused kernel with its draws replaced by zeros
+  (what the kernel itself costs to compile). The other variants lower as the library does.
 * ``chunk_opts``: the chunk compiled with XLA options that might shorten a GPU compile.
 * ``split``: the draws and the kernel as two programs, compiled one after the other and then
   on two threads at once (XLA's compile releases the interpreter), to see whether a chunk
@@ -30,7 +34,6 @@ interpreted), which checks the script; only GPU times answer its question.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import subprocess
@@ -38,8 +41,8 @@ import sys
 import time
 from pathlib import Path
 
-VARIANTS = ("call", "draws", "draws_rng_kernel", "chunk", "chunk_rng_kernel", "kernel_only",
-            "chunk_opts", "blocks", "split")  # fmt: skip
+VARIANTS = ("call", "call_xla_rng", "draws", "draws_rng_kernel", "chunk", "chunk_rng_kernel",
+            "kernel_only", "chunk_opts", "blocks", "split")  # fmt: skip
 BLOCKS = (32, 64, 128)
 OPTION_SETS = {
     "autotune 0": {"xla_gpu_autotune_level": 0},
@@ -48,11 +51,12 @@ OPTION_SETS = {
 
 
 def _rng_kernel(on: bool):
-    """JAX's ``jax_threefry_gpu_kernel_lowering`` for what is lowered inside (a context)."""
-    from jax._src import config as jax_config
+    """JAX's ``jax_threefry_gpu_kernel_lowering`` for what is lowered inside (a context), and
+    for the fused chunk's own lowering (:data:`jaxattn.chunk_pallas.RNG_KERNEL_LOWERING`)."""
+    from jaxattn import chunk_pallas
 
-    state = getattr(jax_config, "threefry_gpu_kernel_lowering", None)
-    return state(on) if state is not None else contextlib.nullcontext()
+    chunk_pallas.RNG_KERNEL_LOWERING = on
+    return chunk_pallas.rng_kernel_lowering(on)
 
 
 def _warm_ms(fn, *args, repeats: int = 5) -> float:
@@ -168,7 +172,7 @@ def chunk_compile(sets: int, chunk: int, variant: str) -> dict:
             key = backend if label is None else f"{backend}, {label}"
             block = int(backend.split()[-1]) if "block" in backend else chunk_pallas.BLOCK
             try:
-                with _rng_kernel(variant == "chunk_rng_kernel"):
+                with _rng_kernel(variant != "chunk"):
                     b = build(3 * sets, chunk, jax.local_devices()[:1], None, backend.split(",")[0],
                               block=block, compiler_options=options or None)  # fmt: skip
                 run_ms = _warm_ms(b.call, 0, repeats=3)
@@ -210,6 +214,7 @@ def _two_programs(b, chunk: int, concurrently: bool) -> dict:
                                        interpret=jax.default_backend() != "gpu")  # fmt: skip
     real = chunk_pallas.chunk_draws
     draws_fn = jax.jit(lambda k, t: real(task, k, t, chunk, tparams, len(names)))
+    rng = chunk_pallas.rng_kernel_lowering()  # as the fused chunk lowers its draws
     given = {}
 
     def kernel(tables, keys, trial0, n_valid, lp, tp, draws):
@@ -219,7 +224,8 @@ def _two_programs(b, chunk: int, concurrently: bool) -> dict:
     t0 = jax.numpy.int32(0)
     args = (b.keys, t0, jax.numpy.int32(chunk), b.lparams, b.tparams)
     start = time.perf_counter()
-    lowered_d = draws_fn.lower(b.keys, t0)
+    with rng:
+        lowered_d = draws_fn.lower(b.keys, t0)
     chunk_pallas.chunk_draws = lambda *a, **k: given["draws"]
     try:
         shapes = jax.eval_shape(draws_fn, b.keys, t0)
@@ -259,8 +265,9 @@ def child(variant: str, sets: int, trials: int, chunk: int) -> dict:
 
     jax.devices()
     ready = time.perf_counter() - t0
-    if variant == "call":
-        out = call(sets, trials, chunk)
+    if variant.startswith("call"):
+        with _rng_kernel(variant == "call"):
+            out = call(sets, trials, chunk)
     elif variant == "split":
         out = split(sets, chunk)
     elif variant.startswith("draws"):
@@ -278,7 +285,7 @@ def _table(rows: list[dict]) -> str:
         v = r.get("variant")
         if "error" in r:
             lines.append(f"{v:<18} error: {r['error'][:200]}")
-        elif v == "call":
+        elif v.startswith("call"):
             m = dict(r["marks"])
             lines.append(f"{v:<18} {r['ran']} on {r['device']}, {r['chunks']} chunks, returned at "
                          f"{m.get('returned')} s; compile_s {r['compile_s']:.3f}, run_s "

@@ -29,10 +29,17 @@ The MJX guiding task cannot lower to Triton at all (its physics is gathers, scan
 while loops over contacts), so it always takes the XLA path.
 
 On a CPU, ``interpret=True`` runs the same kernel through XLA: slow, for tests.
+
+Compile time: the draws are lowered with JAX's GPU kernel for threefry
+(``jax_threefry_gpu_kernel_lowering``, :meth:`PallasChunk.lowering`), which computes the same
+bits as its default lowering (XLA's own ops, unrolled and inlined into every use, which XLA's
+GPU compiler takes long over); the XLA path keeps the default, which fuses its per-trial draws
+into its step.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 from dataclasses import dataclass
@@ -48,6 +55,20 @@ from jaxattn.learners import Layers, LearnerParams
 from jaxattn.mesh import prefix_cells
 
 BLOCK = 128  # runs per GPU program, one lane each (4 warps)
+RNG_KERNEL_LOWERING = True  # see the module docstring; benchmarks turn it off to compare
+
+
+def rng_kernel_lowering(on: bool = True):
+    """A context in which JAX lowers threefry to its GPU kernel (``on``) or to XLA ops.
+
+    The switch is JAX's ``jax_threefry_gpu_kernel_lowering``, set for the lowering done inside
+    only (JAX keeps it per thread); off a GPU it changes nothing. JAX has it as a config state,
+    not a public context manager: where a JAX version lacks it, this does nothing.
+    """
+    from jax._src import config as jax_config
+
+    state = getattr(jax_config, "threefry_gpu_kernel_lowering", None)
+    return state(on) if state is not None else contextlib.nullcontext()
 
 
 def unsupported(task) -> str | None:
@@ -88,6 +109,11 @@ class PallasChunk:
     @property
     def reference_names(self) -> tuple[str, ...]:
         return tuple(self.task.references)
+
+    def lowering(self):
+        """The context to lower :meth:`chunk_fn` in (``jax.jit(...).lower``): threefry's GPU
+        kernel lowering, unless :data:`RNG_KERNEL_LOWERING` is off."""
+        return rng_kernel_lowering(RNG_KERNEL_LOWERING)
 
     def chunk_fn(self, tables, set_keys, trial0, n_valid, lparams: LearnerParams, tparams):
         """Advance all runs by ``chunk`` trials; see :meth:`XlaChunk.chunk_fn`."""

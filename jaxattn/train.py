@@ -23,6 +23,7 @@ The task protocol is described in :mod:`jaxattn.chunk_xla`.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import time
 from collections.abc import Callable, Sequence
@@ -127,6 +128,12 @@ def chunk_runner(task, layers: Layers, chunk: int, backend: str = "auto", *,
         record_returns=record_returns,
         interpret=platform != "gpu",
     )
+
+
+def lowering(trainer):
+    """The context its chunk function is lowered in: the chunk object's ``lowering()`` if it
+    has one (the fused kernel's: :meth:`jaxattn.chunk_pallas.PallasChunk.lowering`)."""
+    return getattr(trainer, "lowering", contextlib.nullcontext)()
 
 
 def replicated(shard):
@@ -242,7 +249,8 @@ def train(
     t0 = time.perf_counter()
     args = (np.int32(0), np.int32(0), lp, tparams)
     options = cpu_compiler_options if devices[0].platform == "cpu" else None
-    lowered = jax.jit(fn, donate_argnums=0).lower(dev_tables, keys, *args)
+    with lowering(trainer):
+        lowered = jax.jit(fn, donate_argnums=0).lower(dev_tables, keys, *args)
     compiled = lowered.compile(compiler_options=options)
     compile_s = time.perf_counter() - t0
 

@@ -136,10 +136,9 @@ def test_auto_takes_xla_on_a_cpu_and_tasks_without_features_keep_it():
         T.chunk_runner(NoFeatures(), layers, 2, "pallas", platform="gpu")
 
 
-@pytest.mark.parametrize("runs", [300, 999_999])
-def test_kernel_lowers_for_cuda(runs):
-    """The trainer's kernel lowers to Triton IR for CUDA on a machine without a GPU, at 300 runs
-    and at a million (whose layer-2 table, 37.8 GB, passes 4 GiB: 64-bit offsets)."""
+def _export_for_cuda(runs: int, lowering):
+    """The fused capture chunk of ``runs`` runs exported for CUDA (StableHLO text, out avals),
+    lowered inside the context ``lowering(runner)``."""
     from jax import export
 
     cfg = C.CaptureExperiment()
@@ -156,12 +155,37 @@ def test_kernel_lowers_for_cuda(runs):
     )
     scalar = jax.ShapeDtypeStruct((), jnp.int32)
     check = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
-    exported = export.export(jax.jit(runner.chunk_fn), platforms=["cuda"], disabled_checks=check)(
-        tables, keys, scalar, scalar, lp, tparams
-    )
-    text = exported.mlir_module()
+    with lowering(runner):
+        exported = export.export(
+            jax.jit(runner.chunk_fn), platforms=["cuda"], disabled_checks=check
+        )(tables, keys, scalar, scalar, lp, tparams)
+    return exported.mlir_module(), [o.shape for o in exported.out_avals[:2]], tables
+
+
+@pytest.mark.parametrize("runs", [300, 999_999])
+def test_kernel_lowers_for_cuda(runs):
+    """The trainer's kernel lowers to Triton IR for CUDA on a machine without a GPU, at 300 runs
+    and at a million (whose layer-2 table, 37.8 GB, passes 4 GiB: 64-bit offsets)."""
+    text, shapes, tables = _export_for_cuda(runs, T.lowering)
     assert "__gpu$xla.gpu.triton" in text and "num_warps = 4" in text
-    assert [o.shape for o in exported.out_avals[:2]] == [t.shape for t in tables]
+    assert shapes == [t.shape for t in tables]
+
+
+def test_kernel_draws_lower_to_the_threefry_kernel_for_cuda():
+    """Lowered as the trainer lowers it, the fused chunk draws its random numbers with JAX's
+    threefry GPU kernel (one custom call per hash) instead of XLA ops; JAX's own default is
+    the XLA ops (the rounds' rotations by 13 and 15 bits among them), and the switch does not
+    outlive the lowering."""
+    from jax._src import config as jax_config
+
+    def plain(runner):
+        return chunk_pallas.rng_kernel_lowering(False)
+
+    kernel, _, _ = _export_for_cuda(300, T.lowering)
+    ops, _, _ = _export_for_cuda(300, plain)
+    assert "cu_threefry2x32_ffi" in kernel and "cu_threefry2x32_ffi" not in ops
+    assert "stablehlo.shift_left" in ops and "stablehlo.shift_left" not in kernel
+    assert jax_config.threefry_gpu_kernel_lowering.value is False
 
 
 def test_cli_pallas_backend_writes_the_same_metrics(tmp_path):
