@@ -115,6 +115,38 @@ def layer_mask(name: str, n_layers: int) -> tuple[float, ...]:
     return tuple(1.0 if i == k else 0.0 for i in range(n_layers))
 
 
+def preset_values(
+    n_layers: int,
+    alpha,
+    lam,
+    epsilon: float,
+    gamma: float,
+    bias: float,
+) -> dict[str, LearnerParams]:
+    """The paper's systems as parameter sets of the one K-layer learner, as NumPy float32
+    arrays (see :func:`presets`, which puts them on the device).
+
+    ``alpha`` and ``lam`` are per-layer sequences (length K). ``sarsaK`` keeps only layer K's
+    ``alpha`` and ``lam`` (the others are 0, so their tables stay zero and contribute nothing);
+    ``proposed`` keeps all; ``proposed2`` (K = 3) keeps layers 1 and 2. Jitted code takes
+    these as they are; the trainer builds from them, since even ``jnp.asarray`` compiles a small
+    program for each dtype and shape before the trainer compiles anything.
+    """
+    alpha = np.asarray(alpha, np.float32).reshape(n_layers)
+    lam = np.asarray(lam, np.float32).reshape(n_layers)
+    out = {}
+    for name in learner_names(n_layers):
+        mask = np.asarray(layer_mask(name, n_layers), np.float32)
+        out[name] = LearnerParams(
+            alpha=alpha * mask,
+            lam=lam * mask,
+            epsilon=np.float32(epsilon),
+            gamma=np.float32(gamma),
+            bias=np.float32(bias),
+        )
+    return out
+
+
 def presets(
     n_layers: int,
     alpha,
@@ -123,34 +155,23 @@ def presets(
     gamma: float,
     bias: float,
 ) -> dict[str, LearnerParams]:
-    """The paper's systems as parameter sets of the one K-layer learner.
-
-    ``alpha`` and ``lam`` are per-layer sequences (length K). ``sarsaK`` keeps only layer K's
-    ``alpha`` and ``lam`` (the others are 0, so their tables stay zero and contribute nothing);
-    ``proposed`` keeps all; ``proposed2`` (K = 3) keeps layers 1 and 2. The values are made
-    with NumPy and put on the device as they are (eager jnp arithmetic would compile).
-    """
-    alpha = np.asarray(alpha, np.float32).reshape(n_layers)
-    lam = np.asarray(lam, np.float32).reshape(n_layers)
-    out = {}
-    for name in learner_names(n_layers):
-        mask = np.asarray(layer_mask(name, n_layers), np.float32)
-        values = LearnerParams(
-            alpha=alpha * mask,
-            lam=lam * mask,
-            epsilon=np.float32(epsilon),
-            gamma=np.float32(gamma),
-            bias=np.float32(bias),
-        )
-        out[name] = jax.tree.map(jnp.asarray, values)
-    return out
+    """:func:`preset_values` as JAX arrays."""
+    values = preset_values(n_layers, alpha, lam, epsilon, gamma, bias)
+    return {name: jax.tree.map(jnp.asarray, v) for name, v in values.items()}
 
 
 def stack_learners(learners: dict[str, LearnerParams]) -> LearnerParams:
     """Stack named learner params along a leading L axis (in dict order): the ``lparams`` of
     one sweep value for :func:`jaxattn.train.train` (``jax.tree.map(lambda x: x[None], ...)``
-    adds the sweep axis). Stacked with NumPy and put on the device, like :func:`presets`."""
-    return jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *learners.values())
+    adds the sweep axis). NumPy leaves (:func:`preset_values`) stack with NumPy, on the host;
+    any other with ``jnp.stack``."""
+
+    def stack(*xs):
+        if all(isinstance(x, np.ndarray | np.generic) for x in xs):
+            return np.stack(xs)
+        return jnp.stack(xs)
+
+    return jax.tree.map(stack, *learners.values())
 
 
 def init(layers: Layers) -> Tables:

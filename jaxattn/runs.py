@@ -11,7 +11,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxattn import config as C
@@ -36,6 +35,7 @@ def capture_task(tc: C.CaptureConfig, n_layers: int = 2) -> CaptureTask:
 
 
 def capture_params(tc: C.CaptureConfig) -> CaptureParams:
+    """The traced task parameters of a config, as NumPy scalars (jitted code takes them)."""
     return CaptureParams(
         robot_radius=tc.robot_radius,
         move=tc.move,
@@ -43,11 +43,12 @@ def capture_params(tc: C.CaptureConfig) -> CaptureParams:
         sigma2=tc.sigma2,
         flip_every=tc.flip_every,
         random_start_sign=tc.random_start_sign,
-    ).as_arrays()
+    ).as_numpy()
 
 
 def learner_params(lc: C.LearnerConfig, n_layers: int) -> dict[str, L.LearnerParams]:
-    return L.presets(n_layers, lc.alpha, lc.lam, lc.epsilon, lc.gamma, lc.bias)
+    """The config's learner presets, as NumPy arrays (:func:`jaxattn.learners.preset_values`)."""
+    return L.preset_values(n_layers, lc.alpha, lc.lam, lc.epsilon, lc.gamma, lc.bias)
 
 
 def sweep_configs(
@@ -76,12 +77,13 @@ def build_configs(cfg: C.CaptureExperiment, cfgs: Sequence[C.CaptureExperiment])
     task = capture_task(cfg.task, cfg.learner.layers)
     layers = L.Layers(task.mesh, task.layer_dims, task.n_actions)
     tps = [capture_params(c.task) for c in cfgs]
-    # Stacked with NumPy, then put on the device: eager jnp stacking compiled a small program
-    # per leaf (0.3 s of a paper-scale command).
-    tparams = jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *tps)
+    # NumPy throughout: the trainer puts them on its devices. Eager jnp stacking compiled a
+    # small program per leaf (0.3 s of a paper-scale command), and even jnp.asarray compiles
+    # one per dtype and shape.
+    tparams = jax.tree.map(lambda *xs: np.stack(xs), *tps)
     lps = [learner_params(c.learner, layers.n_layers) for c in cfgs]
     names = tuple(lps[0])
-    lparams = jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *map(L.stack_learners, lps))
+    lparams = jax.tree.map(lambda *xs: np.stack(xs), *map(L.stack_learners, lps))
     return task, layers, tparams, lparams, names
 
 

@@ -79,6 +79,33 @@ def test_one_compile_chunking_and_batch_invariance():
     assert not np.array_equal(whole.success[:, 0], whole.success[:, 1])
 
 
+def test_a_fresh_train_call_compiles_two_programs():
+    """From a cold process, a train call compiles exactly two XLA programs: the set keys with
+    the zero tables, and the chunk. Building the parameters compiles nothing (eager
+    ``jnp.asarray`` calls had compiled one small program each; each costs more on a GPU)."""
+    code = (
+        "import logging, jax\n"
+        "from jaxattn import config as C\n"
+        "from jaxattn.runs import train_capture\n"
+        "seen = []\n"
+        "class H(logging.Handler):\n"
+        "    def emit(self, r):\n"
+        "        m = r.getMessage()\n"
+        "        if m.startswith('Finished XLA compilation of'): seen.append(m.split()[4])\n"
+        "logging.getLogger('jax').addHandler(H())\n"
+        "jax.config.update('jax_log_compiles', True)\n"
+        "cfg = C.CaptureExperiment(run=C.RunConfig(sets=2, trials=20),\n"
+        "                          checkpoint=C.CheckpointConfig(trials=(20,)))\n"
+        "train_capture(cfg)\n"
+        "print(' '.join(seen))\n"
+    )
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         timeout=300, check=True)  # fmt: skip
+    names = out.stdout.split()
+    assert len(names) == 2 and "chunk" in names[1], names
+
+
 def test_sweep_value_equals_its_own_run():
     """A sweep trains every value in the same call; each value equals its run alone."""
     cfg = _cfg(sets=3, trials=30)

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from jaxattn.mesh import Mesh
@@ -47,6 +48,17 @@ class CaptureParams:
     sigma2: jnp.ndarray = 0.15  # sigma^2 [m^2], variance of the agent's move
     flip_every: jnp.ndarray = 1  # n: the sign of u flips every n steps (random phase, SPEC §2.1)
     random_start_sign: jnp.ndarray = True  # (chosen) sign of u at a trial's start is +-1 at random
+
+    def as_numpy(self) -> CaptureParams:
+        """The same values as NumPy arrays of :meth:`as_arrays`' dtypes (no device work)."""
+        return CaptureParams(
+            robot_radius=np.asarray(self.robot_radius, np.float32),
+            move=np.asarray(self.move, np.float32),
+            u0=np.asarray(self.u0, np.float32),
+            sigma2=np.asarray(self.sigma2, np.float32),
+            flip_every=np.asarray(self.flip_every, np.int32),
+            random_start_sign=np.asarray(self.random_start_sign, np.bool_),
+        )
 
     def as_arrays(self) -> CaptureParams:
         return CaptureParams(
