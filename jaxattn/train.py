@@ -23,6 +23,7 @@ The task protocol is described in :mod:`jaxattn.chunk_xla`.
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import functools
 import time
@@ -235,24 +236,37 @@ def train(
     # Host arrays go to the device(s) by slices, each process building its own shards.
     put = lambda x, s=shard: jax.make_array_from_callback(x.shape, s, lambda i: x[i])  # noqa: E731
     # The set keys and, for a fresh run, the zero tables, made on the device(s) by one small
-    # program (a million runs' tables need not fit the host).
+    # program (a million runs' tables need not fit the host). It compiles and runs on a thread
+    # while the chunk is traced from their shapes (XLA's compile releases the interpreter).
     rows = padded * n_sweep * n_learners
     widths = () if tables is not None else tuple(size * n_actions for size in layers.sizes)
-    keys, *zeros = jax.jit(
-        lambda: (set_keys(seed, pad_ids), *(jnp.zeros((rows, w), jnp.float32) for w in widths)),
-        out_shardings=shard,
-    )()
-    dev_tables = tuple(zeros) if tables is None else tuple(put(to_device(t)) for t in tables)
-    tparams = jax.tree.map(lambda x: put(np.asarray(x), replicated(shard)), tparams)
-    lp = jax.tree.map(put, lp)
 
-    t0 = time.perf_counter()
-    args = (np.int32(0), np.int32(0), lp, tparams)
-    options = cpu_compiler_options if devices[0].platform == "cpu" else None
-    with lowering(trainer):
-        lowered = jax.jit(fn, donate_argnums=0).lower(dev_tables, keys, *args)
-    compiled = lowered.compile(compiler_options=options)
-    compile_s = time.perf_counter() - t0
+    def make_inputs():
+        return jax.jit(
+            lambda: (set_keys(seed, pad_ids), *(jnp.zeros((rows, w), jnp.float32) for w in widths)),
+            out_shardings=shard,
+        )()
+
+    spec = lambda shape, dtype: jax.ShapeDtypeStruct(shape, dtype, sharding=shard)  # noqa: E731
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="jaxattn-inputs") as pool:
+        made = pool.submit(make_inputs)
+        given = None if tables is None else tuple(put(to_device(t)) for t in tables)
+        tparams = jax.tree.map(lambda x: put(np.asarray(x), replicated(shard)), tparams)
+        lp = jax.tree.map(put, lp)
+
+        t0 = time.perf_counter()
+        args = (np.int32(0), np.int32(0), lp, tparams)
+        key_dtype = jax.eval_shape(lambda: set_keys(seed, [0])).dtype
+        table_specs = given or tuple(spec((rows, w), jnp.float32) for w in widths)
+        options = cpu_compiler_options if devices[0].platform == "cpu" else None
+        with lowering(trainer):
+            lowered = jax.jit(fn, donate_argnums=0).lower(
+                table_specs, spec((padded,), key_dtype), *args
+            )
+        compiled = lowered.compile(compiler_options=options)
+        compile_s = time.perf_counter() - t0
+        keys, *zeros = made.result()
+    dev_tables = given or tuple(zeros)
 
     # Snapshots fall between chunks: the run is split into segments ending at each snapshot.
     stops = sorted({t for t in snapshot_trials if start_trial < t < trials} | {trials})
