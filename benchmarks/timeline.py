@@ -184,8 +184,7 @@ def main(argv=None) -> dict:
     (args.out / "timeline.json").write_text(
         json.dumps({"command": cmd, "rc": rc, "marks": MARKS, **info, **end}, indent=1)
     )
-    sys.stdout.flush()
-    return {}  # a normal exit: its cost is part of what is measured
+    cli.end_process(rc)  # as the `jaxattn` command ends: its cost is part of what is measured
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ Every reproduce command ends by printing its final success table (``summary.json
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 import textwrap
@@ -569,5 +570,30 @@ def _run(argv: list[str], worker=None) -> int:
         return EXIT_USAGE
 
 
+def end_process(code: int) -> None:
+    """Leave with ``code`` once a command is done, skipping the interpreter's teardown.
+
+    When :func:`main` returns, a command has written and closed every file it makes; what is
+    left of the process is teardown (freeing the XLA client, its thread pools and every module:
+    0.4-0.6 s of a paper-scale command on the 2-core CPU), which changes nothing on disk. So the
+    streams and logs are flushed and the process ends with ``os._exit``. A process of a
+    multi-process run ends normally instead: ``jax.distributed``'s shutdown talks to its peers.
+    """
+    from jaxattn import distributed
+
+    if distributed.worker_cluster() is not None:
+        sys.exit(code)
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+def console() -> None:
+    """The ``jaxattn`` command and ``python -m jaxattn.cli``: :func:`main`, then
+    :func:`end_process`. (An exception from main, a bug, ends the normal way, traceback first.)"""
+    end_process(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()
