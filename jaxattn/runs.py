@@ -35,7 +35,7 @@ def capture_task(tc: C.CaptureConfig, n_layers: int = 2) -> CaptureTask:
 
 
 def capture_params(tc: C.CaptureConfig) -> CaptureParams:
-    """The traced task parameters of a config, as NumPy scalars (jitted code takes them)."""
+    """The traced task parameters of a config, as 0-d NumPy arrays (jitted code takes them)."""
     return CaptureParams(
         robot_radius=tc.robot_radius,
         move=tc.move,
