@@ -85,6 +85,12 @@ PY
 } >"$OUT/gpu.txt" 2>&1
 head -30 "$OUT/gpu.txt"
 
+# Every result but checkpoints, in one file (the device tool brings back 8 files at most),
+# packed again after each step so that a call cut off by its time limit still brings back the
+# steps it finished.
+pack() { (cd "$R" && find . -name checkpoints -prune -o -type f -size -8M -print |
+  tar czf "$OUT/results.tgz" -T -); }
+
 for step in $STEPS; do
   case $step in
     bench)
@@ -136,9 +142,7 @@ for step in $STEPS; do
         done <"$GPU_GUIDING"
       fi ;;
   esac
+  pack
 done
-
-# Every result but checkpoints, in one file (the device tool brings back 8 files at most).
-(cd "$R" && find . -name checkpoints -prune -o -type f -size -8M -print | tar czf "$OUT/results.tgz" -T -)
 echo "== gpu.sh done in $(elapsed) s"
 ls -la "$OUT"
