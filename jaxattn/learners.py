@@ -115,38 +115,6 @@ def layer_mask(name: str, n_layers: int) -> tuple[float, ...]:
     return tuple(1.0 if i == k else 0.0 for i in range(n_layers))
 
 
-def preset_values(
-    n_layers: int,
-    alpha,
-    lam,
-    epsilon: float,
-    gamma: float,
-    bias: float,
-) -> dict[str, LearnerParams]:
-    """The paper's systems as parameter sets of the one K-layer learner, as NumPy float32
-    arrays (see :func:`presets`, which puts them on the device).
-
-    ``alpha`` and ``lam`` are per-layer sequences (length K). ``sarsaK`` keeps only layer K's
-    ``alpha`` and ``lam`` (the others are 0, so their tables stay zero and contribute nothing);
-    ``proposed`` keeps all; ``proposed2`` (K = 3) keeps layers 1 and 2. Jitted code takes
-    these as they are; the trainer builds from them, since even ``jnp.asarray`` compiles a small
-    program for each dtype and shape before the trainer compiles anything.
-    """
-    alpha = np.asarray(alpha, np.float32).reshape(n_layers)
-    lam = np.asarray(lam, np.float32).reshape(n_layers)
-    out = {}
-    for name in learner_names(n_layers):
-        mask = np.asarray(layer_mask(name, n_layers), np.float32)
-        out[name] = LearnerParams(
-            alpha=alpha * mask,
-            lam=lam * mask,
-            epsilon=np.float32(epsilon),
-            gamma=np.float32(gamma),
-            bias=np.float32(bias),
-        )
-    return out
-
-
 def presets(
     n_layers: int,
     alpha,
@@ -154,16 +122,38 @@ def presets(
     epsilon: float,
     gamma: float,
     bias: float,
+    *,
+    numpy: bool = False,
 ) -> dict[str, LearnerParams]:
-    """:func:`preset_values` as JAX arrays."""
-    values = preset_values(n_layers, alpha, lam, epsilon, gamma, bias)
-    return {name: jax.tree.map(jnp.asarray, v) for name, v in values.items()}
+    """The paper's systems as parameter sets of the one K-layer learner: JAX arrays, or with
+    ``numpy=True`` NumPy float32 arrays.
+
+    ``alpha`` and ``lam`` are per-layer sequences (length K). ``sarsaK`` keeps only layer K's
+    ``alpha`` and ``lam`` (the others are 0, so their tables stay zero and contribute nothing);
+    ``proposed`` keeps all; ``proposed2`` (K = 3) keeps layers 1 and 2. Jitted code takes
+    either; the trainer builds from the NumPy ones, since even ``jnp.asarray`` compiles a small
+    program for each dtype and shape before the trainer compiles anything.
+    """
+    alpha = np.asarray(alpha, np.float32).reshape(n_layers)
+    lam = np.asarray(lam, np.float32).reshape(n_layers)
+    out = {}
+    for name in learner_names(n_layers):
+        mask = np.asarray(layer_mask(name, n_layers), np.float32)
+        values = LearnerParams(
+            alpha=alpha * mask,
+            lam=lam * mask,
+            epsilon=np.float32(epsilon),
+            gamma=np.float32(gamma),
+            bias=np.float32(bias),
+        )
+        out[name] = values if numpy else jax.tree.map(jnp.asarray, values)
+    return out
 
 
 def stack_learners(learners: dict[str, LearnerParams]) -> LearnerParams:
     """Stack named learner params along a leading L axis (in dict order): the ``lparams`` of
     one sweep value for :func:`jaxattn.train.train` (``jax.tree.map(lambda x: x[None], ...)``
-    adds the sweep axis). NumPy leaves (:func:`preset_values`) stack with NumPy, on the host;
+    adds the sweep axis). NumPy leaves (``presets(..., numpy=True)``) stack with NumPy, on the host;
     any other with ``jnp.stack``."""
 
     def stack(*xs):

@@ -47,8 +47,8 @@ def capture_params(tc: C.CaptureConfig) -> CaptureParams:
 
 
 def learner_params(lc: C.LearnerConfig, n_layers: int) -> dict[str, L.LearnerParams]:
-    """The config's learner presets, as NumPy arrays (:func:`jaxattn.learners.preset_values`)."""
-    return L.preset_values(n_layers, lc.alpha, lc.lam, lc.epsilon, lc.gamma, lc.bias)
+    """The config's learner presets, as NumPy arrays (:func:`jaxattn.learners.presets`)."""
+    return L.presets(n_layers, lc.alpha, lc.lam, lc.epsilon, lc.gamma, lc.bias, numpy=True)
 
 
 def sweep_configs(

@@ -51,24 +51,17 @@ class CaptureParams:
 
     def as_numpy(self) -> CaptureParams:
         """The same values as NumPy arrays of :meth:`as_arrays`' dtypes (no device work)."""
-        return CaptureParams(
-            robot_radius=np.asarray(self.robot_radius, np.float32),
-            move=np.asarray(self.move, np.float32),
-            u0=np.asarray(self.u0, np.float32),
-            sigma2=np.asarray(self.sigma2, np.float32),
-            flip_every=np.asarray(self.flip_every, np.int32),
-            random_start_sign=np.asarray(self.random_start_sign, np.bool_),
-        )
+        return self._cast(np.asarray)
 
     def as_arrays(self) -> CaptureParams:
-        return CaptureParams(
-            robot_radius=jnp.asarray(self.robot_radius, jnp.float32),
-            move=jnp.asarray(self.move, jnp.float32),
-            u0=jnp.asarray(self.u0, jnp.float32),
-            sigma2=jnp.asarray(self.sigma2, jnp.float32),
-            flip_every=jnp.asarray(self.flip_every, jnp.int32),
-            random_start_sign=jnp.asarray(self.random_start_sign, jnp.bool_),
-        )
+        return self._cast(jnp.asarray)
+
+    def _cast(self, asarray) -> CaptureParams:
+        return CaptureParams(**{k: asarray(getattr(self, k), dt) for k, dt in _DTYPES.items()})
+
+
+_DTYPES = {"robot_radius": np.float32, "move": np.float32, "u0": np.float32,
+           "sigma2": np.float32, "flip_every": np.int32, "random_start_sign": np.bool_}  # fmt: skip
 
 
 @struct.dataclass
