@@ -85,6 +85,16 @@ def fig3_train(sets: int, trials: int, backend: str) -> dict:
             "device": r.device}  # fmt: skip
 
 
+def draws_program(sets: int, chunk: int):
+    """``(draws, keys, n_learners)``: the paper-scale config's chunk draws
+    (:func:`jaxattn.draws.chunk_draws` of ``chunk`` trials from ``trial0``) as a function of
+    ``(set keys, trial0)``, and the keys of ``sets`` sets."""
+    cfg = C.CaptureExperiment()
+    task, _, tparams, _, names = build_capture(cfg)
+    keys = set_keys(cfg.run.seed, range(sets))
+    return (lambda k, t: chunk_draws(task, k, t, chunk, tparams, len(names))), keys, len(names)
+
+
 def compile_split(sets: int, chunk: int) -> dict:
     """Where a chunk's compile goes, at ``sets`` x the three learners on one device: the chunk's
     random draws alone (:func:`jaxattn.draws.chunk_draws`, which both paths run first), then the
@@ -92,14 +102,10 @@ def compile_split(sets: int, chunk: int) -> dict:
     XLA's default options and with ``jaxattn.train.FAST_CPU_COMPILE`` (LLVM -O1), whatever the
     platform (on a CPU the draws compiled 2.45 s at -O2 and 0.85 s at -O1, running as fast)."""
     cfg = C.CaptureExperiment()
-    task, _, tparams, _, names = build_capture(cfg)
-    keys = set_keys(cfg.run.seed, range(sets))
-    n_learners = len(names)
+    draws, keys, n_learners = draws_program(sets, chunk)
     out = {"sets": sets, "chunk": chunk}
     t0 = time.perf_counter()
-    lowered = jax.jit(lambda k, t: chunk_draws(task, k, t, chunk, tparams, n_learners)).lower(
-        keys, jnp.int32(0)
-    )
+    lowered = jax.jit(draws).lower(keys, jnp.int32(0))
     lower_s = time.perf_counter() - t0
     for label, options in (("default", None), ("O1", FAST_CPU_COMPILE)):
         t1 = time.perf_counter()

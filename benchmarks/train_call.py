@@ -72,45 +72,32 @@ def _warm_ms(fn, *args, repeats: int = 5) -> float:
 
 
 def call(sets: int, trials: int, chunk: int) -> dict:
-    """The train call with a mark at each stage (seconds from the call)."""
+    """The train call with a mark at each stage (seconds from the call), wrapped as
+    :mod:`benchmarks.timeline` wraps a whole command."""
     import jax
 
     import jaxattn.train as T
     from jaxattn import config as C
     from jaxattn import runs
 
-    marks: list[tuple[str, float]] = []
-    t0 = time.perf_counter()
+    from . import timeline
 
-    def mark(name):
-        marks.append((name, round(time.perf_counter() - t0, 4)))
-
-    def wrap(owner, name, label):
-        f = getattr(owner, name)
-
-        def wrapped(*a, **k):
-            mark(f"{label} start")
-            out = f(*a, **k)
-            mark(f"{label} end")
-            return out
-
-        setattr(owner, name, wrapped)
-        return f
-
-    wrap(runs, "build_configs", "build params")
-    wrap(T, "sharded_chunk_fn", "chunk object")
-    wrap(jax.stages.Traced, "lower", "lower")
-    wrap(jax.stages.Lowered, "compile", "compile")
+    for owner, name in [(runs, "build_configs"), (T, "sharded_chunk_fn"),
+                        (jax.stages.Traced, "lower"), (jax.stages.Lowered, "compile")]:  # fmt: skip
+        timeline._wrap(owner, name)
     cfg = C.CaptureExperiment(run=C.RunConfig(sets=sets, trials=trials, chunk=chunk))
     n_chunks = [0]
 
     def on_chunk(p):
         n_chunks[0] += 1
         if n_chunks[0] == 1:
-            mark("first chunk done")
+            timeline.mark("first chunk done")
 
+    timeline.mark("call")
     r = runs.train_capture(cfg, on_chunk=on_chunk)
-    mark("returned")
+    timeline.mark("returned")
+    start = next(t for t, name in timeline.MARKS if name == "call")
+    marks = [(name, round(t - start, 4)) for t, name in timeline.MARKS if t >= start]
     return {"marks": marks, "compile_s": r.compile_s, "run_s": r.run_s, "ran": r.chunk_backend,
             "device": r.device, "chunks": n_chunks[0]}  # fmt: skip
 
@@ -120,13 +107,9 @@ def draws(sets: int, chunk: int, rng_kernel: bool) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxattn import config as C
-    from jaxattn.draws import chunk_draws, set_keys
-    from jaxattn.runs import build_capture
+    from .kernel import draws_program
 
-    task, _, tparams, _, names = build_capture(C.CaptureExperiment())
-    keys = set_keys(0, range(sets))
-    fn = lambda k, t: chunk_draws(task, k, t, chunk, tparams, len(names))  # noqa: E731
+    fn, keys, _ = draws_program(sets, chunk)
     t0 = time.perf_counter()
     with _rng_kernel(rng_kernel):
         lowered = jax.jit(fn).lower(keys, jnp.int32(0))

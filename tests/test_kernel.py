@@ -174,7 +174,7 @@ def test_kernel_lowers_for_cuda(runs):
 def test_kernel_draws_lower_to_the_threefry_kernel_for_cuda():
     """Lowered as the trainer lowers it, the fused chunk draws its random numbers with JAX's
     threefry GPU kernel (one custom call per hash) instead of XLA ops; JAX's own default is
-    the XLA ops (the rounds' rotations by 13 and 15 bits among them), and the switch does not
+    the XLA ops (the rounds' shifts among them), and the switch does not
     outlive the lowering."""
     from jax._src import config as jax_config
 
