@@ -11,6 +11,8 @@ an earlier variant filled (XLA keeps compiled GPU kernels for a process's life):
   chunks, and the copies back to the host.
 * ``call_xla_rng``: the same with the fused chunk's draws lowered to XLA's own ops (JAX's
   default) instead of threefry's GPU kernel (:data:`jaxattn.chunk_pallas.RNG_KERNEL_LOWERING`).
+* ``first_compile``: two tiny programs compiled one after the other, then the fused chunk:
+  what a process's first compile pays once (the compiler's own start) apart from the chunk's.
 * ``draws`` / ``draws_rng_kernel``: the chunk's random draws alone
   (:func:`jaxattn.draws.chunk_draws`) with JAX's default lowering of threefry and with its GPU
   kernel lowering (``jax_threefry_gpu_kernel_lowering``); lowering, compile and a warm call
@@ -41,8 +43,8 @@ import sys
 import time
 from pathlib import Path
 
-VARIANTS = ("call", "call_xla_rng", "draws", "draws_rng_kernel", "chunk", "chunk_rng_kernel",
-            "kernel_only", "chunk_opts", "blocks", "split")  # fmt: skip
+VARIANTS = ("call", "call_xla_rng", "first_compile", "draws", "draws_rng_kernel", "chunk",
+            "chunk_rng_kernel", "kernel_only", "chunk_opts", "blocks", "split")  # fmt: skip
 BLOCKS = (32, 64, 128)
 OPTION_SETS = {
     "autotune 0": {"xla_gpu_autotune_level": 0},
@@ -100,6 +102,25 @@ def call(sets: int, trials: int, chunk: int) -> dict:
     marks = [(name, round(t - start, 4)) for t, name in timeline.MARKS if t >= start]
     return {"marks": marks, "compile_s": r.compile_s, "run_s": r.run_s, "ran": r.chunk_backend,
             "device": r.device, "chunks": n_chunks[0]}  # fmt: skip
+
+
+def first_compile(sets: int, chunk: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from .capture import build
+
+    out = {}
+    for name, fn in (("tiny 1", lambda x: x + 1), ("tiny 2", lambda x: x * 2)):
+        t0 = time.perf_counter()
+        lowered = jax.jit(fn).lower(jnp.zeros(4, jnp.float32))
+        t1 = time.perf_counter()
+        lowered.compile()
+        out[name] = {"lower_s": t1 - t0, "compile_s": time.perf_counter() - t1}
+    b = build(3 * sets, chunk, jax.local_devices()[:1], None, "pallas")
+    out["chunk"] = {"lower_s": b.lower_s, "compile_s": b.compile_s - b.lower_s,
+                    "run_ms": _warm_ms(b.call, 0, repeats=3)}  # fmt: skip
+    return out
 
 
 def draws(sets: int, chunk: int, rng_kernel: bool) -> dict:
@@ -253,6 +274,8 @@ def child(variant: str, sets: int, trials: int, chunk: int) -> dict:
             out = call(sets, trials, chunk)
     elif variant == "split":
         out = split(sets, chunk)
+    elif variant == "first_compile":
+        out = first_compile(sets, chunk)
     elif variant.startswith("draws"):
         out = draws(sets, chunk, variant == "draws_rng_kernel")
     else:
@@ -290,9 +313,12 @@ def _table(rows: list[dict]) -> str:
         else:
             for key, x in r.items():
                 if isinstance(x, dict):
-                    body = (x["error"][:200] if "error" in x else
-                            f"lower {x['lower_s']:.3f} s, compile {x['compile_s']:.3f} s, "
-                            f"warm call {x['run_ms']} ms")  # fmt: skip
+                    body = (
+                        x["error"][:200]
+                        if "error" in x
+                        else f"lower {x['lower_s']:.3f} s, compile {x['compile_s']:.3f} s"
+                        + (f", warm call {x['run_ms']} ms" if "run_ms" in x else "")
+                    )
                     lines.append(f"{v:<18} {key:<22} {body}")
     return "\n".join(lines)
 
