@@ -311,6 +311,7 @@ def whole_command(sets: int = 100, trials: int = 20_000, timeout_s: float = 900)
         "compile_s": timing["compile_s"],
         "run_s": timing["run_s"],
         "checkpoint_s": timing.get("checkpoint_s"),
+        "checkpoint_write_s": timing.get("checkpoint_write_s"),
         "rest_s": wall - import_s - train_s,
         "backend": timing.get("chunk_backend"),
         "device": timing.get("device"),

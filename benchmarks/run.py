@@ -422,7 +422,8 @@ def table(result: dict) -> str:
                 f"whole command, reproduce capture {c['sets']} sets x {c['trials']:,} trials "
                 f"({c['backend']}): {c['wall_s']:.1f} s = import {c['import_s']:.1f} + compile "
                 f"{c['compile_s']:.1f} + run {c['run_s']:.1f} (checkpoints "
-                f"{c['checkpoint_s'] or 0:.1f}) + rest {c['rest_s']:.1f} s"
+                f"{c['checkpoint_s'] or 0:.1f}; written on a thread in "
+                f"{c.get('checkpoint_write_s') or 0:.1f}) + rest {c['rest_s']:.1f} s"
             )
     same = result.get("same")
     if same and "error" in same:

@@ -89,7 +89,10 @@ def run(
         "n_actions": layers.n_actions,
     }
 
-    spent = {"checkpoint_s": 0.0}  # snapshot and train-state writes, inside the train call
+    # The train call's time on snapshots and train states (host copies, handing the writes
+    # over); the writes themselves run on a thread (`writes`) while training and the figures go
+    # on, and their time is `checkpoint_write_s`.
+    spent = {"checkpoint_s": 0.0}
 
     def on_chunk(p):
         t0 = time.perf_counter()
@@ -97,41 +100,48 @@ def run(
         if p.trial in snapshot_trials:  # persist snapshots as soon as they are taken
             tables = p.tables()  # every process gathers; process 0 alone writes
             for w, c in enumerate(cfgs if distributed.is_primary() else ()):
-                ckpt.save(
+                writes.submit(
+                    ckpt.save,
                     sweep_folder(out, sweep, w) / "checkpoints" / f"trial_{p.trial:09d}",
                     ckpt.snapshot_arrays(tables, names, w),
                     dict(snap_meta, config=C.to_dict(c), trial=p.trial),
                 )
-        saver.maybe_save(p, final=p.trial == cfg.run.trials)
+        saver.maybe_save(p, final=p.trial == cfg.run.trials, writes=writes)
         spent["checkpoint_s"] += time.perf_counter() - t0
 
     common.import_in_background("orbax.checkpoint", "jaxattn.plots", "jaxattn.experiments.qtables")
     label = "capture" + (f" ({sweep[0]} x {len(sweep[1])})" if sweep else "") + distributed.label()
     start = state.trial if state else 0
-    with tqdm(
-        total=cfg.run.trials, initial=start, desc=label, unit="trial", disable=not progress
-    ) as bar:
-        result = train_capture(
-            cfg,
-            sweep,
-            on_chunk=on_chunk,
-            tables=state.tables if state else None,
-            start_trial=start,
-        )
-    # Process 0 writes the files; the others wait for it, and fail if it fails.
-    return distributed.on_primary(
-        _write, cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers, spent
-    )
+    with common.BackgroundWrites() as writes:
+        with tqdm(
+            total=cfg.run.trials, initial=start, desc=label, unit="trial", disable=not progress
+        ) as bar:
+            result = train_capture(
+                cfg,
+                sweep,
+                on_chunk=on_chunk,
+                tables=state.tables if state else None,
+                start_trial=start,
+            )
+        # Process 0 writes the files; the others wait for it, and fail if it fails.
+        return distributed.on_primary(
+            _write, cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers, spent,
+            writes,
+        )  # fmt: skip
 
 
-def _write(cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers, spent) -> dict:
+def _write(
+    cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers, spent, writes
+) -> dict:
+    """The files of a finished train call. ``metrics.json`` and the summary come last, once
+    every checkpoint of ``writes`` is on disk (a run is complete when its summary exists)."""
     from jaxattn import plots
 
     from . import qtables
 
     start = state.trial if state else 0
     success = common.join_success(state, result.success)
-    written, by_value = {}, {}
+    records, by_value = {}, {}
     finals = {name: [] for name in result.run_names}
     errors = {name: [] for name in result.run_names}
     for w, c in enumerate(cfgs):
@@ -141,7 +151,6 @@ def _write(cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers,
             "capture", C.to_dict(c), c.run.sets, c.run.trials, success[w], result,
             MOVING_AVERAGE, start, backend_requested=cfg.run.backend, **spent,
         )  # fmt: skip
-        write_json(folder / "metrics.json", metrics)
         fig3(success[w], result.run_names, folder / "fig3.png", c, with_n=bool(sweep))
         snapshots = {}
         for trial in sorted(snapshot_trials):
@@ -156,12 +165,18 @@ def _write(cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers,
         for name in result.run_names:
             finals[name].append(metrics["final_success"][name])
             errors[name].append(metrics["final_success_se"][name])
-        written[str(folder)] = metrics
+        records[folder] = metrics
         by_value[format_value(sweep[1][w]) if sweep else ""] = metrics
     if sweep:
         plots.sweep_summary(
             sweep[0], [format_value(v) for v in sweep[1]], finals, out / "sweep.png", se=errors,
             title=f"capture task: final success, mean ± SE over {cfg.run.sets} sets",
         )  # fmt: skip
+    writes.wait()
+    written = {}
+    for folder, metrics in records.items():
+        metrics["timing"]["checkpoint_write_s"] = writes.busy_s
+        write_json(folder / "metrics.json", metrics)
+        written[str(folder)] = metrics
     common.write_summary(out, "capture", sweep[0] if sweep else None, common.summary_rows(by_value))
     return written

@@ -244,6 +244,65 @@ def _prepare_output(
     return None
 
 
+class BackgroundWrites:
+    """Checkpoint writes on one background thread, in the order they are given, while the
+    caller goes on training or drawing figures (the writes are mostly orbax and file I/O).
+
+    What is handed over must be the caller's to give away: host arrays it no longer changes. A
+    write that failed is raised by the next :meth:`submit` or by :meth:`wait`. Leaving the
+    ``with`` block waits for every write, also when the block raised (then a write's own error
+    is dropped for the block's), so that nothing computed is lost to an early return.
+    ``busy_s`` is the writer's time, ``waited_s`` the caller's time spent waiting for it.
+    """
+
+    def __init__(self):
+        self._pool = None
+        self._pending: list = []
+        self.busy_s = 0.0
+        self.waited_s = 0.0
+
+    def __enter__(self):
+        import concurrent.futures
+
+        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="jaxattn-writes")
+        return self
+
+    def submit(self, fn, *args) -> None:
+        for f in [f for f in self._pending if f.done()]:
+            self._pending.remove(f)
+            f.result()
+
+        def timed():
+            t0 = time.perf_counter()
+            try:
+                fn(*args)
+            finally:
+                self.busy_s += time.perf_counter() - t0
+
+        self._pending.append(self._pool.submit(timed))
+
+    def wait(self) -> None:
+        """Block until every write given so far is on disk; raise the first that failed."""
+        t0 = time.perf_counter()
+        pending, self._pending = self._pending, []
+        try:
+            for f in pending:
+                f.result()
+        finally:
+            self.waited_s += time.perf_counter() - t0
+
+    def __exit__(self, kind, err, tb):
+        try:
+            if kind is None:
+                self.wait()
+            else:
+                import concurrent.futures
+
+                concurrent.futures.wait(self._pending)
+        finally:
+            self._pool.shutdown()
+
+
 class StateSaver:
     """Saves the resumable train state every ``every`` trials (0: at most once a minute)."""
 
@@ -253,9 +312,10 @@ class StateSaver:
         self.last_trial = state.trial if state else 0
         self.last_time = time.monotonic()
 
-    def maybe_save(self, progress, final: bool = False) -> bool:
+    def maybe_save(self, progress, final: bool = False, writes: BackgroundWrites | None = None):
         """Save if due. In a multi-process run every process calls this after each chunk:
-        process 0 decides (its clock), all gather the tables, process 0 alone writes."""
+        process 0 decides (its clock), all gather the tables, process 0 alone writes, on the
+        thread of ``writes`` if given (else before returning). Returns whether it saved."""
         from jaxattn import checkpoint as ckpt
         from jaxattn import distributed
 
@@ -272,10 +332,6 @@ class StateSaver:
             _test_crash(progress.trial)
             return True
         success = join_success(self.prior, progress.success())
-        arrays = {
-            "tables": {f"layer{k + 1}": t for k, t in enumerate(tables)},
-            "success_bits": np.packbits(success, axis=-1),
-        }
         meta = {
             "kind": "train_state",
             "trial": progress.trial,
@@ -284,18 +340,29 @@ class StateSaver:
             "processes": distributed.process_count(),
             "versions": versions(),
         }
-        ckpt.save(self.path, arrays, meta)
-        _test_crash(progress.trial)
+
+        def write():
+            arrays = {
+                "tables": {f"layer{k + 1}": t for k, t in enumerate(tables)},
+                "success_bits": np.packbits(success, axis=-1),
+            }
+            ckpt.save(self.path, arrays, meta)
+
+        if writes is None:
+            write()
+        else:
+            writes.submit(write)
+        _test_crash(progress.trial, writes)
         return True
 
 
 CRASH_ENV = "JAXATTN_TEST_CRASH_AFTER_TRIAL"  # tests only: "TRIAL" or "TRIAL:PROCESS"
 
 
-def _test_crash(trial: int) -> None:
-    """For the tests: once the train state of ``TRIAL`` trials is saved, every process of the
-    run (or process ``PROCESS`` alone) kills itself, as ``kill -9`` would, after a barrier so
-    that process 0's save is complete."""
+def _test_crash(trial: int, writes: BackgroundWrites | None = None) -> None:
+    """For the tests: once the train state of ``TRIAL`` trials is saved (``writes`` waited
+    for), every process of the run (or process ``PROCESS`` alone) kills itself, as ``kill -9``
+    would, after a barrier so that process 0's save is complete."""
     at, _, who = os.environ.get(CRASH_ENV, "").partition(":")
     if at != str(trial):
         return
@@ -303,6 +370,8 @@ def _test_crash(trial: int) -> None:
 
     from jaxattn import distributed
 
+    if writes is not None:
+        writes.wait()
     distributed.agree(True)
     if who in ("", str(distributed.process_index())):
         os.kill(os.getpid(), signal.SIGKILL)

@@ -170,6 +170,42 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
                 assert ta[learner][layer].tobytes() == tb[learner][layer].tobytes()
 
 
+def test_background_writes_keep_order_wait_and_raise():
+    """Checkpoint writes on their thread: done in the order given, all on disk after wait()
+    and after the block (also one that raised), a failed write raised by the next submit."""
+    from jaxattn.experiments.common import BackgroundWrites
+
+    done = []
+
+    def slow(i):
+        time.sleep(0.02 * (5 - i))  # the first given is the slowest
+        done.append(i)
+
+    def broken():
+        raise OSError("disk full")
+
+    with BackgroundWrites() as writes:
+        for i in range(5):
+            writes.submit(slow, i)
+        assert done != [0, 1, 2, 3, 4]  # still writing
+        writes.wait()
+        assert done == [0, 1, 2, 3, 4] and writes.busy_s >= 0.02 * 15
+        writes.submit(broken)
+        with pytest.raises(OSError, match="disk full"):
+            writes.wait()
+    with pytest.raises(KeyError):
+        with BackgroundWrites() as writes:
+            writes.submit(slow, 0)
+            raise KeyError("the block failed")
+    assert done[-1] == 0 and len(done) == 6  # waited for, though the block raised
+    with pytest.raises(OSError, match="disk full"):
+        with BackgroundWrites() as writes:
+            writes.submit(broken)
+            while not writes._pending[0].done():
+                time.sleep(0.001)
+            writes.submit(slow, 4)
+
+
 # The final tables of this small run pin the semantics of task, learner and trainer: any change
 # to what a run computes changes this digest (jax is pinned in pyproject.toml). Recompute it
 # only for an intended change of semantics, and say so in the commit.
