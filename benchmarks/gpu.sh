@@ -11,8 +11,9 @@
 #   blocks   python -m benchmarks.kernel: runs per GPU program (32, 64, 128) at 30,000 runs
 #   depth    jaxattn reproduce depth at paper scale (100 sets x 20,000 trials a cell)
 #   timeline python -m benchmarks.timeline: where the whole paper-scale `jaxattn reproduce
-#            capture` command's time goes (imports, tracing, compile, run, each file, exit);
-#            then benchmarks.kernel --compile-split: the chunk's compile, draws apart, -O2/-O1
+#            capture` command's time goes (imports, tracing, compile, run, each file, exit),
+#            with the figures drawn by worker processes (the default on >= 8 cores) and in
+#            the command's own process; then benchmarks.kernel --compile-split: the chunk's compile, draws apart, -O2/-O1
 #   traincall python -m benchmarks.train_call: the paper-scale train call's stages, and its
 #            compile taken apart (draws, threefry's GPU kernel lowering, the kernel alone,
 #            compiler options, runs per GPU program), each variant in a fresh process
@@ -104,6 +105,12 @@ for step in $STEPS; do
       until_mark "${MARK_TIMELINE:-360}" "$PY" -m benchmarks.timeline --out "$R/timeline" \
         $TIMELINE_ARGS >"$R/timeline.log" 2>&1
       echo "== timeline exit $? at $(elapsed) s"; tail -16 "$R/timeline.log"
+      # the same with the figures drawn in the command's own process (no figure workers)
+      # shellcheck disable=SC2086
+      JAXATTN_FIGURE_WORKERS=0 until_mark "${MARK_TIMELINE:-360}" "$PY" -m benchmarks.timeline \
+        --out "$R/timeline_serial" $TIMELINE_ARGS >"$R/timeline_serial.log" 2>&1
+      echo "== timeline, figures in one process, exit $? at $(elapsed) s"
+      tail -16 "$R/timeline_serial.log"
       # where the chunk's compile goes: the draws alone, each path, XLA -O2 and -O1
       # shellcheck disable=SC2086
       until_mark "${MARK_TIMELINE:-360}" "$PY" -m benchmarks.kernel --out "$R/compile" --same 0,0 \

@@ -22,6 +22,8 @@ from . import common
 from .common import format_value, versions, write_json
 
 MOVING_AVERAGE = 2000  # trials, the window of success_std (paper Fig. 3 left)
+QTABLES = "jaxattn.experiments.qtables"
+FIGURE_MODULES = ("jaxattn.plots", QTABLES, __name__)  # what a figure worker imports first
 
 
 def fig3(success, names, path: Path, cfg: C.CaptureExperiment, with_n: bool = False) -> Path:
@@ -73,6 +75,7 @@ def run(
     """Train (or continue an interrupted run), then write the files. Returns {folder: metrics}."""
     cfg = C.validate(C.resolve(cfg))
     cfgs = [C.validate(c) for c in sweep_configs(cfg, sweep)]
+    workers = common.figure_workers() if distributed.is_primary() else 0  # (checked first)
     out = Path(out)
     ident = identity(cfg, sweep)
     state = common.prepare_output(out, ident, force=force, resume=resume, total=cfg.run.trials)
@@ -112,7 +115,12 @@ def run(
     common.import_in_background("orbax.checkpoint", "jaxattn.plots", "jaxattn.experiments.qtables")
     label = "capture" + (f" ({sweep[0]} x {len(sweep[1])})" if sweep else "") + distributed.label()
     start = state.trial if state else 0
-    with common.BackgroundWrites() as writes:
+    # Process 0 draws the figures, in worker processes where there are cores to spare (they
+    # start now, so that they import while this one compiles and trains).
+    with (
+        common.FigureWorkers(workers, FIGURE_MODULES) as figures,
+        common.BackgroundWrites() as writes,
+    ):
         with tqdm(
             total=cfg.run.trials, initial=start, desc=label, unit="trial", disable=not progress
         ) as bar:
@@ -126,32 +134,33 @@ def run(
         # Process 0 writes the files; the others wait for it, and fail if it fails.
         return distributed.on_primary(
             _write, cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers, spent,
-            writes,
+            writes, figures,
         )  # fmt: skip
 
 
 def _write(
-    cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers, spent, writes
+    cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers, spent, writes, figures
 ) -> dict:
-    """The files of a finished train call. ``metrics.json`` and the summary come last, once
-    every checkpoint of ``writes`` is on disk (a run is complete when its summary exists)."""
+    """The files of a finished train call: the figures and Q-table outputs drawn by
+    ``figures`` (:class:`common.FigureWorkers`), ``metrics.json`` and the summary last, once
+    every figure and every checkpoint of ``writes`` is on disk (a run is complete when its
+    summary exists)."""
     from jaxattn import plots
-
-    from . import qtables
 
     start = state.trial if state else 0
     success = common.join_success(state, result.success)
-    records, by_value = {}, {}
+    records, by_value, drawn = {}, {}, []
     finals = {name: [] for name in result.run_names}
     errors = {name: [] for name in result.run_names}
     for w, c in enumerate(cfgs):
         folder = sweep_folder(out, sweep, w)
         folder.mkdir(parents=True, exist_ok=True)
-        metrics = common.metrics_record(
-            "capture", C.to_dict(c), c.run.sets, c.run.trials, success[w], result,
-            MOVING_AVERAGE, start, backend_requested=cfg.run.backend, **spent,
+        drawn.append(
+            figures.submit(
+                f"{__name__}:fig3", success[w], result.run_names, folder / "fig3.png", c,
+                bool(sweep),
+            )
         )  # fmt: skip
-        fig3(success[w], result.run_names, folder / "fig3.png", c, with_n=bool(sweep))
         snapshots = {}
         for trial in sorted(snapshot_trials):
             if trial in result.snapshots:  # taken in this call: already in memory
@@ -161,7 +170,13 @@ def _write(
                 folder / "checkpoints" / f"trial_{trial:09d}", expect_config=C.to_dict(c)
             )
             snapshots[trial] = ckpt.tables_by_learner(loaded, names)
-        qtables.write_outputs(folder, snapshots, names, c, layers)
+        for part in ("write_dominance", "write_policy"):
+            drawn.append(figures.submit(f"{QTABLES}:{part}", folder, snapshots, names, c, layers))
+        # (computed here while the workers draw)
+        metrics = common.metrics_record(
+            "capture", C.to_dict(c), c.run.sets, c.run.trials, success[w], result,
+            MOVING_AVERAGE, start, backend_requested=cfg.run.backend, **spent,
+        )  # fmt: skip
         for name in result.run_names:
             finals[name].append(metrics["final_success"][name])
             errors[name].append(metrics["final_success_se"][name])
@@ -172,6 +187,8 @@ def _write(
             sweep[0], [format_value(v) for v in sweep[1]], finals, out / "sweep.png", se=errors,
             title=f"capture task: final success, mean ± SE over {cfg.run.sets} sets",
         )  # fmt: skip
+    for future in drawn:
+        future.result()
     writes.wait()
     written = {}
     for folder, metrics in records.items():

@@ -85,6 +85,96 @@ def import_in_background(*modules: str) -> None:
     threading.Thread(target=load, name="jaxattn-imports", daemon=True).start()
 
 
+FIGURE_WORKERS_ENV = "JAXATTN_FIGURE_WORKERS"
+FIGURE_WORKERS_MIN_CORES = 8
+
+
+def figure_workers() -> int:
+    """How many processes draw a run's figures beside the main one.
+
+    ``JAXATTN_FIGURE_WORKERS`` if set (a whole number >= 0), else 3 on a machine of at least
+    :data:`FIGURE_WORKERS_MIN_CORES` cores and 0 below. A worker's start (an interpreter that
+    imports numpy, matplotlib and the figure code: about 2 s of one core) overlaps the compile
+    and the training, which is free where cores are idle (a GPU host) but on the 2-core CPU
+    would slow the training more than drawing in parallel saves.
+    """
+    value = os.environ.get(FIGURE_WORKERS_ENV)
+    if value is None:
+        return 3 if (os.cpu_count() or 1) >= FIGURE_WORKERS_MIN_CORES else 0
+    try:
+        n = int(value)
+    except ValueError:
+        n = -1
+    if n < 0:
+        from jaxattn.config import ConfigError
+
+        raise ConfigError(FIGURE_WORKERS_ENV, value, "must be a whole number >= 0")
+    return n
+
+
+def _figure_worker_start(modules: tuple[str, ...]) -> None:
+    """In a figure worker, before anything else: no accelerator (a figure needs none, and a
+    second process on the GPU would take its memory), then the figure modules."""
+    import importlib
+
+    os.environ["JAX_PLATFORMS"] = "cpu"
+    if "jax" in sys.modules:
+        sys.modules["jax"].config.update("jax_platforms", "cpu")
+    for m in modules:
+        importlib.import_module(m)
+
+
+def _figure_call(target: str, args: tuple):
+    import importlib
+
+    module, _, name = target.partition(":")
+    return getattr(importlib.import_module(module), name)(*args)
+
+
+class FigureWorkers:
+    """Files drawn by ``n`` spawned worker processes at once, or (``n = 0``) in this process.
+
+    ``submit("module:function", *args)`` returns a future of ``function(*args)``; the arguments
+    travel pickled (NumPy arrays and configs, never JAX arrays). The workers start on entering
+    the ``with`` block, so that they import while the caller compiles and trains; leaving it
+    waits for them. With ``n = 0`` a call runs at submit, and its error is the future's.
+    """
+
+    def __init__(self, n: int, modules: tuple[str, ...] = ()):
+        self.n, self.modules, self._pool = n, tuple(modules), None
+
+    def __enter__(self):
+        if self.n > 0:
+            import concurrent.futures
+            import multiprocessing
+
+            self._pool = concurrent.futures.ProcessPoolExecutor(
+                self.n,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_figure_worker_start,
+                initargs=(self.modules,),
+            )
+            for _ in range(self.n):  # start every worker now (the pool starts them lazily)
+                self._pool.submit(int)
+        return self
+
+    def submit(self, target: str, *args):
+        if self._pool is not None:
+            return self._pool.submit(_figure_call, target, args)
+        import concurrent.futures
+
+        done = concurrent.futures.Future()
+        try:
+            done.set_result(_figure_call(target, args))
+        except Exception as err:
+            done.set_exception(err)
+        return done
+
+    def __exit__(self, kind, err, tb):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=kind is not None)
+
+
 def versions() -> dict:
     import jax
     import jaxlib

@@ -120,7 +120,8 @@ def _stage(trial: int, trials: list[int]) -> str:
 def write_outputs(
     folder: Path, snapshots: dict[int, tuple], names: tuple[str, ...], cfg, layers
 ) -> list[Path]:
-    """Write ``fig4.png``, ``dominance.json`` and ``policy.png`` of one config into ``folder``.
+    """Write ``fig4.png``, ``dominance.json`` and ``policy.png`` of one config into ``folder``
+    (:func:`write_dominance`, then :func:`write_policy`).
 
     Args:
       snapshots: trial -> tuple over layers of float32 [S, L, cells_k, A] (one config's sets;
@@ -133,17 +134,36 @@ def write_outputs(
     fig4.png shows the early (first) and the final (last) snapshot side by side; dominance.json
     holds every snapshot. Returns the paths written.
     """
-    from jaxattn import plots
+    return write_dominance(folder, snapshots, names, cfg, layers) + write_policy(
+        folder, snapshots, names, cfg, layers
+    )
 
+
+def _checked(folder: Path, snapshots: dict) -> Path:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     if not snapshots:
         raise ValueError("write_outputs: no snapshot to analyse")
-    trials = sorted(snapshots)
-    paths = []
-    sigma = f"σ² = {cfg.task.sigma2:g}" + (
+    return folder
+
+
+def _sigma(cfg) -> str:
+    return f"σ² = {cfg.task.sigma2:g}" + (
         f", n = {cfg.task.flip_every}" if cfg.task.flip_every != 1 else ""
     )
+
+
+def write_dominance(
+    folder: Path, snapshots: dict[int, tuple], names: tuple[str, ...], cfg, layers
+) -> list[Path]:
+    """``dominance.json`` and ``fig4.png`` (of two layers or more; none for one layer); the
+    arguments as :func:`write_outputs`'."""
+    from jaxattn import plots
+
+    folder = _checked(folder, snapshots)
+    trials = sorted(snapshots)
+    paths = []
+    sigma = _sigma(cfg)
     sets = int(snapshots[trials[0]][0].shape[0])
     if layers.n_layers >= 2:
         record = dominance_record(snapshots, names, cfg, layers)
@@ -179,6 +199,19 @@ def write_outputs(
                     title=f"Fig. 4: dominance ({DOMINANT}), mean over {sets} sets, {sigma}",
                 )
             )
+    return paths
+
+
+def write_policy(
+    folder: Path, snapshots: dict[int, tuple], names: tuple[str, ...], cfg, layers
+) -> list[Path]:
+    """``policy.png``: each learner's greedy move at every snapshot; the arguments as
+    :func:`write_outputs`'."""
+    from jaxattn import plots
+
+    folder = _checked(folder, snapshots)
+    trials = sorted(snapshots)
+    sets = int(snapshots[trials[0]][0].shape[0])
     presets = learner_presets(cfg, layers)
     moves = capture_moves(layers.n_actions)
     # Three layers: the greedy move is averaged over the ẏ_prev cells (36 columns would not
@@ -196,15 +229,14 @@ def write_outputs(
             )
             rows.append((f"{name}\n{_stage(t, trials)}", m.mean))
     pooled = " over ẏ_prev and" if layers.mesh.ndim > 3 else ""
-    paths.append(
+    return [
         plots.policy_maps(
             rows,
             mesh,
             folder / "policy.png",
-            title=f"Greedy policy of each learner (mean{pooled} over {sets} sets), {sigma}",
+            title=f"Greedy policy of each learner (mean{pooled} over {sets} sets), {_sigma(cfg)}",
         )
-    )
-    return paths
+    ]
 
 
 class Explored(NamedTuple):

@@ -206,6 +206,27 @@ def test_background_writes_keep_order_wait_and_raise():
             writes.submit(slow, 4)
 
 
+def test_figure_workers_draw_the_same_files(tmp_path, monkeypatch):
+    """Figures drawn by spawned worker processes (as on a machine of many cores) are the same
+    bytes as those drawn in the command's own process, and a bad worker count is refused."""
+    from jaxattn.experiments import common
+
+    files = ("fig3.png", "fig4.png", "policy.png", "dominance.json", "summary.json")
+    got = {}
+    for n in ("0", "2"):
+        monkeypatch.setenv(common.FIGURE_WORKERS_ENV, n)
+        assert common.figure_workers() == int(n)
+        assert main(_small(tmp_path, n, "--trials", "200")) == 0
+        got[n] = {f: (tmp_path / n / f).read_bytes() for f in files}
+    assert got["0"] == got["2"]
+    monkeypatch.setenv(common.FIGURE_WORKERS_ENV, "-1")
+    with pytest.raises(C.ConfigError, match="JAXATTN_FIGURE_WORKERS = '-1': must be a whole"):
+        common.figure_workers()
+    monkeypatch.setenv(common.FIGURE_WORKERS_ENV, "two")
+    assert main(_small(tmp_path, "bad")) == 2  # refused before anything is written
+    assert not (tmp_path / "bad").exists()
+
+
 # The final tables of this small run pin the semantics of task, learner and trainer: any change
 # to what a run computes changes this digest (jax is pinned in pyproject.toml). Recompute it
 # only for an intended change of semantics, and say so in the commit.
