@@ -8,6 +8,8 @@
 #            1,000,000 runs, paper-scale Fig. 3 train call per path, the whole
 #            `jaxattn reproduce capture` command, xla-vs-pallas same numbers at paper scale,
 #            NumPy and Python baselines on this host's CPU, agreement       -> bench.{json,txt}
+#   cache    the timeline twice with JAX's persistent compilation cache (JAX_COMPILATION_
+#            CACHE_DIR): the first run fills it, the second finds its programs there
 #   blocks   python -m benchmarks.kernel: runs per GPU program (32, 64, 128) at 30,000 runs
 #   depth    jaxattn reproduce depth at paper scale (100 sets x 20,000 trials a cell)
 #   timeline python -m benchmarks.timeline: where the whole paper-scale `jaxattn reproduce
@@ -89,7 +91,7 @@ head -30 "$OUT/gpu.txt"
 # Every result but checkpoints, in one file (the device tool brings back 8 files at most),
 # packed again after each step so that a call cut off by its time limit still brings back the
 # steps it finished.
-pack() { (cd "$R" && find . -name checkpoints -prune -o -type f -size -8M -print |
+pack() { (cd "$R" && find . \( -name checkpoints -o -name xla-cache \) -prune -o -type f -size -8M -print |
   tar czf "$OUT/results.tgz" -T -); }
 
 for step in $STEPS; do
@@ -121,6 +123,17 @@ for step in $STEPS; do
       until_mark "${MARK_TRAINCALL:-300}" "$PY" -m benchmarks.train_call --out "$R/train_call" \
         $TRAIN_CALL_ARGS >"$R/train_call.log" 2>&1
       echo "== train_call exit $? at $(elapsed) s"; cut -c1-300 "$R/train_call.log" | tail -40 ;;
+    cache)
+      # the whole command with JAX's persistent compilation cache: a first run fills it, a
+      # second (a new process) finds every program there
+      for pass in fill warm; do
+        # shellcheck disable=SC2086
+        JAX_COMPILATION_CACHE_DIR="$R/xla-cache" JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 \
+          until_mark "${MARK_CACHE:-540}" "$PY" -m benchmarks.timeline --out "$R/cache_$pass" \
+          $TIMELINE_ARGS >"$R/cache_$pass.log" 2>&1
+        echo "== timeline, compilation cache ($pass), exit $? at $(elapsed) s"
+        tail -16 "$R/cache_$pass.log"
+      done ;;
     blocks)
       # shellcheck disable=SC2086
       until_mark "${MARK_BLOCKS:-400}" "$PY" -m benchmarks.kernel --out "$R/blocks" $BLOCK_ARGS \
