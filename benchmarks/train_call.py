@@ -13,6 +13,10 @@ an earlier variant filled (XLA keeps compiled GPU kernels for a process's life):
   default) instead of threefry's GPU kernel (:data:`jaxattn.chunk_pallas.RNG_KERNEL_LOWERING`).
 * ``first_compile``: two tiny programs compiled one after the other, then the fused chunk:
   what a process's first compile pays once (the compiler's own start) apart from the chunk's.
+* ``start_serial`` / ``start_overlap``: a command's start, after ``import jax``: the backend
+  (on a GPU the CUDA context) and then the imports of the trainer, orbax and the figure code,
+  or the backend started on a thread while the imports run (does the backend's start release
+  the interpreter?).
 * ``draws`` / ``draws_rng_kernel``: the chunk's random draws alone
   (:func:`jaxattn.draws.chunk_draws`) with JAX's default lowering of threefry and with its GPU
   kernel lowering (``jax_threefry_gpu_kernel_lowering``); lowering, compile and a warm call
@@ -43,8 +47,9 @@ import sys
 import time
 from pathlib import Path
 
-VARIANTS = ("call", "call_xla_rng", "first_compile", "draws", "draws_rng_kernel", "chunk",
-            "chunk_rng_kernel", "kernel_only", "chunk_opts", "blocks", "split")  # fmt: skip
+VARIANTS = ("call", "call_xla_rng", "first_compile", "start_serial", "start_overlap", "draws",
+            "draws_rng_kernel", "chunk", "chunk_rng_kernel", "kernel_only", "chunk_opts", "blocks",
+            "split")  # fmt: skip
 BLOCKS = (32, 64, 128)
 OPTION_SETS = {
     "autotune 0": {"xla_gpu_autotune_level": 0},
@@ -102,6 +107,38 @@ def call(sets: int, trials: int, chunk: int) -> dict:
     marks = [(name, round(t - start, 4)) for t, name in timeline.MARKS if t >= start]
     return {"marks": marks, "compile_s": r.compile_s, "run_s": r.run_s, "ran": r.chunk_backend,
             "device": r.device, "chunks": n_chunks[0]}  # fmt: skip
+
+
+START_MODULES = ("jaxattn.runs", "jaxattn.experiments.capture", "orbax.checkpoint", "jaxattn.plots")
+
+
+def start(overlap: bool) -> dict:
+    import importlib
+    import threading
+
+    import jax
+
+    spent = {}
+
+    def backend():
+        t = time.perf_counter()
+        jax.devices()
+        spent["backend_s"] = time.perf_counter() - t
+
+    t0 = time.perf_counter()
+    thread = threading.Thread(target=backend)
+    if overlap:
+        thread.start()
+    else:
+        backend()
+    t1 = time.perf_counter()
+    for m in START_MODULES:
+        importlib.import_module(m)
+    spent["imports_s"] = time.perf_counter() - t1
+    if overlap:
+        thread.join()
+    spent["wall_s"] = time.perf_counter() - t0
+    return spent
 
 
 def first_compile(sets: int, chunk: int) -> dict:
@@ -267,9 +304,14 @@ def child(variant: str, sets: int, trials: int, chunk: int) -> dict:
     t0 = time.perf_counter()
     import jax
 
-    jax.devices()
+    if variant.startswith("start"):
+        out = start(variant == "start_overlap")
+    else:
+        jax.devices()
     ready = time.perf_counter() - t0
-    if variant.startswith("call"):
+    if variant.startswith("start"):
+        pass
+    elif variant.startswith("call"):
         with _rng_kernel(variant == "call"):
             out = call(sets, trials, chunk)
     elif variant == "split":
@@ -301,6 +343,9 @@ def _table(rows: list[dict]) -> str:
             extra = f", bits equal {r['bits_equal']}" if "bits_equal" in r else ""
             lines.append(f"{v:<18} lower {r['lower_s']:.3f} s, compile {r['compile_s']:.3f} s, "
                          f"warm call {r['run_ms']} ms{extra}")  # fmt: skip
+        elif v.startswith("start"):
+            lines.append(f"{v:<18} backend {r['backend_s']:.3f} s, imports {r['imports_s']:.3f} s, "
+                         f"wall {r['wall_s']:.3f} s")  # fmt: skip
         elif v == "split":
             w = r["whole_chunk"]
             lines.append(f"{v:<18} one program: lower {w['lower_s']:.3f} s, compile "
