@@ -91,6 +91,24 @@ def _use_all_cores(cpu_devices: int | None = None) -> None:
     os.environ["XLA_FLAGS"] = flags.strip()
 
 
+def _start_backend() -> None:
+    """Start JAX's backend on a thread (on a GPU: the CUDA context and the device's allocator)
+    while the command goes on importing the trainer and building its config; the command's
+    first use of a device waits for it (JAX starts its backends under a lock). One process only:
+    ``jax.distributed`` must be initialised before any backend starts."""
+    import threading
+
+    def start():
+        try:
+            import jax
+
+            jax.devices()
+        except Exception:  # the command's own first use of a device raises it in its own words
+            pass
+
+    threading.Thread(target=start, name="jaxattn-backend", daemon=True).start()
+
+
 def _add_cluster_args(p: argparse.ArgumentParser) -> None:
     """The flags of a run spread over processes and hosts (README, "Several processes")."""
     g = p.add_argument_group(
@@ -532,6 +550,8 @@ def _run(argv: list[str], worker=None) -> int:
         if worker is not None:
             _use_all_cores(args.cpu_devices)
             distributed.join(worker)
+        elif args.command == "reproduce":
+            _start_backend()
         if args.command == "reproduce" and args.experiment == "capture":
             return _reproduce_capture(args)
         if args.command == "reproduce" and args.experiment == "guiding":
