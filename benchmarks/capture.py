@@ -133,7 +133,8 @@ def build(
         tparams = jax.device_put(tparams, devices[0])
     t0 = time.perf_counter()
     args = (jnp.int32(0), jnp.int32(chunk), lp, tparams)
-    with lowering(trainer):
+    # lowered as the trainer lowers it for a run of these runs at the default length
+    with lowering(trainer, n // n_dev, cfg.run.trials):
         lowered = jax.jit(fn, donate_argnums=0).lower(tables, keys, *args)
     lower_s = time.perf_counter() - t0
     compiled = lowered.compile(compiler_options=compiler_options)

@@ -112,7 +112,9 @@ def run(
         saver.maybe_save(p, final=p.trial == cfg.run.trials, writes=writes)
         spent["checkpoint_s"] += time.perf_counter() - t0
 
-    common.import_in_background("orbax.checkpoint", "jaxattn.plots", "jaxattn.experiments.qtables")
+    # What this process imports for its checkpoints (and, without figure workers, its
+    # figures), on a thread while XLA compiles.
+    later = ("orbax.checkpoint",) + (() if workers else ("jaxattn.plots", QTABLES))
     label = "capture" + (f" ({sweep[0]} x {len(sweep[1])})" if sweep else "") + distributed.label()
     start = state.trial if state else 0
     # Process 0 draws the figures, in worker processes where there are cores to spare (they
@@ -130,6 +132,7 @@ def run(
                 on_chunk=on_chunk,
                 tables=state.tables if state else None,
                 start_trial=start,
+                on_compile=lambda: common.import_in_background(*later),
             )
         # Process 0 writes the files; the others wait for it, and fail if it fails.
         return distributed.on_primary(
@@ -145,8 +148,6 @@ def _write(
     ``figures`` (:class:`common.FigureWorkers`), ``metrics.json`` and the summary last, once
     every figure and every checkpoint of ``writes`` is on disk (a run is complete when its
     summary exists)."""
-    from jaxattn import plots
-
     start = state.trial if state else 0
     success = common.join_success(state, result.success)
     records, by_value, drawn = {}, {}, []
@@ -183,6 +184,8 @@ def _write(
         records[folder] = metrics
         by_value[format_value(sweep[1][w]) if sweep else ""] = metrics
     if sweep:
+        from jaxattn import plots
+
         plots.sweep_summary(
             sweep[0], [format_value(v) for v in sweep[1]], finals, out / "sweep.png", se=errors,
             title=f"capture task: final success, mean ± SE over {cfg.run.sets} sets",

@@ -122,6 +122,30 @@ def _figure_worker_start(modules: tuple[str, ...]) -> None:
         sys.modules["jax"].config.update("jax_platforms", "cpu")
     for m in modules:
         importlib.import_module(m)
+    warm_figures()
+
+
+def warm_figures() -> None:
+    """Draw one small figure into memory: what a process's first figure pays once (the font
+    cache, text layout, the constrained layout engine, colour bars, the PNG encoder), paid by a
+    figure worker while the command trains. Touches no file."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = np.arange(8.0)
+    fig, (a, b) = plt.subplots(1, 2, figsize=(4, 2), layout="constrained")
+    a.plot(x, x, label="σ² ẏ Δx")
+    a.fill_between(x, x - 1, x + 1, alpha=0.2)
+    a.legend()
+    a.set_title("warm-up")
+    fig.colorbar(b.imshow(np.outer(x, x), cmap="RdBu_r"), ax=b)
+    fig.suptitle("σ² = 0.15")
+    fig.savefig(io.BytesIO(), dpi=120, format="png")
+    plt.close(fig)
 
 
 def _figure_call(target: str, args: tuple):
@@ -136,8 +160,10 @@ class FigureWorkers:
 
     ``submit("module:function", *args)`` returns a future of ``function(*args)``; the arguments
     travel pickled (NumPy arrays and configs, never JAX arrays). The workers start on entering
-    the ``with`` block, so that they import while the caller compiles and trains; leaving it
-    waits for them. With ``n = 0`` a call runs at submit, and its error is the future's.
+    the ``with`` block, so that they import (and draw a first figure, :func:`warm_figures`)
+    while the caller compiles and trains; leaving it cancels what was not started and stops the
+    workers (the caller waits first for the futures it needs). With ``n = 0`` a
+    call runs at submit, and its error is the future's.
     """
 
     def __init__(self, n: int, modules: tuple[str, ...] = ()):
@@ -171,8 +197,20 @@ class FigureWorkers:
         return done
 
     def __exit__(self, kind, err, tb):
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=kind is not None)
+        # The workers are stopped, not waited for: once the caller has its figures, what is
+        # left of a worker is its interpreter's teardown (0.4 s on a GPU host), which writes
+        # nothing. (Left to end by themselves, they would outlive a command that leaves with
+        # os._exit, waiting for work that never comes.)
+        if self._pool is None:
+            return
+        pool, self._pool = self._pool, None
+        workers = list(getattr(pool, "_processes", {}).values())
+        for p in workers:
+            p.terminate()
+        # (quick once they are gone; frees the pool's queues and their semaphores now, which
+        # multiprocessing's resource tracker would otherwise report as leaked)
+        pool.shutdown(wait=True, cancel_futures=True)
+        del pool
 
 
 def versions() -> dict:

@@ -56,6 +56,12 @@ from jaxattn.mesh import prefix_cells
 
 BLOCK = 128  # runs per GPU program, one lane each (4 warps)
 RNG_KERNEL_LOWERING = True  # see the module docstring; benchmarks turn it off to compare
+# Threefry's GPU kernel reads the counters it is handed from memory, where XLA's own ops
+# compute them in place: on one H100 it added about 1.5 ns per run and trial to a chunk's run
+# time (a paper-scale chunk of 500 runs x 1,000 trials: 27.8 -> 28.5 ms) and saved 0.8 s of
+# compile (1.46 -> 0.64 s). So it pays for a run of up to 0.8 s / 1.5 ns, about 5 x 10^8 runs
+# x trials (paper scale: 10^7); a longer run keeps XLA's ops (BENCHMARKS.md, fifth session).
+RNG_KERNEL_MAX_RUN_TRIALS = 500_000_000
 
 
 def rng_kernel_lowering(on: bool = True):
@@ -110,10 +116,13 @@ class PallasChunk:
     def reference_names(self) -> tuple[str, ...]:
         return tuple(self.task.references)
 
-    def lowering(self):
-        """The context to lower :meth:`chunk_fn` in (``jax.jit(...).lower``): threefry's GPU
-        kernel lowering, unless :data:`RNG_KERNEL_LOWERING` is off."""
-        return rng_kernel_lowering(RNG_KERNEL_LOWERING)
+    def lowering(self, runs: int | None = None, trials: int | None = None):
+        """The context to lower :meth:`chunk_fn` in (``jax.jit(...).lower``) for a run of
+        ``runs`` (per device) x ``trials`` (None: unknown, taken as short): threefry's GPU kernel
+        lowering up to :data:`RNG_KERNEL_MAX_RUN_TRIALS` runs x trials, unless
+        :data:`RNG_KERNEL_LOWERING` is off; XLA's own ops above."""
+        short = runs is None or trials is None or runs * trials <= RNG_KERNEL_MAX_RUN_TRIALS
+        return rng_kernel_lowering(RNG_KERNEL_LOWERING and short)
 
     def chunk_fn(self, tables, set_keys, trial0, n_valid, lparams: LearnerParams, tparams):
         """Advance all runs by ``chunk`` trials; see :meth:`XlaChunk.chunk_fn`."""

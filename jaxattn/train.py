@@ -131,10 +131,13 @@ def chunk_runner(task, layers: Layers, chunk: int, backend: str = "auto", *,
     )
 
 
-def lowering(trainer):
-    """The context its chunk function is lowered in: the chunk object's ``lowering()`` if it
-    has one (the fused kernel's: :meth:`jaxattn.chunk_pallas.PallasChunk.lowering`)."""
-    return getattr(trainer, "lowering", contextlib.nullcontext)()
+def lowering(trainer, runs: int | None = None, trials: int | None = None):
+    """The context its chunk function is lowered in, for a run of ``runs`` (per device) x
+    ``trials``: the chunk object's ``lowering`` if it has one (the fused kernel's:
+    :meth:`jaxattn.chunk_pallas.PallasChunk.lowering`)."""
+    if not hasattr(trainer, "lowering"):
+        return contextlib.nullcontext()
+    return trainer.lowering(runs, trials)
 
 
 def replicated(shard):
@@ -164,6 +167,7 @@ def train(
     backend: str = "auto",
     record_returns: bool = False,
     cpu_compiler_options: dict | None = None,
+    on_compile: Callable[[], None] | None = None,
 ) -> TrainResult:
     """Train every set x learner x sweep value for ``trials`` trials with one compiled function.
 
@@ -188,6 +192,9 @@ def train(
       record_returns: also return each trial's return (``TrainResult.returns``).
       cpu_compiler_options: XLA options for compiling the chunk on a CPU (``compiler_options``
         of ``jax.stages.Lowered.compile``), e.g. :data:`FAST_CPU_COMPILE`; ignored elsewhere.
+      on_compile: called once the chunk is traced and lowered, just before XLA compiles it.
+        XLA's compile releases the interpreter, so work a caller starts on a thread here (its
+        own imports, say) runs beside it instead of slowing the tracing.
 
     Returns a :class:`TrainResult`; ``success`` covers trials ``start_trial .. trials - 1``.
     """
@@ -259,10 +266,13 @@ def train(
         key_dtype = jax.eval_shape(lambda: set_keys(seed, [0])).dtype
         table_specs = given or tuple(spec((rows, w), jnp.float32) for w in widths)
         options = cpu_compiler_options if devices[0].platform == "cpu" else None
-        with lowering(trainer):
+        per_device = padded // n_dev * n_sweep * n_runs
+        with lowering(trainer, per_device, trials - start_trial):
             lowered = jax.jit(fn, donate_argnums=0).lower(
                 table_specs, spec((padded,), key_dtype), *args
             )
+        if on_compile is not None:
+            on_compile()
         compiled = lowered.compile(compiler_options=options)
         compile_s = time.perf_counter() - t0
         keys, *zeros = made.result()

@@ -172,19 +172,28 @@ def test_kernel_lowers_for_cuda(runs):
 
 
 def test_kernel_draws_lower_to_the_threefry_kernel_for_cuda():
-    """Lowered as the trainer lowers it, the fused chunk draws its random numbers with JAX's
-    threefry GPU kernel (one custom call per hash) instead of XLA ops; JAX's own default is
-    the XLA ops (the rounds' shifts among them), and the switch does not
-    outlive the lowering."""
+    """Lowered as the trainer lowers it for a run of paper length, the fused chunk draws its
+    random numbers with JAX's threefry GPU kernel (one custom call per hash) instead of XLA
+    ops; JAX's own default is the XLA ops (the rounds' shifts among them), which a run of more
+    runs x trials than RNG_KERNEL_MAX_RUN_TRIALS keeps; the switch does not outlive the
+    lowering."""
     from jax._src import config as jax_config
 
     def plain(runner):
         return chunk_pallas.rng_kernel_lowering(False)
 
+    def long_run(runner):  # past the runs x trials where the kernel's run time costs more
+        return T.lowering(runner, 300, chunk_pallas.RNG_KERNEL_MAX_RUN_TRIALS // 300 + 1)
+
     kernel, _, _ = _export_for_cuda(300, T.lowering)
+    paper, _, _ = _export_for_cuda(300, lambda runner: T.lowering(runner, 300, 20_000))
     ops, _, _ = _export_for_cuda(300, plain)
+    long, _, _ = _export_for_cuda(300, long_run)
     assert "cu_threefry2x32_ffi" in kernel and "cu_threefry2x32_ffi" not in ops
     assert "stablehlo.shift_left" in ops and "stablehlo.shift_left" not in kernel
+    for text, like in ((paper, kernel), (long, ops)):
+        for op in ("cu_threefry2x32_ffi", "stablehlo.shift_left"):
+            assert text.count(op) == like.count(op)
     assert jax_config.threefry_gpu_kernel_lowering.value is False
 
 
