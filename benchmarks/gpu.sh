@@ -48,7 +48,7 @@ PY=${PY:-python3}   # the GPU image's python3 holds jax with CUDA
 STEPS=${STEPS:-bench timeline blocks depth guiding}
 TIMELINE_ARGS=""
 COMPILE_SPLIT=100,1000
-TRAIN_CALL_ARGS=""
+TRAIN_CALL_ARGS=${TRAIN_CALL_ARGS:-}
 
 BENCH_ARGS=${BENCH_ARGS:-"--runs 1,300,30000,999999 --pallas-runs 300,3000,30000,300000,999999 \
   --repeats 3 --fig3 100,20000 --command 100,20000 --same 100,20000 --agree 0,0,0 --numpy 300 \
@@ -103,10 +103,14 @@ for step in $STEPS; do
       echo "== bench exit $? at $(elapsed) s"; tail -40 "$R/bench.log"
       cp "$R/bench/bench.txt" "$OUT/bench.txt" 2>/dev/null ;;
     timeline)
-      # shellcheck disable=SC2086
-      until_mark "${MARK_TIMELINE:-360}" "$PY" -m benchmarks.timeline --out "$R/timeline" \
-        $TIMELINE_ARGS >"$R/timeline.log" 2>&1
-      echo "== timeline exit $? at $(elapsed) s"; tail -16 "$R/timeline.log"
+      # TIMELINE_RUNS cold runs one after the other (timeline, timeline_2, ...)
+      for i in $(seq "${TIMELINE_RUNS:-1}"); do
+        name=timeline$([ "$i" = 1 ] || echo "_$i")
+        # shellcheck disable=SC2086
+        until_mark "${MARK_TIMELINE:-360}" "$PY" -m benchmarks.timeline --out "$R/$name" \
+          $TIMELINE_ARGS >"$R/$name.log" 2>&1
+        echo "== $name exit $? at $(elapsed) s"; tail -16 "$R/$name.log"
+      done
       # the same with the figures drawn in the command's own process (no figure workers)
       # shellcheck disable=SC2086
       JAXATTN_FIGURE_WORKERS=0 until_mark "${MARK_TIMELINE:-360}" "$PY" -m benchmarks.timeline \
