@@ -25,12 +25,12 @@ Two interfaces:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from jaxattn.mesh import Mesh
 
@@ -38,7 +38,17 @@ LEFT, STAY, RIGHT = 0, 1, 2
 N_ACTIONS = 3
 
 
-@struct.dataclass
+def _pytree_dataclass(cls):
+    """A frozen dataclass whose fields are pytree leaves, with ``replace``: what
+    ``flax.struct.dataclass`` makes (the other tasks use it), from JAX alone. The capture task
+    is the GPU fast path, and importing flax (which imports flax.linen) took 0.15-0.2 s of
+    its 5 s command."""
+    cls = dataclass(frozen=True)(cls)
+    cls.replace = lambda self, **changes: dataclasses.replace(self, **changes)
+    return jax.tree_util.register_dataclass(cls)
+
+
+@_pytree_dataclass
 class CaptureParams:
     """Traced task parameters (vmappable; sweeps batch over them). Defaults: SPEC §2 (paper)."""
 
@@ -64,7 +74,7 @@ _DTYPES = {"robot_radius": np.float32, "move": np.float32, "u0": np.float32,
            "sigma2": np.float32, "flip_every": np.int32, "random_start_sign": np.bool_}  # fmt: skip
 
 
-@struct.dataclass
+@_pytree_dataclass
 class CaptureState:
     """One trial's state (all scalars)."""
 
