@@ -7,6 +7,9 @@ increment out of FMA contraction, as the XLA path's scatter-add does; see
 """
 
 import json
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -213,3 +216,31 @@ def test_cli_pallas_backend_writes_the_same_metrics(tmp_path):
     a.pop("timing"), b.pop("timing")
     assert a == b
     assert "backend" not in a["config"]["run"]
+
+
+SHARDED = """
+import hashlib, json
+from jaxattn import config as C
+from jaxattn.runs import train_capture
+cfg = C.CaptureExperiment(run=C.RunConfig(sets=4, trials=30, chunk=20, backend="{backend}"),
+                          checkpoint=C.CheckpointConfig(trials=(30,)))
+r = train_capture(cfg)
+h = hashlib.sha256(r.success.tobytes() + b"".join(t.tobytes() for t in r.tables)).hexdigest()
+print(json.dumps({{"device": r.device, "ran": r.chunk_backend, "hash": h}}))
+"""
+
+
+@pytest.mark.timeout(300)
+def test_kernel_on_sets_sharded_over_two_devices_equals_xla_on_one():
+    """The kernel path with its sets spread over two devices (``shard_map``, as over several
+    GPUs; here two CPU devices, the kernel interpreted) computes the XLA path's numbers on one
+    device, bit for bit."""
+    out = {}
+    for backend, devices in (("xla", 1), ("pallas", 2)):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+        proc = subprocess.run([sys.executable, "-c", SHARDED.format(backend=backend)], env=env,
+                              capture_output=True, text=True, check=True, timeout=280)  # fmt: skip
+        out[backend] = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["xla"]["device"].startswith("1 x") and out["pallas"]["device"].startswith("2 x")
+    assert out["pallas"]["ran"] == "pallas"
+    assert out["xla"]["hash"] == out["pallas"]["hash"]
