@@ -150,18 +150,15 @@ def _write(
     summary exists)."""
     start = state.trial if state else 0
     success = common.join_success(state, result.success)
-    records, by_value, drawn = {}, {}, []
+    records, by_value = {}, {}
     finals = {name: [] for name in result.run_names}
     errors = {name: [] for name in result.run_names}
     for w, c in enumerate(cfgs):
         folder = sweep_folder(out, sweep, w)
         folder.mkdir(parents=True, exist_ok=True)
-        drawn.append(
-            figures.submit(
-                f"{__name__}:fig3", success[w], result.run_names, folder / "fig3.png", c,
-                bool(sweep),
-            )
-        )  # fmt: skip
+        figures.submit(
+            f"{__name__}:fig3", success[w], result.run_names, folder / "fig3.png", c, bool(sweep)
+        )
         snapshots = {}
         for trial in sorted(snapshot_trials):
             if trial in result.snapshots:  # taken in this call: already in memory
@@ -172,7 +169,7 @@ def _write(
             )
             snapshots[trial] = ckpt.tables_by_learner(loaded, names)
         for part in ("write_dominance", "write_policy"):
-            drawn.append(figures.submit(f"{QTABLES}:{part}", folder, snapshots, names, c, layers))
+            figures.submit(f"{QTABLES}:{part}", folder, snapshots, names, c, layers)
         # (computed here while the workers draw)
         metrics = common.metrics_record(
             "capture", C.to_dict(c), c.run.sets, c.run.trials, success[w], result,
@@ -190,8 +187,7 @@ def _write(
             sweep[0], [format_value(v) for v in sweep[1]], finals, out / "sweep.png", se=errors,
             title=f"capture task: final success, mean ± SE over {cfg.run.sets} sets",
         )  # fmt: skip
-    for future in drawn:
-        future.result()
+    figures.gather()
     writes.wait()
     written = {}
     for folder, metrics in records.items():

@@ -155,11 +155,23 @@ def _figure_call(target: str, args: tuple):
     return getattr(importlib.import_module(module), name)(*args)
 
 
+def _inline(target: str, args: tuple):
+    import concurrent.futures
+
+    done = concurrent.futures.Future()
+    try:
+        done.set_result(_figure_call(target, args))
+    except Exception as err:
+        done.set_exception(err)
+    return done
+
+
 class FigureWorkers:
     """Files drawn by ``n`` spawned worker processes at once, or (``n = 0``) in this process.
 
-    ``submit("module:function", *args)`` returns a future of ``function(*args)``; the arguments
-    travel pickled (NumPy arrays and configs, never JAX arrays). The workers start on entering
+    ``submit("module:function", *args)`` returns a future of ``function(*args)`` and
+    :meth:`gather` waits for them all; the arguments travel pickled (NumPy arrays and configs,
+    never JAX arrays). The workers start on entering
     the ``with`` block, so that they import (and draw a first figure, :func:`warm_figures`)
     while the caller compiles and trains; leaving it cancels what was not started and stops the
     workers (the caller waits first for the futures it needs). With ``n = 0`` a
@@ -168,6 +180,7 @@ class FigureWorkers:
 
     def __init__(self, n: int, modules: tuple[str, ...] = ()):
         self.n, self.modules, self._pool = n, tuple(modules), None
+        self._given: list = []  # (future, target, args) of every submit
 
     def __enter__(self):
         if self.n > 0:
@@ -186,15 +199,25 @@ class FigureWorkers:
 
     def submit(self, target: str, *args):
         if self._pool is not None:
-            return self._pool.submit(_figure_call, target, args)
-        import concurrent.futures
+            future = self._pool.submit(_figure_call, target, args)
+        else:
+            future = _inline(target, args)
+        self._given.append((future, target, args))
+        return future
 
-        done = concurrent.futures.Future()
-        try:
-            done.set_result(_figure_call(target, args))
-        except Exception as err:
-            done.set_exception(err)
-        return done
+    def gather(self) -> list:
+        """The results of every call submitted so far, in order; a call whose worker process
+        died (or that could not start: a broken pool) is run again in this process."""
+        import concurrent.futures.process
+
+        given, self._given = self._given, []
+        out = []
+        for future, target, args in given:
+            try:
+                out.append(future.result())
+            except concurrent.futures.process.BrokenProcessPool:
+                out.append(_inline(target, args).result())
+        return out
 
     def __exit__(self, kind, err, tb):
         # The workers are stopped, not waited for: once the caller has its figures, what is

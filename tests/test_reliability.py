@@ -227,6 +227,17 @@ def test_figure_workers_draw_the_same_files(tmp_path, monkeypatch):
     assert not (tmp_path / "bad").exists()
 
 
+def test_figure_workers_that_cannot_start_leave_the_figures_to_this_process():
+    """A pool whose workers fail to start (here: a module they cannot import) is broken; the
+    calls given to it run again in the calling process, in order."""
+    from jaxattn.experiments.common import FigureWorkers
+
+    with FigureWorkers(1, ("no_such_module_of_jaxattn",)) as figures:
+        figures.submit("json:dumps", [1, 2])
+        figures.submit("math:hypot", 3.0, 4.0)
+        assert figures.gather() == ["[1, 2]", 5.0]
+
+
 # The final tables of this small run pin the semantics of task, learner and trainer: any change
 # to what a run computes changes this digest (jax is pinned in pyproject.toml). Recompute it
 # only for an intended change of semantics, and say so in the commit.
