@@ -15,7 +15,8 @@
 #   timeline python -m benchmarks.timeline: where the whole paper-scale `jaxattn reproduce
 #            capture` command's time goes (imports, tracing, compile, run, each file, exit),
 #            with the figures drawn by worker processes (the default on >= 8 cores) and in
-#            the command's own process; then benchmarks.kernel --compile-split: the chunk's compile, draws apart, -O2/-O1
+#            the command's own process; then benchmarks.kernel --compile-split: the chunk's
+#            compile, draws apart, -O2/-O1
 #   traincall python -m benchmarks.train_call: the paper-scale train call's stages, and its
 #            compile taken apart (draws, threefry's GPU kernel lowering, the kernel alone,
 #            compiler options, runs per GPU program), each variant in a fresh process
@@ -91,8 +92,8 @@ head -30 "$OUT/gpu.txt"
 # Every result but checkpoints, in one file (the device tool brings back 8 files at most),
 # packed again after each step so that a call cut off by its time limit still brings back the
 # steps it finished.
-pack() { (cd "$R" && find . \( -name checkpoints -o -name xla-cache \) -prune -o -type f -size -8M -print |
-  tar czf "$OUT/results.tgz" -T -); }
+pack() { (cd "$R" && find . \( -name checkpoints -o -name xla-cache \) -prune \
+  -o -type f -size -8M -print | tar czf "$OUT/results.tgz" -T -); }
 
 for step in $STEPS; do
   case $step in
