@@ -171,11 +171,10 @@ class FigureWorkers:
 
     ``submit("module:function", *args)`` returns a future of ``function(*args)`` and
     :meth:`gather` waits for them all; the arguments travel pickled (NumPy arrays and configs,
-    never JAX arrays). The workers start on entering
-    the ``with`` block, so that they import (and draw a first figure, :func:`warm_figures`)
-    while the caller compiles and trains; leaving it cancels what was not started and stops the
-    workers (the caller waits first for the futures it needs). With ``n = 0`` a
-    call runs at submit, and its error is the future's.
+    never JAX arrays). The workers start on entering the ``with`` block, so that they import
+    (and draw a first figure, :func:`warm_figures`) while the caller compiles and trains;
+    leaving it cancels what was not started and stops the workers, so the caller gathers
+    first. With ``n = 0`` a call runs at submit, and its error is the future's.
     """
 
     def __init__(self, n: int, modules: tuple[str, ...] = ()):
@@ -403,14 +402,13 @@ class BackgroundWrites:
     write that failed is raised by the next :meth:`submit` or by :meth:`wait`. Leaving the
     ``with`` block waits for every write, also when the block raised (then a write's own error
     is dropped for the block's), so that nothing computed is lost to an early return.
-    ``busy_s`` is the writer's time, ``waited_s`` the caller's time spent waiting for it.
+    ``busy_s`` is the writer's time.
     """
 
     def __init__(self):
         self._pool = None
         self._pending: list = []
         self.busy_s = 0.0
-        self.waited_s = 0.0
 
     def __enter__(self):
         import concurrent.futures
@@ -434,13 +432,9 @@ class BackgroundWrites:
 
     def wait(self) -> None:
         """Block until every write given so far is on disk; raise the first that failed."""
-        t0 = time.perf_counter()
         pending, self._pending = self._pending, []
-        try:
-            for f in pending:
-                f.result()
-        finally:
-            self.waited_s += time.perf_counter() - t0
+        for f in pending:
+            f.result()
 
     def __exit__(self, kind, err, tb):
         try:
