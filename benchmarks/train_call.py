@@ -300,28 +300,30 @@ def _two_programs(b, chunk: int, concurrently: bool) -> dict:
             "kernel_s": done["kernel_s"], "run_ms": _warm_ms(step)}  # fmt: skip
 
 
+def _variant(variant: str, sets: int, trials: int, chunk: int) -> dict:
+    if variant.startswith("call"):
+        with _rng_kernel(variant == "call"):
+            return call(sets, trials, chunk)
+    if variant == "split":
+        return split(sets, chunk)
+    if variant == "first_compile":
+        return first_compile(sets, chunk)
+    if variant.startswith("draws"):
+        return draws(sets, chunk, variant == "draws_rng_kernel")
+    return chunk_compile(sets, chunk, variant)
+
+
 def child(variant: str, sets: int, trials: int, chunk: int) -> dict:
     t0 = time.perf_counter()
     import jax
 
-    if variant.startswith("start"):
+    if variant.startswith("start"):  # times the backend's start itself
         out = start(variant == "start_overlap")
+        ready = time.perf_counter() - t0
     else:
         jax.devices()
-    ready = time.perf_counter() - t0
-    if variant.startswith("start"):
-        pass
-    elif variant.startswith("call"):
-        with _rng_kernel(variant == "call"):
-            out = call(sets, trials, chunk)
-    elif variant == "split":
-        out = split(sets, chunk)
-    elif variant == "first_compile":
-        out = first_compile(sets, chunk)
-    elif variant.startswith("draws"):
-        out = draws(sets, chunk, variant == "draws_rng_kernel")
-    else:
-        out = chunk_compile(sets, chunk, variant)
+        ready = time.perf_counter() - t0
+        out = _variant(variant, sets, trials, chunk)
     dev = jax.devices()[0]
     return {"variant": variant, "device": dev.device_kind, "platform": dev.platform,
             "jax": jax.__version__, "import_and_devices_s": round(ready, 3), **out}  # fmt: skip
