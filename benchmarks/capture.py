@@ -21,7 +21,7 @@ import resource
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import jax
@@ -99,10 +99,12 @@ def build(
     backend: str = "xla",
     block: int = chunk_pallas.BLOCK,
     compiler_options: dict | None = None,
+    prefetch: bool = True,
 ) -> Batch:
     """Lay out ``runs`` learner runs for ``chunk`` trials per call and compile ahead of time
     (with XLA ``compiler_options``, if any), for the chunk ``backend`` (``xla`` or ``pallas``:
-    the library's own chunk objects)."""
+    the library's own chunk objects; the kernel with ``block`` runs per GPU program and its
+    draws loaded a step ahead or not, ``prefetch``)."""
     cfg = cfg or C.CaptureExperiment()
     sets, names = runs_layout(runs)
     task0, layers, tparams, lparams, all_names = build_capture(cfg)
@@ -110,10 +112,8 @@ def build(
     task = learners_only(capture_task(cfg.task))
     devices = list(devices)[: max(1, min(len(devices), sets))]
     trainer = chunk_runner(task, layers, chunk, backend, platform=devices[0].platform)
-    if backend == "pallas" and block != chunk_pallas.BLOCK:
-        trainer = chunk_pallas.PallasChunk(
-            task=task, layers=layers, chunk=chunk, interpret=trainer.interpret, block=block
-        )
+    if backend == "pallas" and (block != chunk_pallas.BLOCK or not prefetch):
+        trainer = replace(trainer, block=block, prefetch=prefetch)
     n_dev = len(devices)
     if sets % n_dev:
         devices, n_dev = devices[:1], 1
@@ -171,11 +171,12 @@ def throughput(
     cfg: C.CaptureExperiment | None = None,
     backend: str = "xla",
     block: int = chunk_pallas.BLOCK,
+    prefetch: bool = True,
 ) -> dict:
     """Learner steps/s of ``runs`` parallel learner runs: compile time apart, median of
     ``repeats`` timed calls after one warm-up call, each call ``chunk`` trials of every run."""
     chunk = chunk_for(runs, target_steps, max_chunk)
-    b = build(runs, chunk, devices, cfg, backend, block)
+    b = build(runs, chunk, devices, cfg, backend, block, prefetch=prefetch)
     trial = 0
     jax.block_until_ready(b.call(trial))  # warm-up (first-call allocation, thread start-up)
     trial += chunk
@@ -192,6 +193,7 @@ def throughput(
     return {
         "backend": backend,
         "block": block if backend == "pallas" else None,
+        "prefetch": prefetch if backend == "pallas" else None,
         "runs": b.runs,
         "devices": b.n_devices,
         "chunk_trials": chunk,

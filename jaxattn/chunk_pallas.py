@@ -106,6 +106,7 @@ class PallasChunk:
     record_returns: bool = False
     interpret: bool = False
     block: int = BLOCK
+    prefetch: bool = True  # load the draws a step ahead (see _kernel); off for benchmarks
 
     def __post_init__(self):
         why = unsupported(self.task)
@@ -206,6 +207,7 @@ class PallasChunk:
                 n_reset=len(r_in),
                 n_step=len(z_in),
                 record_returns=self.record_returns,
+                prefetch=self.prefetch,
             ),
         )
         per_trial = [jnp.int32, jnp.int32] + ([jnp.float32] if self.record_returns else [])
@@ -257,6 +259,21 @@ class _Spec:
     n_reset: int
     n_step: int
     record_returns: bool
+    prefetch: bool = True
+
+
+@functools.cache
+def _register_triton_lowering():
+    """Import Pallas' Triton lowering rule before the kernel is lowered.
+
+    Pallas' GPU lowering looks for a rule registered for the kernel's compiler params, and
+    finding none (the Triton rule registers itself only when its module is imported), imports
+    the Mosaic GPU backend first to ask whether it is the one to use: 0.25 s of imports on the
+    2-core CPU for a backend this kernel never uses. The module is private, so a JAX without it
+    simply takes the slow way.
+    """
+    with contextlib.suppress(ImportError):
+        import jax._src.pallas.triton.pallas_call_registration  # noqa: F401
 
 
 def _pallas_call(kernel, n_prog, out_shape, aliases, interpret, block):
@@ -265,6 +282,8 @@ def _pallas_call(kernel, n_prog, out_shape, aliases, interpret, block):
     kwargs = {}
     if not interpret:
         from jax.experimental.pallas import triton as pl_triton
+
+        _register_triton_lowering()
 
         # One lane per thread: a block of 128 runs is 4 warps; nothing to pipeline.
         kwargs["compiler_params"] = pl_triton.CompilerParams(
@@ -364,9 +383,23 @@ def _kernel(*refs, spec: _Spec):
             ok = ok & jnp.isfinite(x)
         return ok
 
-    def trial_body(t, unused):
+    def step_draws(t, k):  # step k of trial t: the choice uniform, the task's step noise
+        return u_ref[t, k, choice_i], tuple(r[t, k, noise_i] for r in step_refs)
+
+    def trial_draws(t):  # trial t: its reset noise and its first step's draws
+        return tuple(r[t, noise_i] for r in reset_refs), step_draws(t, 0)
+
+    # The draws are loaded one step (and one trial) ahead and carried into the loop: their
+    # loads do not depend on the state, so issued a step early their latency overlaps the whole
+    # step instead of adding to its chain of dependent loads (the table gathers).
+    def trial_body(t, drawn):
+        if spec.prefetch:
+            ahead = trial_draws(jnp.minimum(t + 1, spec.trials - 1))
+        else:  # each trial's and step's draws loaded where they are used
+            drawn = ahead = trial_draws(t)
+        reset_raw, first = drawn
         valid = t < n_valid
-        reset = spec.reset[0].unflatten(typed([r[t, noise_i] for r in reset_refs], spec.reset[1]))
+        reset = spec.reset[0].unflatten(typed(list(reset_raw), spec.reset[1]))
         state = jax.tree.map(lambda x: _lanes(x, block), task.reset_from_noise(reset, tp))
         zeros_i = jnp.zeros((block,), jnp.int32)
         zeros_f = jnp.zeros((block,), jnp.float32)
@@ -381,11 +414,13 @@ def _kernel(*refs, spec: _Spec):
         )
 
         def step_body(k, carry):
-            state, alive, succ, finite, ret, pend = carry
-            # This step's draws first: their loads do not depend on the state, so issued
-            # here their latency overlaps the table gathers' instead of adding to the chain.
-            u = u_ref[t, k, choice_i]
-            z = spec.step[0].unflatten(typed([r[t, k, noise_i] for r in step_refs], spec.step[1]))
+            state, alive, succ, finite, ret, pend, drawn = carry
+            if spec.prefetch:
+                next_draws = step_draws(t, jnp.minimum(k + 1, n_steps - 1))
+            else:
+                drawn = next_draws = step_draws(t, k)
+            u, z_raw = drawn
+            z = spec.step[0].unflatten(typed(list(z_raw), spec.step[1]))
             cells = prefix_cells(layers.mesh, task.features(state, tp), layers.dims)
             rows = layer_values(cells)
             q = [L.total_value([rows[j][a] for j in range(k_layers)], lp) for a in range(n_actions)]
@@ -427,10 +462,10 @@ def _kernel(*refs, spec: _Spec):
             )
             ret = ret + jnp.where(alive, r, 0.0)
             succ = succ | (alive & success)
-            return state, alive & ~done, succ, finite, ret, fresh
+            return state, alive & ~done, succ, finite, ret, fresh, next_draws
 
-        init = (state, ~false, false, ~false, zeros_f, pend)
-        _, _, succ, finite, ret, pend = jax.lax.fori_loop(0, n_steps, step_body, init)
+        init = (state, ~false, false, ~false, zeros_f, pend, first)
+        _, _, succ, finite, ret, pend, _ = jax.lax.fori_loop(0, n_steps, step_body, init)
         # The last transition is terminal (done or time limit): target = r.
         q_sa = L.total_value(pend.vals, lp)
         update = pend.has & valid
@@ -444,6 +479,6 @@ def _kernel(*refs, spec: _Spec):
         finite_ref[t, lane] = (finite | (policy != 0)).astype(jnp.int32)
         if ret_ref is not None:
             ret_ref[t, lane] = ret
-        return unused
+        return ahead
 
-    jax.lax.fori_loop(0, spec.trials, trial_body, 0)
+    jax.lax.fori_loop(0, spec.trials, trial_body, trial_draws(0))
