@@ -22,6 +22,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
+import threading  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 MARKS: list[tuple[float, str]] = []
@@ -33,15 +34,18 @@ def mark(name: str) -> None:
 
 def _wrap(owner, name: str) -> None:
     """Replace ``owner.name`` (a module's function or a class's method) by one that marks its
-    start and end."""
+    start and end; a call on a thread other than the main one is marked ``name (thread)``."""
     f = getattr(owner, name)
 
     def wrapped(*a, **k):
-        mark(f"{name} start")
+        label = (
+            name if threading.current_thread() is threading.main_thread() else f"{name} (thread)"
+        )
+        mark(f"{label} start")
         try:
             return f(*a, **k)
         finally:
-            mark(f"{name} end")
+            mark(f"{label} end")
 
     setattr(owner, name, wrapped)
 
@@ -65,6 +69,7 @@ def _instrument() -> None:
         (common, "metrics_record"),
         (common, "write_summary"),
         (train, "sharded_chunk_fn"),
+        (train, "sharded_programs"),
     ]:
         _wrap(mod, name)
     write = cap._write
@@ -122,8 +127,10 @@ def phases(marks: list[tuple[float, str]], exit_s: float | None) -> dict[str, fl
         "imports": at.get("imports done"),
         "backend init (devices; on a GPU, the CUDA context)": spent.get("backend init"),
         "build params": spent.get("build_configs"),
-        "trace and lower (from the mesh to the compile)": gap("sharded_chunk_fn", "compile"),
+        "trace and lower (from the mesh to the compile)": gap("sharded_chunk_fn", "compile")
+        or gap("sharded_programs", "compile"),
         "compile": spent.get("compile"),
+        "compile on a thread (the fused chunk's draws), beside": spent.get("compile (thread)"),
         "training (chunks, snapshots)": (
             round(at["train_capture"] - at["compile"], 3)
             if "train_capture" in at and "compile" in at

@@ -9,6 +9,8 @@ an earlier variant filled (XLA keeps compiled GPU kernels for a process's life):
   mark at each stage of :func:`jaxattn.train.train`: building the parameters, the set keys and
   zero tables, tracing and lowering the chunk, XLA's compile, the first chunk, the other
   chunks, and the copies back to the host.
+* ``call_one_program``: the same with the fused chunk as one program instead of two (its draws
+  and its kernel, compiled on two threads at once: :data:`jaxattn.train.TWO_PROGRAMS`).
 * ``call_xla_rng``: the same with the fused chunk's draws lowered to XLA's own ops (JAX's
   default) instead of threefry's GPU kernel (:data:`jaxattn.chunk_pallas.RNG_KERNEL_LOWERING`).
 * ``first_compile``: two tiny programs compiled one after the other, then the fused chunk:
@@ -27,9 +29,6 @@ an earlier variant filled (XLA keeps compiled GPU kernels for a process's life):
   (threefry's GPU kernel); ``kernel_only`` is the fused kernel with its draws replaced by zeros
   (what the kernel itself costs to compile). The other variants lower as the library does.
 * ``chunk_opts``: the chunk compiled with XLA options that might shorten a GPU compile.
-* ``split``: the draws and the kernel as two programs, compiled one after the other and then
-  on two threads at once (XLA's compile releases the interpreter), to see whether a chunk
-  compiled as two programs takes the longer of the two compiles instead of their sum.
 * ``blocks``: the fused chunk with 32, 64 and 128 runs per GPU program (the paper-scale call has
   few programs, so its run time is one program's latency).
 
@@ -47,9 +46,9 @@ import sys
 import time
 from pathlib import Path
 
-VARIANTS = ("call", "call_xla_rng", "first_compile", "start_serial", "start_overlap", "draws",
-            "draws_rng_kernel", "chunk", "chunk_rng_kernel", "kernel_only", "chunk_opts", "blocks",
-            "split")  # fmt: skip
+VARIANTS = ("call", "call_one_program", "call_xla_rng", "first_compile", "start_serial",
+            "start_overlap", "draws", "draws_rng_kernel", "chunk", "chunk_rng_kernel",
+            "kernel_only", "chunk_opts", "blocks")  # fmt: skip
 BLOCKS = (32, 64, 128)
 OPTION_SETS = {
     "autotune 0": {"xla_gpu_autotune_level": 0},
@@ -89,7 +88,7 @@ def call(sets: int, trials: int, chunk: int) -> dict:
 
     from . import timeline
 
-    for owner, name in [(runs, "build_configs"), (T, "sharded_chunk_fn"),
+    for owner, name in [(runs, "build_configs"), (T, "sharded_chunk_fn"), (T, "sharded_programs"),
                         (jax.stages.Traced, "lower"), (jax.stages.Lowered, "compile")]:  # fmt: skip
         timeline._wrap(owner, name)
     cfg = C.CaptureExperiment(run=C.RunConfig(sets=sets, trials=trials, chunk=chunk))
@@ -224,88 +223,13 @@ def chunk_compile(sets: int, chunk: int, variant: str) -> dict:
     return rows
 
 
-def split(sets: int, chunk: int) -> dict:
-    """The chunk as two programs (draws, then the kernel on them): compiled in turn, then
-    concurrently, each time as new functions (``jax.jit`` of a new function: no cache hit)."""
-    import jax
-
-    from .capture import build
-
-    b = build(3 * sets, chunk, jax.local_devices()[:1], None, "pallas")
-    out = {"whole_chunk": {"lower_s": b.lower_s, "compile_s": b.compile_s - b.lower_s}}
-    for mode in ("in turn", "concurrently"):
-        out[mode] = _two_programs(b, chunk, mode == "concurrently")
-    return out
-
-
-def _two_programs(b, chunk: int, concurrently: bool) -> dict:
-    import threading
-
-    import jax
-
-    from jaxattn import chunk_pallas
-    from jaxattn import config as C
-    from jaxattn.runs import build_capture
-
-    from .capture import learners_only
-
-    task, layers, tparams, _, names = build_capture(C.CaptureExperiment())
-    task = learners_only(task)
-    trainer = chunk_pallas.PallasChunk(task=task, layers=layers, chunk=chunk,
-                                       interpret=jax.default_backend() != "gpu")  # fmt: skip
-    real = chunk_pallas.chunk_draws
-    draws_fn = jax.jit(lambda k, t: real(task, k, t, chunk, tparams, len(names)))
-    rng = chunk_pallas.rng_kernel_lowering()  # as the fused chunk lowers its draws
-    given = {}
-
-    def kernel(tables, keys, trial0, n_valid, lp, tp, draws):
-        given["draws"] = draws
-        return trainer.chunk_fn(tables, keys, trial0, n_valid, lp, tp)
-
-    t0 = jax.numpy.int32(0)
-    args = (b.keys, t0, jax.numpy.int32(chunk), b.lparams, b.tparams)
-    start = time.perf_counter()
-    with rng:
-        lowered_d = draws_fn.lower(b.keys, t0)
-    chunk_pallas.chunk_draws = lambda *a, **k: given["draws"]
-    try:
-        shapes = jax.eval_shape(draws_fn, b.keys, t0)
-        lowered_k = jax.jit(kernel, donate_argnums=0).lower(b.tables, *args, shapes)
-    finally:
-        chunk_pallas.chunk_draws = real
-    lower_s = time.perf_counter() - start
-    done = {}
-
-    def compile_one(name, lowered):
-        t = time.perf_counter()
-        done[name] = lowered.compile()
-        done[name + "_s"] = time.perf_counter() - t
-
-    start = time.perf_counter()
-    if concurrently:
-        thread = threading.Thread(target=compile_one, args=("draws", lowered_d))
-        thread.start()
-        compile_one("kernel", lowered_k)
-        thread.join()
-    else:
-        compile_one("draws", lowered_d)
-        compile_one("kernel", lowered_k)
-    wall = time.perf_counter() - start
-
-    def step():
-        b.tables, per = done["kernel"](b.tables, *args, done["draws"](b.keys, t0))
-        return per
-
-    return {"lower_s": lower_s, "compile_wall_s": wall, "draws_s": done["draws_s"],
-            "kernel_s": done["kernel_s"], "run_ms": _warm_ms(step)}  # fmt: skip
-
-
 def _variant(variant: str, sets: int, trials: int, chunk: int) -> dict:
     if variant.startswith("call"):
-        with _rng_kernel(variant == "call"):
+        import jaxattn.train as T
+
+        T.TWO_PROGRAMS = variant != "call_one_program"
+        with _rng_kernel(variant != "call_xla_rng"):
             return call(sets, trials, chunk)
-    if variant == "split":
-        return split(sets, chunk)
     if variant == "first_compile":
         return first_compile(sets, chunk)
     if variant.startswith("draws"):
@@ -348,15 +272,6 @@ def _table(rows: list[dict]) -> str:
         elif v.startswith("start"):
             lines.append(f"{v:<18} backend {r['backend_s']:.3f} s, imports {r['imports_s']:.3f} s, "
                          f"wall {r['wall_s']:.3f} s")  # fmt: skip
-        elif v == "split":
-            w = r["whole_chunk"]
-            lines.append(f"{v:<18} one program: lower {w['lower_s']:.3f} s, compile "
-                         f"{w['compile_s']:.3f} s")  # fmt: skip
-            for mode in ("in turn", "concurrently"):
-                x = r[mode]
-                lines.append(f"{v:<18} two programs {mode}: lower {x['lower_s']:.3f} s, compile "
-                             f"wall {x['compile_wall_s']:.3f} s (draws {x['draws_s']:.3f}, kernel "
-                             f"{x['kernel_s']:.3f}), warm call {x['run_ms']} ms")  # fmt: skip
         else:
             for key, x in r.items():
                 if isinstance(x, dict):

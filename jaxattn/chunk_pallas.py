@@ -126,7 +126,44 @@ class PallasChunk:
         return rng_kernel_lowering(RNG_KERNEL_LOWERING and short)
 
     def chunk_fn(self, tables, set_keys, trial0, n_valid, lparams: LearnerParams, tparams):
-        """Advance all runs by ``chunk`` trials; see :meth:`XlaChunk.chunk_fn`."""
+        """Advance all runs by ``chunk`` trials; see :meth:`XlaChunk.chunk_fn`: the draws
+        (:meth:`draws_fn`), then the kernel on them (:meth:`kernel_fn`), as one program."""
+        drawn = self.draws_fn(set_keys, trial0, lparams, tparams)
+        return self.kernel_fn(tables, drawn, n_valid, lparams, tparams)
+
+    def draws_fn(self, set_keys, trial0, lparams: LearnerParams, tparams):
+        """The chunk's random draws (:func:`jaxattn.draws.chunk_draws`) as the kernel reads them:
+        ``(reset_noise, step_noise, uniforms)``, every leaf 2-D with the lanes of its sets on
+        axis 1, set-major: reset leaves [C, S*W], step leaves [C*T, S*W] and the learners' choice
+        uniforms [C*T, S*L] (``lparams`` gives L).
+
+        :func:`jaxattn.train.train` compiles this and :meth:`kernel_fn` as two programs on two
+        threads at once, and runs them one after the other per chunk.
+        """
+        n_trials = self.chunk
+        n_sets, n_sweep, n_learners = lparams.epsilon.shape
+        reset_noise, step_noise, uniforms = chunk_draws(
+            self.task, set_keys, trial0, n_trials, tparams, n_learners
+        )  # [C, S, W, ...], [C, S, W, T, ...], [C, S, L, T]
+        for x in jax.tree.leaves(reset_noise):
+            if x.ndim != 3:
+                raise ValueError("run.backend = 'pallas': reset noise leaves must be scalars")
+        for x in jax.tree.leaves(step_noise):
+            if x.ndim != 4:
+                raise ValueError("run.backend = 'pallas': step noise leaves must be [max_steps]")
+        sw = n_sets * n_sweep
+
+        def steps_major(x, lanes):  # [C, lanes, T] -> [C * T, lanes]
+            return jnp.moveaxis(x.reshape(n_trials, lanes, -1), 1, 2).reshape(-1, lanes)
+
+        return (
+            jax.tree.map(lambda x: x.reshape(n_trials, sw), reset_noise),
+            jax.tree.map(lambda x: steps_major(x, sw), step_noise),
+            steps_major(uniforms, n_sets * n_learners),
+        )
+
+    def kernel_fn(self, tables, drawn, n_valid, lparams: LearnerParams, tparams):
+        """Advance all runs by ``chunk`` trials on the draws ``drawn`` of :meth:`draws_fn`."""
         task, layers, n_trials = self.task, self.layers, self.chunk
         n_sets, n_sweep, n_learners = lparams.epsilon.shape
         n_refs = len(task.references)
@@ -170,25 +207,13 @@ class PallasChunk:
         tp_dtypes = [x.dtype for x in tp_leaves]
         tp_runs = [_as_kernel_dtype(x[set_sweep % n_sweep]) for x in tp_leaves]
 
-        reset_noise, step_noise, uniforms = chunk_draws(
-            task, set_keys, trial0, n_trials, tparams, n_learners
-        )  # [C, S, W, ...], [C, S, W, T, ...], [C, S, L, T]
+        reset_noise, step_noise, u_in = drawn
         r_leaves, r_def = jax.tree.flatten(reset_noise)
         z_leaves, z_def = jax.tree.flatten(step_noise)
-        for x in r_leaves:
-            if x.ndim != 3:
-                raise ValueError("run.backend = 'pallas': reset noise leaves must be scalars")
-        for x in z_leaves:
-            if x.ndim != 4:
-                raise ValueError("run.backend = 'pallas': step noise leaves must be [max_steps]")
         r_dtypes = [x.dtype for x in r_leaves]
         z_dtypes = [x.dtype for x in z_leaves]
-        sw = n_sets * n_sweep
-        r_in = [_as_kernel_dtype(x.reshape(n_trials, sw)) for x in r_leaves]
-        z_in = [
-            _as_kernel_dtype(jnp.moveaxis(x.reshape(n_trials, sw, -1), 1, 2)) for x in z_leaves
-        ]  # [C, T, S*W]
-        u_in = jnp.moveaxis(uniforms.reshape(n_trials, n_sets * n_learners, -1), 1, 2)
+        r_in = [_as_kernel_dtype(x) for x in r_leaves]
+        z_in = [_as_kernel_dtype(x) for x in z_leaves]
 
         n_in = 3 + len(tp_runs) + len(r_in) + len(z_in) + 1
         widths = [t.shape[1] for t in tables]
@@ -384,7 +409,8 @@ def _kernel(*refs, spec: _Spec):
         return ok
 
     def step_draws(t, k):  # step k of trial t: the choice uniform, the task's step noise
-        return u_ref[t, k, choice_i], tuple(r[t, k, noise_i] for r in step_refs)
+        i = t * n_steps + k  # the draws of steps are [trials * max_steps, lanes]
+        return u_ref[i, choice_i], tuple(r[i, noise_i] for r in step_refs)
 
     def trial_draws(t):  # trial t: its reset noise and its first step's draws
         return tuple(r[t, noise_i] for r in reset_refs), step_draws(t, 0)

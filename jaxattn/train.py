@@ -89,21 +89,53 @@ class TrainResult:
     returns: np.ndarray | None = None  # float32 like success, with record_returns
 
 
-def sharded_chunk_fn(trainer, devices: Sequence[Any]):
-    """``trainer.chunk_fn`` spread over ``devices`` by sets (``shard_map``; each device runs
-    whole sets, no communication), and the sharding of its set-major arrays."""
+P = jax.sharding.PartitionSpec
+# The fused chunk as two programs, its draws and its kernel (PallasChunk.draws_fn, kernel_fn),
+# compiled on two threads at once: the chunk's compile then takes about the longer of the two
+# instead of their sum (XLA's compile releases the interpreter; BENCHMARKS.md). Benchmarks turn
+# it off to compare with the chunk as one program.
+TWO_PROGRAMS = True
+
+
+def _over_sets(fn, devices: Sequence[Any], in_specs, out_specs):
+    """``fn`` spread over ``devices`` by sets (``shard_map``; each device runs whole sets, no
+    communication); ``fn`` itself on one device."""
     if len(devices) == 1:
-        return trainer.chunk_fn, jax.sharding.SingleDeviceSharding(devices[0])
+        return fn
     mesh = jax.sharding.Mesh(np.array(devices), ("sets",))
-    P = jax.sharding.PartitionSpec
-    fn = jax.shard_map(
-        trainer.chunk_fn,
-        mesh=mesh,
-        in_specs=(P("sets"), P("sets"), P(), P(), P("sets"), P()),
-        out_specs=P("sets"),  # tables and every per-trial output are set-major
-        check_vma=False,
-    )
-    return fn, jax.sharding.NamedSharding(mesh, P("sets"))
+    return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)
+
+
+def _sharding(devices: Sequence[Any], spec=None):
+    """The sharding of an array whose axis named ``sets`` in ``spec`` (default: the first) is
+    spread over ``devices``."""
+    spec = P("sets") if spec is None else spec
+    if len(devices) == 1:
+        return jax.sharding.SingleDeviceSharding(devices[0])
+    return jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("sets",)), spec)
+
+
+def sharded_chunk_fn(trainer, devices: Sequence[Any]):
+    """``trainer.chunk_fn`` spread over ``devices`` by sets, and the sharding of its set-major
+    arrays (tables and every per-trial output are set-major)."""
+    specs = (P("sets"), P("sets"), P(), P(), P("sets"), P())
+    return _over_sets(trainer.chunk_fn, devices, specs, P("sets")), _sharding(devices)
+
+
+def sharded_programs(trainer, devices: Sequence[Any]):
+    """The fused chunk as two programs spread over ``devices`` by sets: ``trainer.draws_fn``
+    (set keys, trial0, learner params, task params) and ``trainer.kernel_fn`` (tables, draws,
+    n_valid, learner params, task params), and the sharding of the draws (sets on axis 1)."""
+    draws = _over_sets(trainer.draws_fn, devices, (P("sets"), P(), P("sets"), P()), P(None, "sets"))
+    specs = (P("sets"), P(None, "sets"), P(), P("sets"), P())
+    kernel = _over_sets(trainer.kernel_fn, devices, specs, P("sets"))
+    return draws, kernel, _sharding(devices, P(None, "sets"))
+
+
+def _two_programs(draws, kernel, tables, set_keys, trial0, n_valid, lparams, tparams):
+    """A chunk run as the two compiled programs of :func:`sharded_programs`."""
+    drawn = draws(set_keys, trial0, lparams, tparams)
+    return kernel(tables, drawn, n_valid, lparams, tparams)
 
 
 def chunk_runner(task, layers: Layers, chunk: int, backend: str = "auto", *,
@@ -239,7 +271,8 @@ def train(
         jax.tree.map(np.asarray, lparams),
     )
     run_names = tuple(learner_names) + trainer.reference_names
-    fn, shard = sharded_chunk_fn(trainer, devices)
+    shard = _sharding(devices)
+    two = TWO_PROGRAMS and hasattr(trainer, "kernel_fn")
     # Host arrays go to the device(s) by slices, each process building its own shards.
     put = lambda x, s=shard: jax.make_array_from_callback(x.shape, s, lambda i: x[i])  # noqa: E731
     # The set keys and, for a fresh run, the zero tables, made on the device(s) by one small
@@ -255,25 +288,38 @@ def train(
         )()
 
     spec = lambda shape, dtype: jax.ShapeDtypeStruct(shape, dtype, sharding=shard)  # noqa: E731
-    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="jaxattn-inputs") as pool:
+    with concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="jaxattn-compile") as pool:
         made = pool.submit(make_inputs)
         given = None if tables is None else tuple(put(to_device(t)) for t in tables)
         tparams = jax.tree.map(lambda x: put(np.asarray(x), replicated(shard)), tparams)
         lp = jax.tree.map(put, lp)
 
         t0 = time.perf_counter()
-        args = (np.int32(0), np.int32(0), lp, tparams)
-        key_dtype = jax.eval_shape(lambda: set_keys(seed, [0])).dtype
+        key_spec = spec((padded,), jax.eval_shape(lambda: set_keys(seed, [0])).dtype)
         table_specs = given or tuple(spec((rows, w), jnp.float32) for w in widths)
         options = cpu_compiler_options if devices[0].platform == "cpu" else None
         per_device = padded // n_dev * n_sweep * n_runs
         with lowering(trainer, per_device, trials - start_trial):
-            lowered = jax.jit(fn, donate_argnums=0).lower(
-                table_specs, spec((padded,), key_dtype), *args
-            )
+            if two:
+                draws_fn, kernel_fn, draws_shard = sharded_programs(trainer, devices)
+                lowered = jax.jit(draws_fn).lower(key_spec, np.int32(0), lp, tparams)
+                draws_compiled = pool.submit(lowered.compile, compiler_options=options)
+                drawn = jax.tree.map(
+                    lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=draws_shard),
+                    lowered.out_info,
+                )
+                lowered = jax.jit(kernel_fn, donate_argnums=0).lower(
+                    table_specs, drawn, np.int32(0), lp, tparams
+                )
+            else:
+                fn, _ = sharded_chunk_fn(trainer, devices)
+                args = (np.int32(0), np.int32(0), lp, tparams)
+                lowered = jax.jit(fn, donate_argnums=0).lower(table_specs, key_spec, *args)
         if on_compile is not None:
             on_compile()
-        compiled = lowered.compile(compiler_options=options)
+        run_chunk = lowered.compile(compiler_options=options)
+        if two:
+            run_chunk = functools.partial(_two_programs, draws_compiled.result(), run_chunk)
         compile_s = time.perf_counter() - t0
         keys, *zeros = made.result()
     dev_tables = given or tuple(zeros)
@@ -290,7 +336,7 @@ def train(
     for stop in stops:
         while done < stop:
             n = min(chunk, stop - done)
-            dev_tables, per_trial = compiled(
+            dev_tables, per_trial = run_chunk(
                 dev_tables, keys, np.int32(done), np.int32(n), lp, tparams
             )
             finite = distributed.gather(per_trial["finite"])[:n_sets, ..., :n]

@@ -225,3 +225,9 @@ def test_timeline_phases_from_marks():
         "main returned": 17.0,
         "exit": 0.5,
     }
+    # the fused chunk as two programs: the draws compile on a thread while the kernel is traced
+    two = [(t, n.replace("sharded_chunk_fn", "sharded_programs")) for t, n in marks]
+    two[9:9] = [(2.75, "compile (thread) start"), (3.25, "compile (thread) end")]
+    got_two = phases(two, exit_s=0.5)
+    assert got_two.pop("compile on a thread (the fused chunk's draws), beside") == 0.5
+    assert got_two == got

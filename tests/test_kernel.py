@@ -65,11 +65,15 @@ def test_kernel_equals_xla_on_a_sigma2_sweep():
     np.testing.assert_array_equal(a.returns, np.where(a.success, 1.0, -1.0))
 
 
-def test_kernel_equals_xla_on_a_coarse_mesh():
+def test_kernel_equals_xla_on_a_coarse_mesh(monkeypatch):
     """A coarse mesh keeps a run in the same cell for several steps, so the pending update hits
-    the (cell, action) the next decision reads: the in-place correction path."""
-    a, b = _both(_cfg(2, 40, 40, dx_cells=3, dy_cells=5, ydot_cells=2))
+    the (cell, action) the next decision reads: the in-place correction path. The trainer runs
+    the fused chunk as two programs (draws, kernel); as one program it is the same."""
+    cfg = _cfg(2, 40, 40, dx_cells=3, dy_cells=5, ydot_cells=2)
+    a, b = _both(cfg)
     _assert_same(a, b)
+    monkeypatch.setattr(T, "TWO_PROGRAMS", False)
+    _assert_same(a, train_capture(C.set_field(cfg, "run.backend", "pallas")))
 
 
 def test_kernel_equals_xla_with_three_layers_and_a_resume():
