@@ -99,12 +99,12 @@ def build(
     backend: str = "xla",
     block: int = chunk_pallas.BLOCK,
     compiler_options: dict | None = None,
-    prefetch: bool = True,
+    kernel: dict | None = None,
 ) -> Batch:
     """Lay out ``runs`` learner runs for ``chunk`` trials per call and compile ahead of time
     (with XLA ``compiler_options``, if any), for the chunk ``backend`` (``xla`` or ``pallas``:
-    the library's own chunk objects; the kernel with ``block`` runs per GPU program and its
-    draws loaded a step ahead or not, ``prefetch``)."""
+    the library's own chunk objects; the kernel with ``block`` runs per GPU program and the
+    other :class:`~jaxattn.chunk_pallas.PallasChunk` fields in ``kernel``)."""
     cfg = cfg or C.CaptureExperiment()
     sets, names = runs_layout(runs)
     task0, layers, tparams, lparams, all_names = build_capture(cfg)
@@ -112,8 +112,8 @@ def build(
     task = learners_only(capture_task(cfg.task))
     devices = list(devices)[: max(1, min(len(devices), sets))]
     trainer = chunk_runner(task, layers, chunk, backend, platform=devices[0].platform)
-    if backend == "pallas" and (block != chunk_pallas.BLOCK or not prefetch):
-        trainer = replace(trainer, block=block, prefetch=prefetch)
+    if backend == "pallas" and (block != chunk_pallas.BLOCK or kernel):
+        trainer = replace(trainer, block=block, **(kernel or {}))
     n_dev = len(devices)
     if sets % n_dev:
         devices, n_dev = devices[:1], 1
@@ -171,12 +171,12 @@ def throughput(
     cfg: C.CaptureExperiment | None = None,
     backend: str = "xla",
     block: int = chunk_pallas.BLOCK,
-    prefetch: bool = True,
+    kernel: dict | None = None,
 ) -> dict:
     """Learner steps/s of ``runs`` parallel learner runs: compile time apart, median of
     ``repeats`` timed calls after one warm-up call, each call ``chunk`` trials of every run."""
     chunk = chunk_for(runs, target_steps, max_chunk)
-    b = build(runs, chunk, devices, cfg, backend, block, prefetch=prefetch)
+    b = build(runs, chunk, devices, cfg, backend, block, kernel=kernel)
     trial = 0
     jax.block_until_ready(b.call(trial))  # warm-up (first-call allocation, thread start-up)
     trial += chunk
@@ -193,7 +193,7 @@ def throughput(
     return {
         "backend": backend,
         "block": block if backend == "pallas" else None,
-        "prefetch": prefetch if backend == "pallas" else None,
+        "kernel": (kernel or {}) if backend == "pallas" else None,
         "runs": b.runs,
         "devices": b.n_devices,
         "chunk_trials": chunk,

@@ -1,7 +1,7 @@
 """The fused kernel path against the XLA path, on the same seeds: do they agree, how fast is each.
 
     python -m benchmarks.kernel --out DIR [--same SETS,TRIALS] [--runs 300,30000,...]
-                                [--blocks 32,64,128] [--no-prefetch-runs 300,30000]
+                                [--blocks 32,64,128] [--variant-runs 300,30000]
                                 [--fig3 SETS,TRIALS]
 
 * ``same``: ``train_capture`` with ``run.backend`` xla and pallas on the same config and seed
@@ -10,9 +10,9 @@
   interpreted kernel; on a GPU the Triton kernel.
 * ``scaling``: learner steps/s of the kernel path at each run count (learners only; compile time
   apart; median of timed calls after a warm-up, each ended by ``block_until_ready``), with each
-  GPU program owning ``block`` runs; at the ``--no-prefetch-runs`` counts also the kernel that
-  loads each step's draws in that step instead of a step ahead (``PallasChunk.prefetch``); and
-  the XLA path at the same sizes (``--xla-runs``).
+  GPU program owning ``block`` runs; at the ``--variant-runs`` counts also the kernel's
+  variants (:data:`KERNEL_VARIANTS`: each step's draws loaded in that step instead of a step
+  ahead; L2 eviction hints); and the XLA path at the same sizes (``--xla-runs``).
 * ``fig3``: the paper-scale train call on each path (compile and run apart).
 * ``compile_split``: where a chunk's compile goes: the random draws alone, then each path's
   whole chunk function, lowering and XLA's compile apart.
@@ -125,6 +125,13 @@ def compile_split(sets: int, chunk: int) -> dict:
     return out
 
 
+# PallasChunk fields other than the library's defaults, timed beside them (--variant-runs)
+KERNEL_VARIANTS = {
+    "draws loaded in their step": {"prefetch": False},
+    "L2 eviction hints": {"cache_hints": True},
+}
+
+
 def _ints(text):
     return tuple(int(x) for x in text.split(",") if x and int(x) > 0)
 
@@ -137,7 +144,7 @@ def main(argv=None) -> dict:
     p.add_argument("--xla-runs", type=_ints, default=(300, 30_000))
     p.add_argument("--blocks", type=_ints, default=(128,))
     p.add_argument("--block-runs", type=int, default=30_000)
-    p.add_argument("--no-prefetch-runs", type=_ints, default=())
+    p.add_argument("--variant-runs", type=_ints, default=())
     p.add_argument("--target-steps", type=float, default=1.5e8)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--fig3", type=_ints, default=(100, 20_000))
@@ -156,16 +163,16 @@ def main(argv=None) -> dict:
         log("same", same_numbers(*args.same))
     for runs in args.runs:
         blocks = args.blocks if runs == args.block_runs else args.blocks[-1:]
-        variants = [(b, True) for b in blocks]
-        if runs in args.no_prefetch_runs:
-            variants.append((args.blocks[-1], False))
-        for block, prefetch in variants:
+        variants = [(b, None) for b in blocks]
+        if runs in args.variant_runs:
+            variants += [(args.blocks[-1], v) for v in KERNEL_VARIANTS.values()]
+        for block, kernel in variants:
             try:
                 row = throughput(runs, dev[:1], target_steps=args.target_steps,
                                  repeats=args.repeats, max_chunk=1000, backend="pallas",
-                                 block=block, prefetch=prefetch)  # fmt: skip
+                                 block=block, kernel=kernel)  # fmt: skip
             except Exception as err:  # an OOM or a lowering error is a result
-                row = {"runs": runs, "block": block, "prefetch": prefetch,
+                row = {"runs": runs, "block": block, "kernel": kernel,
                        "error": f"{type(err).__name__}: {err}"[:600]}  # fmt: skip
             log("scaling", row)
     for runs in args.xla_runs:
