@@ -10,7 +10,8 @@
 #            NumPy and Python baselines on this host's CPU, agreement       -> bench.{json,txt}
 #   cache    the timeline twice with JAX's persistent compilation cache (JAX_COMPILATION_
 #            CACHE_DIR): the first run fills it, the second finds its programs there
-#   blocks   python -m benchmarks.kernel: runs per GPU program (32, 64, 128) at 30,000 runs, and
+#   blocks   python -m benchmarks.kernel: runs per GPU program (4, 16, 32, 128) at 300 and 30,000
+#            runs (few runs per program: their tables might stay in the SM's L1 cache), and
 #            the kernel's variants (benchmarks.kernel.KERNEL_VARIANTS) at 300 and 30,000 runs
 #   depth    jaxattn reproduce depth at paper scale (100 sets x 20,000 trials a cell)
 #   timeline python -m benchmarks.timeline: where the whole paper-scale `jaxattn reproduce
@@ -55,8 +56,8 @@ TRAIN_CALL_ARGS=${TRAIN_CALL_ARGS:-}
 BENCH_ARGS=${BENCH_ARGS:-"--runs 1,300,30000,999999 --pallas-runs 300,3000,30000,300000,999999 \
   --repeats 3 --fig3 100,20000 --command 100,20000 --same 100,20000 --agree 0,0,0 --numpy 300 \
   --numpy-trials 300 --python-trials 300 --arena 0"}
-BLOCK_ARGS=${BLOCK_ARGS:-"--same 0,0 --runs 300,30000 --variant-runs 300,30000 --blocks 32,64,128 \
-  --block-runs 30000 --xla-runs 0 --fig3 0,0"}
+BLOCK_ARGS=${BLOCK_ARGS:-"--same 0,0 --runs 300,30000 --variant-runs 300,30000 --blocks 4,16,32,128 \
+  --block-runs 300,30000 --xla-runs 0 --fig3 0,0"}
 DEPTH_ARGS="--sets 100 --trials 20000"
 if [ "${GPU_SH_SMOKE:-0}" = 1 ]; then
   BENCH_ARGS="--quick --runs 1,30 --pallas-runs 30 --backends xla,pallas --single-device-runs 0 \

@@ -143,7 +143,7 @@ def main(argv=None) -> dict:
     p.add_argument("--runs", type=_ints, default=(300, 3000, 30_000, 300_000, 999_999))
     p.add_argument("--xla-runs", type=_ints, default=(300, 30_000))
     p.add_argument("--blocks", type=_ints, default=(128,))
-    p.add_argument("--block-runs", type=int, default=30_000)
+    p.add_argument("--block-runs", type=_ints, default=(30_000,))
     p.add_argument("--variant-runs", type=_ints, default=())
     p.add_argument("--target-steps", type=float, default=1.5e8)
     p.add_argument("--repeats", type=int, default=3)
@@ -162,7 +162,7 @@ def main(argv=None) -> dict:
     if len(args.same) == 2:
         log("same", same_numbers(*args.same))
     for runs in args.runs:
-        blocks = args.blocks if runs == args.block_runs else args.blocks[-1:]
+        blocks = args.blocks if runs in args.block_runs else args.blocks[-1:]
         variants = [(b, None) for b in blocks]
         if runs in args.variant_runs:
             variants += [(args.blocks[-1], v) for v in KERNEL_VARIANTS.values()]
