@@ -12,7 +12,7 @@
   apart; median of timed calls after a warm-up, each ended by ``block_until_ready``), with each
   GPU program owning ``block`` runs; at the ``--variant-runs`` counts also the kernel's
   variants (:data:`KERNEL_VARIANTS`: each step's draws loaded in that step instead of a step
-  ahead; L2 eviction hints); and the XLA path at the same sizes (``--xla-runs``).
+  ahead); and the XLA path at the same sizes (``--xla-runs``).
 * ``fig3``: the paper-scale train call on each path (compile and run apart).
 * ``compile_split``: where a chunk's compile goes: the random draws alone, then each path's
   whole chunk function, lowering and XLA's compile apart.
@@ -128,7 +128,6 @@ def compile_split(sets: int, chunk: int) -> dict:
 # PallasChunk fields other than the library's defaults, timed beside them (--variant-runs)
 KERNEL_VARIANTS = {
     "draws loaded in their step": {"prefetch": False},
-    "L2 eviction hints": {"cache_hints": True},
 }
 
 

@@ -119,22 +119,23 @@ def phases(marks: list[tuple[float, str]], exit_s: float | None) -> dict[str, fl
         else:
             at.setdefault(name, t)
 
-    def gap(a, b):  # from the end of a to the start (first mark) of b
-        starts = [t for t, n in marks if n == f"{b} start"]
-        return round(starts[0] - at[a], 3) if a in at and starts else None
+    # the compiles, on this thread and on others (the fused chunk's two programs at once)
+    compiles = {edge: [t for t, n in marks if n in (f"compile {edge}", f"compile (thread) {edge}")]
+                for edge in ("start", "end")}  # fmt: skip
+    first, last = min(compiles["start"], default=None), max(compiles["end"], default=None)
+    traced = at.get("sharded_chunk_fn", at.get("sharded_programs"))
 
     out = {
         "imports": at.get("imports done"),
         "backend init (devices; on a GPU, the CUDA context)": spent.get("backend init"),
         "build params": spent.get("build_configs"),
-        "trace and lower (from the mesh to the compile)": gap("sharded_chunk_fn", "compile")
-        or gap("sharded_programs", "compile"),
-        "compile": spent.get("compile"),
-        "compile on a thread (the fused chunk's draws), beside": spent.get("compile (thread)"),
+        "trace and lower (from the mesh to the first compile)": (
+            first - traced if first is not None and traced is not None else None
+        ),
+        "compile (first start to last end)": last - first if first is not None else None,
+        "  of which on a thread (the fused chunk's kernel)": spent.get("compile (thread)"),
         "training (chunks, snapshots)": (
-            round(at["train_capture"] - at["compile"], 3)
-            if "train_capture" in at and "compile" in at
-            else None
+            at["train_capture"] - last if "train_capture" in at and last is not None else None
         ),
         "metrics": spent.get("metrics_record"),
         "fig3.png": spent.get("fig3"),

@@ -11,6 +11,9 @@ an earlier variant filled (XLA keeps compiled GPU kernels for a process's life):
   chunks, and the copies back to the host.
 * ``call_one_program``: the same with the fused chunk as one program instead of two (its draws
   and its kernel, compiled on two threads at once: :data:`jaxattn.train.TWO_PROGRAMS`).
+* ``call_block_4``: the same with 4 runs per GPU program instead of 128
+  (:data:`jaxattn.chunk_pallas.BLOCK`): 125 programs at paper scale, about one per SM, each
+  program's tables small enough for its SM's L1 cache.
 * ``call_xla_rng``: the same with the fused chunk's draws lowered to XLA's own ops (JAX's
   default) instead of threefry's GPU kernel (:data:`jaxattn.chunk_pallas.RNG_KERNEL_LOWERING`).
 * ``first_compile``: two tiny programs compiled one after the other, then the fused chunk:
@@ -46,9 +49,9 @@ import sys
 import time
 from pathlib import Path
 
-VARIANTS = ("call", "call_one_program", "call_xla_rng", "first_compile", "start_serial",
-            "start_overlap", "draws", "draws_rng_kernel", "chunk", "chunk_rng_kernel",
-            "kernel_only", "chunk_opts", "blocks")  # fmt: skip
+VARIANTS = ("call", "call_one_program", "call_block_4", "call_xla_rng", "first_compile",
+            "start_serial", "start_overlap", "draws", "draws_rng_kernel", "chunk",
+            "chunk_rng_kernel", "kernel_only", "chunk_opts", "blocks")  # fmt: skip
 BLOCKS = (32, 64, 128)
 OPTION_SETS = {
     "autotune 0": {"xla_gpu_autotune_level": 0},
@@ -226,8 +229,11 @@ def chunk_compile(sets: int, chunk: int, variant: str) -> dict:
 def _variant(variant: str, sets: int, trials: int, chunk: int) -> dict:
     if variant.startswith("call"):
         import jaxattn.train as T
+        from jaxattn import chunk_pallas
 
         T.TWO_PROGRAMS = variant != "call_one_program"
+        if variant == "call_block_4":
+            chunk_pallas.BLOCK = 4
         with _rng_kernel(variant != "call_xla_rng"):
             return call(sets, trials, chunk)
     if variant == "first_compile":

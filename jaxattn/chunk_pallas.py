@@ -107,10 +107,6 @@ class PallasChunk:
     interpret: bool = False
     block: int = BLOCK
     prefetch: bool = True  # load the draws a step ahead (see _kernel); off for benchmarks
-    # L2 eviction hints: the draws, read once, evict first; the tables, read and written every
-    # step, evict last (a chunk's draws are about 40 MB at paper scale, near the H100's 50 MB
-    # L2, and might push the tables out). Off until measured (benchmarks.kernel).
-    cache_hints: bool = False
 
     def __post_init__(self):
         why = unsupported(self.task)
@@ -237,7 +233,6 @@ class PallasChunk:
                 n_step=len(z_in),
                 record_returns=self.record_returns,
                 prefetch=self.prefetch,
-                cache_hints=self.cache_hints,
             ),
         )
         per_trial = [jnp.int32, jnp.int32] + ([jnp.float32] if self.record_returns else [])
@@ -290,7 +285,6 @@ class _Spec:
     n_step: int
     record_returns: bool
     prefetch: bool = True
-    cache_hints: bool = False
 
 
 @functools.cache
@@ -344,19 +338,11 @@ def _rounded(x, all_ones):
     return jax.lax.bitcast_convert_type(bits, jnp.float32)
 
 
-def _store(ref, index, value, mask, hint=None):
-    """``ref[index] = value`` in the lanes where ``mask`` is set (the others store nothing), with
-    the eviction policy ``hint`` (None, ``evict_first``, ``evict_last``)."""
+def _store(ref, index, value, mask):
+    """``ref[index] = value`` in the lanes where ``mask`` is set (the others store nothing)."""
     from jax.experimental.pallas import triton as pl_triton
 
-    pl_triton.store(ref.at[index], value, mask=mask, eviction_policy=hint)
-
-
-def _load(ref, index, hint=None):
-    """``ref[index]`` with the eviction policy ``hint`` (see :func:`_store`)."""
-    from jax.experimental.pallas import triton as pl_triton
-
-    return pl_triton.load(ref.at[index], eviction_policy=hint)
+    pl_triton.store(ref.at[index], value, mask=mask)
 
 
 def _kernel(*refs, spec: _Spec):
@@ -405,18 +391,16 @@ def _kernel(*refs, spec: _Spec):
     refs_fns = tuple(task.references.values())
     n_valid = n_valid_ref[0]
 
-    keep, once = ("evict_last", "evict_first") if spec.cache_hints else (None, None)
-
     def layer_values(cells):  # values[k][a] of every layer at its cell
         return [
-            [_load(table_refs[k], (row, cells[k] * n_actions + a), keep) for a in range(n_actions)]
+            [table_refs[k][row, cells[k] * n_actions + a] for a in range(n_actions)]
             for k in range(k_layers)
         ]
 
     def store_update(pend: Pending, inc, mask):  # Q_k[s_k, a] += inc_k (eqs. 4-5), in place
         for k in range(k_layers):
             col = pend.cells[k] * n_actions + pend.action
-            _store(table_refs[k], (row, col), pend.vals[k] + inc[k], mask, keep)
+            _store(table_refs[k], (row, col), pend.vals[k] + inc[k], mask)
 
     def all_finite(inc):
         ok = jnp.isfinite(inc[0])
@@ -426,12 +410,10 @@ def _kernel(*refs, spec: _Spec):
 
     def step_draws(t, k):  # step k of trial t: the choice uniform, the task's step noise
         i = t * n_steps + k  # the draws of steps are [trials * max_steps, lanes]
-        return _load(u_ref, (i, choice_i), once), tuple(
-            _load(r, (i, noise_i), once) for r in step_refs
-        )
+        return u_ref[i, choice_i], tuple(r[i, noise_i] for r in step_refs)
 
     def trial_draws(t):  # trial t: its reset noise and its first step's draws
-        return tuple(_load(r, (t, noise_i), once) for r in reset_refs), step_draws(t, 0)
+        return tuple(r[t, noise_i] for r in reset_refs), step_draws(t, 0)
 
     # The draws are loaded one step (and one trial) ahead and carried into the loop: their
     # loads do not depend on the state, so issued a step early their latency overlaps the whole

@@ -160,6 +160,7 @@ def chunk_runner(task, layers: Layers, chunk: int, backend: str = "auto", *,
         chunk=chunk,
         record_returns=record_returns,
         interpret=platform != "gpu",
+        block=chunk_pallas.BLOCK,  # read now: a benchmark may set it
     )
 
 
@@ -224,9 +225,10 @@ def train(
       record_returns: also return each trial's return (``TrainResult.returns``).
       cpu_compiler_options: XLA options for compiling the chunk on a CPU (``compiler_options``
         of ``jax.stages.Lowered.compile``), e.g. :data:`FAST_CPU_COMPILE`; ignored elsewhere.
-      on_compile: called once the chunk is traced and lowered, just before XLA compiles it.
-        XLA's compile releases the interpreter, so work a caller starts on a thread here (its
-        own imports, say) runs beside it instead of slowing the tracing.
+      on_compile: called once the chunk is traced and lowered, just before XLA compiles it
+        (the fused chunk's second program: its first compiles on a thread meanwhile). XLA's
+        compile releases the interpreter, so work a caller starts on a thread here (its own
+        imports, say) runs beside it instead of slowing the tracing.
 
     Returns a :class:`TrainResult`; ``success`` covers trials ``start_trial .. trials - 1``.
     """
@@ -301,16 +303,21 @@ def train(
         per_device = padded // n_dev * n_sweep * n_runs
         with lowering(trainer, per_device, trials - start_trial):
             if two:
+                # The kernel, whose compile is the longer, is lowered first and compiled on a
+                # thread while the draws are lowered and compiled here (their trace, for the
+                # shapes the kernel takes, is done once: jit caches it).
                 draws_fn, kernel_fn, draws_shard = sharded_programs(trainer, devices)
-                lowered = jax.jit(draws_fn).lower(key_spec, np.int32(0), lp, tparams)
-                draws_compiled = pool.submit(lowered.compile, compiler_options=options)
+                draws = jax.jit(draws_fn)
+                draw_args = (key_spec, np.int32(0), lp, tparams)
                 drawn = jax.tree.map(
                     lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=draws_shard),
-                    lowered.out_info,
+                    draws.eval_shape(*draw_args),
                 )
-                lowered = jax.jit(kernel_fn, donate_argnums=0).lower(
+                kernel = jax.jit(kernel_fn, donate_argnums=0).lower(
                     table_specs, drawn, np.int32(0), lp, tparams
                 )
+                kernel_compiled = pool.submit(kernel.compile, compiler_options=options)
+                lowered = draws.lower(*draw_args)
             else:
                 fn, _ = sharded_chunk_fn(trainer, devices)
                 args = (np.int32(0), np.int32(0), lp, tparams)
@@ -319,7 +326,7 @@ def train(
             on_compile()
         run_chunk = lowered.compile(compiler_options=options)
         if two:
-            run_chunk = functools.partial(_two_programs, draws_compiled.result(), run_chunk)
+            run_chunk = functools.partial(_two_programs, run_chunk, kernel_compiled.result())
         compile_s = time.perf_counter() - t0
         keys, *zeros = made.result()
     dev_tables = given or tuple(zeros)

@@ -193,7 +193,8 @@ def test_baseline_updates_by_hand(baseline):
 
 def test_timeline_phases_from_marks():
     """The timeline's phases, from hand-made marks: a name called twice adds up, gaps are
-    measured from one name's end to another's start."""
+    measured from one name's end to another's start, and compiles on two threads at once count
+    from the first start to the last end."""
     from jaxattn.benchmarks.timeline import phases
 
     marks = [
@@ -218,16 +219,20 @@ def test_timeline_phases_from_marks():
         "imports": 1.0,
         "backend init (devices; on a GPU, the CUDA context)": 0.125,
         "build params": 0.375,
-        "trace and lower (from the mesh to the compile)": 0.875,
-        "compile": 2.25,
+        "trace and lower (from the mesh to the first compile)": 0.875,
+        "compile (first start to last end)": 2.25,
         "training (chunks, snapshots)": 9.25,
         "fig3.png": 0.75,
         "main returned": 17.0,
         "exit": 0.5,
     }
-    # the fused chunk as two programs: the draws compile on a thread while the kernel is traced
+    # the fused chunk as two programs: the kernel compiles on a thread from 2.75 s to 6 s while
+    # the draws are lowered, then compiled from 3.5 to 5.75 s
     two = [(t, n.replace("sharded_chunk_fn", "sharded_programs")) for t, n in marks]
-    two[9:9] = [(2.75, "compile (thread) start"), (3.25, "compile (thread) end")]
+    two[9:9] = [(2.75, "compile (thread) start")]
+    two[12:12] = [(6.0, "compile (thread) end")]
     got_two = phases(two, exit_s=0.5)
-    assert got_two.pop("compile on a thread (the fused chunk's draws), beside") == 0.5
-    assert got_two == got
+    assert got_two.pop("  of which on a thread (the fused chunk's kernel)") == 3.25
+    assert got_two == {**got, "trace and lower (from the mesh to the first compile)": 0.125,
+                       "compile (first start to last end)": 3.25,
+                       "training (chunks, snapshots)": 9.0}  # fmt: skip
