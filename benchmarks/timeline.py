@@ -75,11 +75,16 @@ def _instrument() -> None:
     write = cap._write
 
     def files(*a, **k):
-        import jaxattn.experiments.qtables as qt
-        import jaxattn.plots as plots
+        # The figure code is wrapped only where this process draws the figures (it has
+        # imported it by now): with figure workers it has not, and importing it here (0.5 s of
+        # matplotlib) would add to the files what the command itself never does.
+        if "jaxattn.plots" in sys.modules:
+            import jaxattn.experiments.qtables as qt
+            import jaxattn.plots as plots
 
-        for mod, name in [(qt, "write_outputs"), (plots, "dominance_maps"), (plots, "policy_maps")]:
-            _wrap(mod, name)
+            for mod, name in [(qt, "write_outputs"), (plots, "dominance_maps"),
+                              (plots, "policy_maps")]:  # fmt: skip
+                _wrap(mod, name)
         return write(*a, **k)
 
     cap._write = files
