@@ -284,7 +284,7 @@ class _Spec:
     n_reset: int
     n_step: int
     record_returns: bool
-    prefetch: bool = True
+    prefetch: bool
 
 
 @functools.cache
