@@ -63,8 +63,8 @@ if [ "${GPU_SH_SMOKE:-0}" = 1 ]; then
   BENCH_ARGS="--quick --runs 1,30 --pallas-runs 30 --backends xla,pallas --single-device-runs 0 \
     --repeats 1 --target-steps 2e4 --fig3 4,40 --command 2,20 --same 2,20 --agree 6,40,2 \
     --numpy 30 --numpy-trials 4 --python-trials 4 --arena 0"
-  BLOCK_ARGS="--same 0,0 --runs 30 --variant-runs 30 --blocks 3,6 --block-runs 30 --xla-runs 0 --fig3 0,0 \
-    --target-steps 2e4 --repeats 1"
+  BLOCK_ARGS="--same 0,0 --runs 30 --variant-runs 30 --blocks 3,6 --block-runs 30 --xla-runs 0 \
+    --fig3 0,0 --target-steps 2e4 --repeats 1"
   DEPTH_ARGS="--sets 2 --trials 40"
   TIMELINE_ARGS="-- reproduce capture --sets 2 --trials 20"
   COMPILE_SPLIT=2,10

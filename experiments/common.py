@@ -232,7 +232,6 @@ class FigureWorkers:
         # (quick once they are gone; frees the pool's queues and their semaphores now, which
         # multiprocessing's resource tracker would otherwise report as leaked)
         pool.shutdown(wait=True, cancel_futures=True)
-        del pool
 
 
 def versions() -> dict:

@@ -97,13 +97,19 @@ P = jax.sharding.PartitionSpec
 TWO_PROGRAMS = True
 
 
+def _mesh(devices: Sequence[Any]):
+    """The devices as one mesh axis named ``sets``."""
+    return jax.sharding.Mesh(np.array(devices), ("sets",))
+
+
 def _over_sets(fn, devices: Sequence[Any], in_specs, out_specs):
     """``fn`` spread over ``devices`` by sets (``shard_map``; each device runs whole sets, no
     communication); ``fn`` itself on one device."""
     if len(devices) == 1:
         return fn
-    mesh = jax.sharding.Mesh(np.array(devices), ("sets",))
-    return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)
+    return jax.shard_map(
+        fn, mesh=_mesh(devices), in_specs=in_specs, out_specs=out_specs, check_vma=False
+    )
 
 
 def _sharding(devices: Sequence[Any], spec=None):
@@ -112,7 +118,7 @@ def _sharding(devices: Sequence[Any], spec=None):
     spec = P("sets") if spec is None else spec
     if len(devices) == 1:
         return jax.sharding.SingleDeviceSharding(devices[0])
-    return jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("sets",)), spec)
+    return jax.sharding.NamedSharding(_mesh(devices), spec)
 
 
 def sharded_chunk_fn(trainer, devices: Sequence[Any]):

@@ -44,7 +44,7 @@ def _pytree_dataclass(cls):
     is the GPU fast path, and importing flax (which imports flax.linen) took 0.15-0.2 s of
     its 5 s command."""
     cls = dataclass(frozen=True)(cls)
-    cls.replace = lambda self, **changes: dataclasses.replace(self, **changes)
+    cls.replace = dataclasses.replace  # a method: replace(self, **changes)
     return jax.tree_util.register_dataclass(cls)
 
 
