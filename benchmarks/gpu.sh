@@ -22,6 +22,8 @@
 #   traincall python -m benchmarks.train_call: the paper-scale train call's stages, and its
 #            compile taken apart (draws, threefry's GPU kernel lowering, the kernel alone,
 #            compiler options, runs per GPU program), each variant in a fresh process
+#   ptx      the paper-scale kernel compiled once with XLA's dump on (--xla_dump_to): its PTX
+#            (and every other program's) in ptx/, to read its instructions with ptxas/nvdisasm
 #   guiding  the lines of GPU_GUIDING (default benchmarks/gpu_guiding.lines: the paper-scale
 #            guiding command, brax PPO), each a shell command writing into $R/...
 # Writes into $OUT: gpu.txt (card, versions), gpu.log (this script's output), bench.txt, and
@@ -95,7 +97,7 @@ head -30 "$OUT/gpu.txt"
 # Every result but checkpoints, in one file (the device tool brings back 8 files at most),
 # packed again after each step so that a call cut off by its time limit still brings back the
 # steps it finished.
-pack() { (cd "$R" && find . \( -name checkpoints -o -name xla-cache \) -prune \
+pack() { (cd "$R" && find . \( -name checkpoints -o -name xla-cache -o -name xla-dump \) -prune \
   -o -type f -size -8M -print | tar czf "$OUT/results.tgz" -T -); }
 
 for step in $STEPS; do
@@ -131,6 +133,14 @@ for step in $STEPS; do
       until_mark "${MARK_TRAINCALL:-300}" "$PY" -m benchmarks.train_call --out "$R/train_call" \
         $TRAIN_CALL_ARGS >"$R/train_call.log" 2>&1
       echo "== train_call exit $? at $(elapsed) s"; cut -c1-300 "$R/train_call.log" | tail -40 ;;
+    ptx)
+      # shellcheck disable=SC2086
+      XLA_FLAGS="${XLA_FLAGS:-} --xla_dump_to=$R/xla-dump" until_mark "${MARK_PTX:-120}" "$PY" \
+        -m benchmarks.kernel --out "$R/ptx-kernel" --same 0,0 --runs 300 --xla-runs 0 --fig3 0,0 \
+        --repeats 1 ${PTX_ARGS:-} >"$R/ptx.log" 2>&1
+      echo "== ptx exit $? at $(elapsed) s"; mkdir -p "$R/ptx"
+      find "$R/xla-dump" -name '*.ptx' -exec cp {} "$R/ptx/" \; 2>/dev/null
+      ls -la "$R/ptx" | head -20 ;;
     cache)
       # the whole command with JAX's persistent compilation cache: a first run fills it, a
       # second (a new process) finds every program there

@@ -12,7 +12,8 @@
   apart; median of timed calls after a warm-up, each ended by ``block_until_ready``), with each
   GPU program owning ``block`` runs; at the ``--variant-runs`` counts also the kernel's
   variants (:data:`KERNEL_VARIANTS`: each step's draws loaded in that step instead of a step
-  ahead); and the XLA path at the same sizes (``--xla-runs``).
+  ahead; the draws laid out lane by lane, with 128 or 4 runs per program); and the XLA path at
+  the same sizes (``--xla-runs``).
 * ``fig3``: the paper-scale train call on each path (compile and run apart).
 * ``compile_split``: where a chunk's compile goes: the random draws alone, then each path's
   whole chunk function, lowering and XLA's compile apart.
@@ -128,6 +129,8 @@ def compile_split(sets: int, chunk: int) -> dict:
 # PallasChunk fields other than the library's defaults, timed beside them (--variant-runs)
 KERNEL_VARIANTS = {
     "draws loaded in their step": {"prefetch": False},
+    "draws laid out lane by lane": {"draws_layout": "lanes"},
+    "draws lane by lane, 4 runs per program": {"draws_layout": "lanes", "block": 4},
 }
 
 
@@ -164,7 +167,9 @@ def main(argv=None) -> dict:
         blocks = args.blocks if runs in args.block_runs else args.blocks[-1:]
         variants = [(b, None) for b in blocks]
         if runs in args.variant_runs:
-            variants += [(args.blocks[-1], v) for v in KERNEL_VARIANTS.values()]
+            variants += [(v.get("block", args.blocks[-1]),
+                          {k: x for k, x in v.items() if k != "block"})
+                         for v in KERNEL_VARIANTS.values()]  # fmt: skip
         for block, kernel in variants:
             try:
                 row = throughput(runs, dev[:1], target_steps=args.target_steps,

@@ -14,6 +14,8 @@ an earlier variant filled (XLA keeps compiled GPU kernels for a process's life):
 * ``call_block_4``: the same with 4 runs per GPU program instead of 128
   (:data:`jaxattn.chunk_pallas.BLOCK`): 125 programs at paper scale, about one per SM, each
   program's tables small enough for its SM's L1 cache.
+* ``call_lanes`` / ``call_lanes_block_4``: the same with the draws laid out lane by lane
+  (:data:`jaxattn.chunk_pallas.DRAWS_LAYOUT`), with 128 or 4 runs per GPU program.
 * ``call_xla_rng``: the same with the fused chunk's draws lowered to XLA's own ops (JAX's
   default) instead of threefry's GPU kernel (:data:`jaxattn.chunk_pallas.RNG_KERNEL_LOWERING`).
 * ``first_compile``: two tiny programs compiled one after the other, then the fused chunk:
@@ -49,7 +51,8 @@ import sys
 import time
 from pathlib import Path
 
-VARIANTS = ("call", "call_one_program", "call_block_4", "call_xla_rng", "first_compile",
+VARIANTS = ("call", "call_one_program", "call_block_4", "call_lanes", "call_lanes_block_4",
+            "call_xla_rng", "first_compile",
             "start_serial", "start_overlap", "draws", "draws_rng_kernel", "chunk",
             "chunk_rng_kernel", "kernel_only", "chunk_opts", "blocks")  # fmt: skip
 BLOCKS = (32, 64, 128)
@@ -232,8 +235,10 @@ def _variant(variant: str, sets: int, trials: int, chunk: int) -> dict:
         from jaxattn import chunk_pallas
 
         T.TWO_PROGRAMS = variant != "call_one_program"
-        if variant == "call_block_4":
+        if variant.endswith("block_4"):
             chunk_pallas.BLOCK = 4
+        if variant.startswith("call_lanes"):
+            chunk_pallas.DRAWS_LAYOUT = "lanes"
         with _rng_kernel(variant != "call_xla_rng"):
             return call(sets, trials, chunk)
     if variant == "first_compile":

@@ -55,6 +55,11 @@ from jaxattn.learners import Layers, LearnerParams
 from jaxattn.mesh import prefix_cells
 
 BLOCK = 128  # runs per GPU program, one lane each (4 warps)
+# How the draws lie in memory (PallasChunk.draws_layout): "steps", each step's draws of all lanes
+# side by side ([trials * steps, lanes]), or "lanes", each lane's draws of the chunk side by side
+# ([lanes, trials * steps]); see PallasChunk.
+DRAWS_LAYOUT = "steps"
+DRAWS_LAYOUTS = ("steps", "lanes")
 RNG_KERNEL_LOWERING = True  # see the module docstring; benchmarks turn it off to compare
 # Threefry's GPU kernel reads the counters it is handed from memory, where XLA's own ops
 # compute them in place: on one H100 it added about 1.5 ns per run and trial to a chunk's run
@@ -107,11 +112,25 @@ class PallasChunk:
     interpret: bool = False
     block: int = BLOCK
     prefetch: bool = True  # load the draws a step ahead (see _kernel); off for benchmarks
+    # "steps": a step's draws of neighbouring lanes are neighbours in memory (one load of a warp
+    # reads one cache line); "lanes": a lane's draws of neighbouring steps are (one sector read
+    # from memory serves a lane's next 8 steps from the cache). See DRAWS_LAYOUT.
+    draws_layout: str = DRAWS_LAYOUT
 
     def __post_init__(self):
         why = unsupported(self.task)
         if why is not None:
             raise ValueError(f"run.backend = 'pallas': task {type(self.task).__name__}: {why}")
+        if self.draws_layout not in DRAWS_LAYOUTS:
+            raise ValueError(
+                f"PallasChunk.draws_layout = {self.draws_layout!r}: must be one of "
+                f"{', '.join(DRAWS_LAYOUTS)}"
+            )
+
+    @property
+    def draws_axis(self) -> int:
+        """The axis of every leaf of :meth:`draws_fn` that holds the lanes of the sets."""
+        return 0 if self.draws_layout == "lanes" else 1
 
     @property
     def reference_names(self) -> tuple[str, ...]:
@@ -133,9 +152,10 @@ class PallasChunk:
 
     def draws_fn(self, set_keys, trial0, lparams: LearnerParams, tparams):
         """The chunk's random draws (:func:`jaxattn.draws.chunk_draws`) as the kernel reads them:
-        ``(reset_noise, step_noise, uniforms)``, every leaf 2-D with the lanes of its sets on
-        axis 1, set-major: reset leaves [C, S*W], step leaves [C*T, S*W] and the learners' choice
-        uniforms [C*T, S*L] (``lparams`` gives L).
+        ``(reset_noise, step_noise, uniforms)``, every leaf 2-D with the lanes of its sets
+        set-major on axis :attr:`draws_axis`. With ``draws_layout="steps"``: reset leaves
+        [C, S*W], step leaves [C*T, S*W] and the learners' choice uniforms [C*T, S*L] (``lparams``
+        gives L); with ``"lanes"`` the same transposed: [S*W, C], [S*W, C*T] and [S*L, C*T].
 
         :func:`jaxattn.train.train` compiles this and :meth:`kernel_fn` as two programs on two
         threads at once, and runs them one after the other per chunk.
@@ -153,13 +173,19 @@ class PallasChunk:
                 raise ValueError("run.backend = 'pallas': step noise leaves must be [max_steps]")
         sw = n_sets * n_sweep
 
-        def steps_major(x, lanes):  # [C, lanes, T] -> [C * T, lanes]
-            return jnp.moveaxis(x.reshape(n_trials, lanes, -1), 1, 2).reshape(-1, lanes)
+        if self.draws_layout == "lanes":
+
+            def laid(x, lanes):  # [C, lanes(, T)] -> [lanes, C(* T)]
+                return jnp.moveaxis(x.reshape(n_trials, lanes, -1), 0, 1).reshape(lanes, -1)
+        else:
+
+            def laid(x, lanes):  # [C, lanes(, T)] -> [C(* T), lanes]
+                return jnp.moveaxis(x.reshape(n_trials, lanes, -1), 1, 2).reshape(-1, lanes)
 
         return (
-            jax.tree.map(lambda x: x.reshape(n_trials, sw), reset_noise),
-            jax.tree.map(lambda x: steps_major(x, sw), step_noise),
-            steps_major(uniforms, n_sets * n_learners),
+            jax.tree.map(lambda x: laid(x, sw), reset_noise),
+            jax.tree.map(lambda x: laid(x, sw), step_noise),
+            laid(uniforms, n_sets * n_learners),
         )
 
     def kernel_fn(self, tables, drawn, n_valid, lparams: LearnerParams, tparams):
@@ -233,6 +259,7 @@ class PallasChunk:
                 n_step=len(z_in),
                 record_returns=self.record_returns,
                 prefetch=self.prefetch,
+                lanes_major=self.draws_layout == "lanes",
             ),
         )
         per_trial = [jnp.int32, jnp.int32] + ([jnp.float32] if self.record_returns else [])
@@ -285,6 +312,7 @@ class _Spec:
     n_step: int
     record_returns: bool
     prefetch: bool
+    lanes_major: bool  # the draws' layout (PallasChunk.draws_layout == "lanes")
 
 
 @functools.cache
@@ -408,12 +436,15 @@ def _kernel(*refs, spec: _Spec):
             ok = ok & jnp.isfinite(x)
         return ok
 
+    def at(ref, lanes, i):  # the draws of trial or step i of the lanes' own rows of ref
+        return ref[lanes, i] if spec.lanes_major else ref[i, lanes]
+
     def step_draws(t, k):  # step k of trial t: the choice uniform, the task's step noise
-        i = t * n_steps + k  # the draws of steps are [trials * max_steps, lanes]
-        return u_ref[i, choice_i], tuple(r[i, noise_i] for r in step_refs)
+        i = t * n_steps + k  # the draws of steps are [trials * max_steps, lanes] (or transposed)
+        return at(u_ref, choice_i, i), tuple(at(r, noise_i, i) for r in step_refs)
 
     def trial_draws(t):  # trial t: its reset noise and its first step's draws
-        return tuple(r[t, noise_i] for r in reset_refs), step_draws(t, 0)
+        return tuple(at(r, noise_i, t) for r in reset_refs), step_draws(t, 0)
 
     # The draws are loaded one step (and one trial) ahead and carried into the loop: their
     # loads do not depend on the state, so issued a step early their latency overlaps the whole

@@ -131,11 +131,13 @@ def sharded_chunk_fn(trainer, devices: Sequence[Any]):
 def sharded_programs(trainer, devices: Sequence[Any]):
     """The fused chunk as two programs spread over ``devices`` by sets: ``trainer.draws_fn``
     (set keys, trial0, learner params, task params) and ``trainer.kernel_fn`` (tables, draws,
-    n_valid, learner params, task params), and the sharding of the draws (sets on axis 1)."""
-    draws = _over_sets(trainer.draws_fn, devices, (P("sets"), P(), P("sets"), P()), P(None, "sets"))
-    specs = (P("sets"), P(None, "sets"), P(), P("sets"), P())
+    n_valid, learner params, task params), and the sharding of the draws (their sets on
+    ``trainer.draws_axis``)."""
+    drawn = P("sets") if trainer.draws_axis == 0 else P(None, "sets")
+    draws = _over_sets(trainer.draws_fn, devices, (P("sets"), P(), P("sets"), P()), drawn)
+    specs = (P("sets"), drawn, P(), P("sets"), P())
     kernel = _over_sets(trainer.kernel_fn, devices, specs, P("sets"))
-    return draws, kernel, _sharding(devices, P(None, "sets"))
+    return draws, kernel, _sharding(devices, drawn)
 
 
 def _two_programs(draws, kernel, tables, set_keys, trial0, n_valid, lparams, tparams):
@@ -166,7 +168,8 @@ def chunk_runner(task, layers: Layers, chunk: int, backend: str = "auto", *,
         chunk=chunk,
         record_returns=record_returns,
         interpret=platform != "gpu",
-        block=chunk_pallas.BLOCK,  # read now: a benchmark may set it
+        block=chunk_pallas.BLOCK,  # read now: a benchmark may set them
+        draws_layout=chunk_pallas.DRAWS_LAYOUT,
     )
 
 

@@ -68,11 +68,16 @@ def test_kernel_equals_xla_on_a_sigma2_sweep():
 def test_kernel_equals_xla_on_a_coarse_mesh(monkeypatch):
     """A coarse mesh keeps a run in the same cell for several steps, so the pending update hits
     the (cell, action) the next decision reads: the in-place correction path. The trainer runs
-    the fused chunk as two programs (draws, kernel); as one program it is the same."""
+    the fused chunk as two programs (draws, kernel); as one program, or with the draws laid out
+    lane by lane, it is the same."""
     cfg = _cfg(2, 40, 40, dx_cells=3, dy_cells=5, ydot_cells=2)
     a, b = _both(cfg)
     _assert_same(a, b)
     monkeypatch.setattr(T, "TWO_PROGRAMS", False)
+    _assert_same(a, train_capture(C.set_field(cfg, "run.backend", "pallas")))
+    # the draws laid out lane by lane (each lane's steps side by side) give the same numbers
+    monkeypatch.setattr(T, "TWO_PROGRAMS", True)
+    monkeypatch.setattr(chunk_pallas, "DRAWS_LAYOUT", "lanes")
     _assert_same(a, train_capture(C.set_field(cfg, "run.backend", "pallas")))
 
 
@@ -224,27 +229,35 @@ def test_cli_pallas_backend_writes_the_same_metrics(tmp_path):
 
 SHARDED = """
 import hashlib, json
-from jaxattn import config as C
+from jaxattn import chunk_pallas, config as C
 from jaxattn.runs import train_capture
 cfg = C.CaptureExperiment(run=C.RunConfig(sets=4, trials=30, chunk=20, backend="{backend}"),
                           checkpoint=C.CheckpointConfig(trials=(30,)))
-r = train_capture(cfg)
-h = hashlib.sha256(r.success.tobytes() + b"".join(t.tobytes() for t in r.tables)).hexdigest()
-print(json.dumps({{"device": r.device, "ran": r.chunk_backend, "hash": h}}))
+hashes = {{}}
+for layout in {layouts}:
+    chunk_pallas.DRAWS_LAYOUT = layout
+    r = train_capture(cfg)
+    hashes[layout] = hashlib.sha256(
+        r.success.tobytes() + b"".join(t.tobytes() for t in r.tables)).hexdigest()
+print(json.dumps({{"device": r.device, "ran": r.chunk_backend, "hash": hashes}}))
 """
 
 
 @pytest.mark.timeout(300)
 def test_kernel_on_sets_sharded_over_two_devices_equals_xla_on_one():
     """The kernel path with its sets spread over two devices (``shard_map``, as over several
-    GPUs; here two CPU devices, the kernel interpreted) computes the XLA path's numbers on one
-    device, bit for bit."""
+    GPUs; here two CPU devices, the kernel interpreted), its draws in either layout, computes
+    the XLA path's numbers on one device, bit for bit."""
     out = {}
-    for backend, devices in (("xla", 1), ("pallas", 2)):
+    for backend, devices, layouts in (("xla", 1, ("steps",)),
+                                      ("pallas", 2, chunk_pallas.DRAWS_LAYOUTS)):  # fmt: skip
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
-        proc = subprocess.run([sys.executable, "-c", SHARDED.format(backend=backend)], env=env,
+        code = SHARDED.format(backend=backend, layouts=layouts)
+        proc = subprocess.run([sys.executable, "-c", code], env=env,
                               capture_output=True, text=True, check=True, timeout=280)  # fmt: skip
         out[backend] = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["xla"]["device"].startswith("1 x") and out["pallas"]["device"].startswith("2 x")
     assert out["pallas"]["ran"] == "pallas"
-    assert out["xla"]["hash"] == out["pallas"]["hash"]
+    assert set(out["pallas"]["hash"]) == {"steps", "lanes"}
+    for layout, h in out["pallas"]["hash"].items():
+        assert h == out["xla"]["hash"]["steps"], layout
