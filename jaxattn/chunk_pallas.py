@@ -206,23 +206,9 @@ class PallasChunk:
         n_prog = -(-n // block)
         k_layers = layers.n_layers
 
-        # Lanes: the learner runs first (lane = table row), then the references, each part
-        # set-major. Per lane: the task noise of its (set, sweep value), the choice uniforms of
-        # its (set, learner) (references read learner 0's and never use them), its policy
-        # (0: learn, p + 1: reference p), its table row (references read row 0 and store
-        # nothing) and its sweep value.
-        ids = jnp.arange(n, dtype=jnp.int32)
-        is_learner = ids < n_l
-        j = jnp.where(is_learner, ids, ids - n_l)
-        per_sw = jnp.where(is_learner, n_learners, n_refs)
-        r_in_set = j % per_sw
-        set_sweep = j // per_sw  # = set * W + sweep value
-        noise_idx = set_sweep
-        choice_idx = (set_sweep // n_sweep) * n_learners + jnp.where(is_learner, r_in_set, 0)
-        policy = jnp.where(is_learner, 0, r_in_set + 1)
-        row = jnp.where(is_learner, ids, 0)
-        all_ones = jnp.full_like(ids, -1)  # see _rounded
-        index = jnp.stack([noise_idx, choice_idx, policy, all_ones, row])
+        roles = functools.partial(
+            _lane_roles, n_l=n_l, n_learners=n_learners, n_refs=n_refs, n_sweep=n_sweep
+        )
         zeros = jnp.zeros(n - n_l, jnp.float32)
         lp = jax.tree.map(lambda x: x.reshape((n_l,) + x.shape[3:]), lparams)
         lp_rows = jnp.concatenate(
@@ -231,7 +217,11 @@ class PallasChunk:
         lp_rows = jnp.concatenate([lp_rows, jnp.broadcast_to(zeros, (len(lp_rows), n - n_l))], 1)
         tp_leaves, tp_def = jax.tree.flatten(tparams)
         tp_dtypes = [x.dtype for x in tp_leaves]
-        tp_runs = [_as_kernel_dtype(x[set_sweep % n_sweep]) for x in tp_leaves]
+        if n_sweep == 1:  # one value of each task parameter: scalars (one load each)
+            tp_runs = [_as_kernel_dtype(x.reshape(1)) for x in tp_leaves]
+        else:  # each lane's sweep value's
+            sweep = roles(jnp.arange(n, dtype=jnp.int32))["set_sweep"] % n_sweep
+            tp_runs = [_as_kernel_dtype(x[sweep]) for x in tp_leaves]
 
         reset_noise, step_noise, u_in = drawn
         r_leaves, r_def = jax.tree.flatten(reset_noise)
@@ -241,7 +231,7 @@ class PallasChunk:
         r_in = [_as_kernel_dtype(x) for x in r_leaves]
         z_in = [_as_kernel_dtype(x) for x in z_leaves]
 
-        n_in = 3 + len(tp_runs) + len(r_in) + len(z_in) + 1
+        n_in = 2 + len(tp_runs) + len(r_in) + len(z_in) + 1
         widths = [t.shape[1] for t in tables]
         kernel = functools.partial(
             _kernel,
@@ -255,6 +245,8 @@ class PallasChunk:
                 reset=(r_def, tuple(r_dtypes)),
                 step=(z_def, tuple(z_dtypes)),
                 n_tp=len(tp_runs),
+                tp_scalar=n_sweep == 1,
+                roles=roles,
                 n_reset=len(r_in),
                 n_step=len(z_in),
                 record_returns=self.record_returns,
@@ -276,7 +268,6 @@ class PallasChunk:
         )
         outs = call(
             jnp.reshape(n_valid, (1,)).astype(jnp.int32),
-            index,
             lp_rows,
             *tp_runs,
             *r_in,
@@ -308,11 +299,42 @@ class _Spec:
     reset: tuple
     step: tuple
     n_tp: int
+    tp_scalar: bool  # one value of each task parameter for all lanes (no sweep)
+    roles: Any  # _lane_roles with the kernel's sizes
     n_reset: int
     n_step: int
     record_returns: bool
     prefetch: bool
     lanes_major: bool  # the draws' layout (PallasChunk.draws_layout == "lanes")
+
+
+def _lane_roles(lane, *, n_l: int, n_learners: int, n_refs: int, n_sweep: int) -> dict:
+    """What each lane (int32 vector) runs, from its index and the static sizes alone.
+
+    The learner runs come first (lane = table row), then the references, each part set-major.
+    Per lane: ``set_sweep`` (set * W + sweep value: whose task noise it reads), ``choice`` (the
+    row of its (set, learner)'s choice uniforms; references read learner 0's and never use
+    them), ``policy`` (0: learn, p + 1: reference p) and ``row`` (its table row; references read
+    row 0 and store nothing). Divisions are by constants, lanes are never negative.
+    """
+    div = jax.lax.div
+    is_learner = lane < n_l
+    set_l = div(lane, n_learners)
+    r_l = lane - set_l * n_learners
+    if n_refs:
+        j = jnp.maximum(lane - n_l, 0)
+        set_r = div(j, n_refs)
+        set_sweep = jnp.where(is_learner, set_l, set_r)
+        policy = jnp.where(is_learner, 0, j - set_r * n_refs + 1)
+    else:
+        set_sweep, policy = set_l, jnp.zeros_like(lane)
+    set_ = set_sweep if n_sweep == 1 else div(set_sweep, n_sweep)
+    return {
+        "set_sweep": set_sweep,
+        "choice": set_ * n_learners + jnp.where(is_learner, r_l, 0),
+        "policy": policy,
+        "row": jnp.where(is_learner, lane, 0),
+    }
 
 
 @functools.cache
@@ -379,8 +401,8 @@ def _kernel(*refs, spec: _Spec):
     task, layers, block = spec.task, spec.layers, spec.block
     k_layers, n_actions, n_steps = layers.n_layers, layers.n_actions, task.max_steps
     refs = list(refs)
-    n_valid_ref, index_ref, lp_ref = refs[:3]
-    pos = 3
+    n_valid_ref, lp_ref = refs[:2]
+    pos = 2
     tp_refs = refs[pos : pos + spec.n_tp]
     pos += spec.n_tp
     reset_refs = refs[pos : pos + spec.n_reset]
@@ -398,8 +420,11 @@ def _kernel(*refs, spec: _Spec):
     lane = pl.program_id(0) * block + jnp.arange(block, dtype=jnp.int32)
     live = lane < spec.n
     run = jnp.minimum(lane, spec.n - 1)  # padding lanes read the last run and write nothing
-    noise_i, choice_i, policy = index_ref[0, run], index_ref[1, run], index_ref[2, run]
-    all_ones, row = index_ref[3, run], index_ref[4, run]
+    roles = spec.roles(run)
+    noise_i, choice_i, policy, row = (roles[k] for k in ("set_sweep", "choice", "policy", "row"))
+    n_valid = n_valid_ref[0]
+    # all ones, from a run-time value the compiler cannot see is never negative (_rounded)
+    all_ones = jnp.where(n_valid >= 0, jnp.int32(-1), jnp.int32(0))
     learns = live & (policy == 0)  # the lanes that own a table row and store to it
     lp = LearnerParams(
         alpha=tuple(lp_ref[k, run] for k in range(k_layers)),
@@ -415,9 +440,9 @@ def _kernel(*refs, spec: _Spec):
             for v, dt in zip(values, dtypes, strict=True)
         ]
 
-    tp = spec.tp[0].unflatten(typed([r[run] for r in tp_refs], spec.tp[1]))
+    tp_values = [r[0] if spec.tp_scalar else r[run] for r in tp_refs]
+    tp = spec.tp[0].unflatten(typed(tp_values, spec.tp[1]))
     refs_fns = tuple(task.references.values())
-    n_valid = n_valid_ref[0]
 
     def layer_values(cells):  # values[k][a] of every layer at its cell
         return [
