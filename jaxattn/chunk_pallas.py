@@ -464,21 +464,24 @@ def _kernel(*refs, spec: _Spec):
     def at(ref, lanes, i):  # the draws of trial or step i of the lanes' own rows of ref
         return ref[lanes, i] if spec.lanes_major else ref[i, lanes]
 
-    def step_draws(t, k):  # step k of trial t: the choice uniform, the task's step noise
-        i = t * n_steps + k  # the draws of steps are [trials * max_steps, lanes] (or transposed)
+    def step_draws(i):  # step i of the chunk (trial i // max_steps): the choice uniform, the
+        # task's step noise; the draws of steps are [trials * max_steps, lanes] (or transposed)
         return at(u_ref, choice_i, i), tuple(at(r, noise_i, i) for r in step_refs)
 
-    def trial_draws(t):  # trial t: its reset noise and its first step's draws
-        return tuple(at(r, noise_i, t) for r in reset_refs), step_draws(t, 0)
+    def reset_draws(t):  # trial t's reset noise
+        return tuple(at(r, noise_i, t) for r in reset_refs)
+
+    last_step = spec.trials * n_steps - 1
 
     # The draws are loaded one step (and one trial) ahead and carried into the loop: their
     # loads do not depend on the state, so issued a step early their latency overlaps the whole
-    # step instead of adding to its chain of dependent loads (the table gathers).
+    # step instead of adding to its chain of dependent loads (the table gathers). A trial's last
+    # step loads the next trial's first.
     def trial_body(t, drawn):
         if spec.prefetch:
-            ahead = trial_draws(jnp.minimum(t + 1, spec.trials - 1))
+            ahead = reset_draws(jnp.minimum(t + 1, spec.trials - 1))
         else:  # each trial's and step's draws loaded where they are used
-            drawn = ahead = trial_draws(t)
+            drawn = (reset_draws(t), step_draws(t * n_steps))
         reset_raw, first = drawn
         valid = t < n_valid
         reset = spec.reset[0].unflatten(typed(list(reset_raw), spec.reset[1]))
@@ -498,9 +501,9 @@ def _kernel(*refs, spec: _Spec):
         def step_body(k, carry):
             state, alive, succ, finite, ret, pend, drawn = carry
             if spec.prefetch:
-                next_draws = step_draws(t, jnp.minimum(k + 1, n_steps - 1))
+                next_draws = step_draws(jnp.minimum(t * n_steps + k + 1, last_step))
             else:
-                drawn = next_draws = step_draws(t, k)
+                drawn = next_draws = step_draws(t * n_steps + k)
             u, z_raw = drawn
             z = spec.step[0].unflatten(typed(list(z_raw), spec.step[1]))
             cells = prefix_cells(layers.mesh, task.features(state, tp), layers.dims)
@@ -547,7 +550,7 @@ def _kernel(*refs, spec: _Spec):
             return state, alive & ~done, succ, finite, ret, fresh, next_draws
 
         init = (state, ~false, false, ~false, zeros_f, pend, first)
-        _, _, succ, finite, ret, pend, _ = jax.lax.fori_loop(0, n_steps, step_body, init)
+        _, _, succ, finite, ret, pend, first = jax.lax.fori_loop(0, n_steps, step_body, init)
         # The last transition is terminal (done or time limit): target = r.
         q_sa = L.total_value(pend.vals, lp)
         update = pend.has & valid
@@ -561,6 +564,6 @@ def _kernel(*refs, spec: _Spec):
         finite_ref[t, lane] = (finite | (policy != 0)).astype(jnp.int32)
         if ret_ref is not None:
             ret_ref[t, lane] = ret
-        return ahead
+        return (ahead, first) if spec.prefetch else drawn
 
-    jax.lax.fori_loop(0, spec.trials, trial_body, trial_draws(0))
+    jax.lax.fori_loop(0, spec.trials, trial_body, (reset_draws(0), step_draws(0)))
