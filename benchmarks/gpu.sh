@@ -22,6 +22,10 @@
 #   traincall python -m benchmarks.train_call: the paper-scale train call's stages, and its
 #            compile taken apart (draws, threefry's GPU kernel lowering, the kernel alone,
 #            compiler options, runs per GPU program), each variant in a fresh process
+#   choose   python -m benchmarks.choose_kernel --apply: the fused kernel's default draws layout
+#            and runs per GPU program by the criterion stated before the call (from the blocks
+#            and traincall steps' JSON), written into this copy's jaxattn/chunk_pallas.py so
+#            that the steps after it measure the code with that default
 #   ptx      the paper-scale kernel compiled once with XLA's dump on (--xla_dump_to): its PTX
 #            (and every other program's) in ptx/, to read its instructions with ptxas/nvdisasm
 #   guiding  the lines of GPU_GUIDING (default benchmarks/gpu_guiding.lines: the paper-scale
@@ -133,6 +137,10 @@ for step in $STEPS; do
       until_mark "${MARK_TRAINCALL:-300}" "$PY" -m benchmarks.train_call --out "$R/train_call" \
         $TRAIN_CALL_ARGS >"$R/train_call.log" 2>&1
       echo "== train_call exit $? at $(elapsed) s"; cut -c1-300 "$R/train_call.log" | tail -40 ;;
+    choose)
+      "$PY" -m benchmarks.choose_kernel --results "$R" --apply >"$R/choose.log" 2>&1
+      echo "== choose exit $? at $(elapsed) s"; cut -c1-2000 "$R/choose.log"
+      grep -n '^BLOCK = \|^DRAWS_LAYOUT = ' jaxattn/chunk_pallas.py ;;
     ptx)
       # shellcheck disable=SC2086
       XLA_FLAGS="${XLA_FLAGS:-} --xla_dump_to=$R/xla-dump" until_mark "${MARK_PTX:-120}" "$PY" \

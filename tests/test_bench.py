@@ -236,3 +236,37 @@ def test_timeline_phases_from_marks():
     assert got_two == {**got, "trace and lower (from the mesh to the first compile)": 0.125,
                        "compile (first start to last end)": 3.25,
                        "training (chunks, snapshots)": 9.0}  # fmt: skip
+
+
+def test_choose_kernel_applies_the_stated_criterion(tmp_path):
+    """The kernel's default changes only for a shorter median train call that keeps the
+    throughput targets; the winner is written into a copy of the source."""
+    from jaxattn.benchmarks import choose_kernel as ck
+
+    def call(variant, *returned):
+        return [{"variant": variant, "marks": [["returned", t]]} for t in returned]
+
+    def tput(layout, block, at_30k, at_1m):
+        kernel = {} if layout == "steps" else {"draws_layout": layout}
+        row = {"block": block, "kernel": kernel}
+        return [{**row, "runs": 30_000, "steps_per_s": at_30k},
+                {**row, "runs": 999_999, "steps_per_s": at_1m}]  # fmt: skip
+
+    rows = (call("call", 1.6, 1.5, 1.7) + call("call_block_4", 1.4, 1.45)
+            + call("call_lanes", 1.2, 1.3, 1.25) + call("call_lanes_block_4", 1.0))  # fmt: skip
+    kern = (tput("steps", 128, 6e9, 4.1e9) + tput("steps", 4, 6e9, 4.2e9)
+            + tput("lanes", 128, 6e9, 4.1e9) + tput("lanes", 4, 6e9, 3.9e9))  # fmt: skip
+    kern.append({"runs": 30_000, "block": 128, "kernel": {"prefetch": False}, "steps_per_s": 1.0})
+    out = ck.choose(rows, kern)
+    # lanes with 4 runs per program has the shortest call but 999,999 runs fall under 4e9
+    assert out["chosen"] == ["lanes", 128]
+    by = {(c["layout"], c["block"]): c for c in out["candidates"]}
+    assert by[("steps", 128)]["train_call_s"] == 1.6  # the median of three
+    assert not by[("lanes", 4)]["keeps_throughput"] and by[("lanes", 4)]["shorter_than_default"]
+    # a candidate never measured at 30,000 runs cannot win; slower candidates neither
+    assert ck.choose(rows, tput("steps", 128, 6e9, 4.1e9))["chosen"] == ["steps", 128]
+    assert ck.choose(call("call", 1.0) + call("call_lanes", 1.2), kern)["chosen"] == ["steps", 128]
+    src = tmp_path / "chunk_pallas.py"
+    src.write_text('x = 1\nBLOCK = 128  # runs\nDRAWS_LAYOUT = "steps"\n')
+    ck.apply("lanes", 4, src)
+    assert src.read_text() == 'x = 1\nBLOCK = 4  # runs\nDRAWS_LAYOUT = "lanes"\n'
