@@ -147,6 +147,8 @@ def main(argv=None) -> dict:
     p.add_argument("--blocks", type=_ints, default=(128,))
     p.add_argument("--block-runs", type=_ints, default=(30_000,))
     p.add_argument("--variant-runs", type=_ints, default=())
+    p.add_argument("--variants", default="", help="only the KERNEL_VARIANTS whose name has one "
+                   "of these comma-separated words (default: all)")  # fmt: skip
     p.add_argument("--target-steps", type=float, default=1.5e8)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--fig3", type=_ints, default=(100, 20_000))
@@ -167,9 +169,11 @@ def main(argv=None) -> dict:
         blocks = args.blocks if runs in args.block_runs else args.blocks[-1:]
         variants = [(b, None) for b in blocks]
         if runs in args.variant_runs:
+            words = [w for w in args.variants.split(",") if w]
             variants += [(v.get("block", args.blocks[-1]),
                           {k: x for k, x in v.items() if k != "block"})
-                         for v in KERNEL_VARIANTS.values()]  # fmt: skip
+                         for name, v in KERNEL_VARIANTS.items()
+                         if not words or any(w in name for w in words)]  # fmt: skip
         for block, kernel in variants:
             try:
                 row = throughput(runs, dev[:1], target_steps=args.target_steps,
