@@ -9,8 +9,8 @@ CUDA on this machine's CPU, as ``tests/test_kernel.py`` does, and keeps the Trit
 that Pallas hands to the GPU compiler: the number of its operations and of its memory
 operations (Triton's coalescing pass, the longest of its compile, walks a slice of the whole
 kernel for each of them). Then, if the ``triton`` package is installed (``pip install
-triton==3.9.0``: not a dependency of the project, a 286 MB wheel; it bundles ptxas and nvdisasm), it
-compiles that IR for sm_90 (H100) as the GPU machine's XLA would, with the time of each stage
+triton==3.9.0``: not a dependency of the project, a 286 MB wheel bundling ptxas and nvdisasm),
+it compiles that IR for sm_90 (H100) as the GPU machine's XLA would, with the time of each stage
 (TTIR passes, TTGIR, LLVM IR, PTX, cubin; ``--repeats`` compiles, the first pays the package's
 own start), and disassembles the cubin: the SASS instructions of the whole kernel and of its
 innermost loop (one step of every lane), with the loads and stores in it.
