@@ -177,12 +177,33 @@ def sass_counts(sass: str) -> dict:
     out = {"instructions": len(lines)}
     if loops:
         start, end = min(loops, key=lambda x: x[1] - x[0])
-        body = [ln for a, ln in zip(addr, lines, strict=True) if start <= a <= end]
+        body = [ln.split("*/", 1)[1].strip() for a, ln in zip(addr, lines, strict=True)
+                if start <= a <= end]  # fmt: skip
         out["step_loop"] = {
             "instructions": len(body),
             "global_loads": sum("LDG" in ln for ln in body),
             "global_stores": sum("STG" in ln for ln in body),
+            "load_to_use": load_to_use(body),
         }
+    return out
+
+
+def load_to_use(body: list[str]) -> list[int]:
+    """For each global load of a loop body (SASS instructions in order), how many instructions
+    later its result is first read, counting on through the back-edge into the next iteration:
+    how much of the loop the load's latency can overlap (a load issued a step ahead and first
+    read by a copy at the loop's end overlaps only what lies between)."""
+    n, out = len(body), []
+    for i, ins in enumerate(body):
+        m = re.match(r"(@!?U?P\w+\s+)?LDG\S*\s+(R\d+),", ins)
+        if not m:
+            continue
+        reg = re.compile(rf"\b{m.group(2)}\b")
+        for d in range(1, n + 1):
+            operands = body[(i + d) % n].split(",", 1)
+            if len(operands) == 2 and reg.search(operands[1]):
+                out.append(d)
+                break
     return out
 
 

@@ -296,4 +296,14 @@ def test_triton_ir_tool_counts_the_kernel_and_its_step_loop():
     assert counts["steps"]["stores"] == counts["lanes"]["stores"] >= 4
     sass = triton_ir.sass_counts(SASS)
     assert sass["instructions"] == 10
-    assert sass["step_loop"] == {"instructions": 4, "global_loads": 1, "global_stores": 1}
+    assert sass["step_loop"] == {"instructions": 4, "global_loads": 1, "global_stores": 1,
+                                 "load_to_use": [1]}  # fmt: skip
+    # a load first read by the copy that carries it into the next iteration, and one first
+    # read only after the back-edge
+    body = ["LDG.E R5, desc[UR4][R2.64] ;", "FADD R7, R7, R1 ;",
+            "LDG.E R9, desc[UR4][R3.64] ;", "FMUL R8, R9, R1 ;",
+            "IMAD.MOV.U32 R1, RZ, RZ, R5 ;", "@P0 BRA `(.L_x_0) ;"]  # fmt: skip
+    assert triton_ir.load_to_use(body) == [4, 1]
+    body[3] = "FMUL R8, R7, R1 ;"
+    body[1] = "FADD R7, R9, R1 ;"
+    assert triton_ir.load_to_use(body) == [4, 5]
