@@ -156,29 +156,24 @@ def compile_sm90(ttir_path: Path, num_warps: int, repeats: int) -> dict:
 
 def sass_counts(sass: str) -> dict:
     """Instructions of the kernel and of its innermost loop (the shortest backward branch)."""
-    lines = [ln for ln in sass.splitlines() if re.search(r"/\*[0-9a-f]{4,}\*/", ln)]
-    addr = [int(re.search(r"/\*([0-9a-f]{4,})\*/", ln).group(1), 16) for ln in lines]
-    labels = {m.group(1): i for i, ln in enumerate(sass.splitlines())
-              if (m := re.match(r"^(\.L_x_\d+):", ln))}  # fmt: skip
-    all_lines = sass.splitlines()
-    # the address of the first instruction after each label
-    label_addr = {}
-    for name, i in labels.items():
-        for ln in all_lines[i + 1 :]:
-            m = re.search(r"/\*([0-9a-f]{4,})\*/", ln)
-            if m:
-                label_addr[name] = int(m.group(1), 16)
-                break
+    instructions, label_addr, pending = [], {}, []  # (address, text); label -> address
+    for ln in sass.splitlines():
+        if m := re.match(r"^(\.L_x_\d+):", ln):
+            pending.append(m.group(1))
+        elif m := re.search(r"/\*([0-9a-f]{4,})\*/", ln):
+            a = int(m.group(1), 16)
+            label_addr.update(dict.fromkeys(pending, a))  # a label's first instruction
+            pending = []
+            instructions.append((a, ln.split("*/", 1)[1].strip()))
     loops = []
-    for a, ln in zip(addr, lines, strict=True):
-        m = re.search(r"BRA\s+`?\(?(\.L_x_\d+)", ln)
+    for a, ins in instructions:
+        m = re.search(r"BRA\s+`?\(?(\.L_x_\d+)", ins)
         if m and m.group(1) in label_addr and label_addr[m.group(1)] < a:
             loops.append((label_addr[m.group(1)], a))
-    out = {"instructions": len(lines)}
+    out = {"instructions": len(instructions)}
     if loops:
         start, end = min(loops, key=lambda x: x[1] - x[0])
-        body = [ln.split("*/", 1)[1].strip() for a, ln in zip(addr, lines, strict=True)
-                if start <= a <= end]  # fmt: skip
+        body = [ins for a, ins in instructions if start <= a <= end]
         out["step_loop"] = {
             "instructions": len(body),
             "global_loads": sum("LDG" in ln for ln in body),
@@ -232,7 +227,7 @@ def main(argv=None) -> dict:
     except ImportError:
         out["compile"] = "the triton package is not installed (pip install triton==3.9.0)"
     else:
-        out["compile"] = compile_sm90(ttir, max(1, block // 32), args.repeats)
+        out["compile"] = compile_sm90(ttir, chunk_pallas.num_warps(block), args.repeats)
         out["ttir_after_passes"] = op_counts(ttir.with_name("kernel_ttir_passes.ttir").read_text())
     (args.out / "triton_ir.json").write_text(json.dumps(out, indent=1))
     print(json.dumps(out), flush=True)

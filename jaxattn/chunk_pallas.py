@@ -351,6 +351,11 @@ def _register_triton_lowering():
         import jax._src.pallas.triton.pallas_call_registration  # noqa: F401
 
 
+def num_warps(block: int) -> int:
+    """The warps of a GPU program of ``block`` runs: one lane per thread (128 runs: 4 warps)."""
+    return max(1, block // 32)
+
+
 def _pallas_call(kernel, n_prog, out_shape, aliases, interpret, block):
     from jax.experimental import pallas as pl
 
@@ -360,9 +365,9 @@ def _pallas_call(kernel, n_prog, out_shape, aliases, interpret, block):
 
         _register_triton_lowering()
 
-        # One lane per thread: a block of 128 runs is 4 warps; nothing to pipeline.
         kwargs["compiler_params"] = pl_triton.CompilerParams(
-            num_warps=max(1, block // 32), num_stages=1
+            num_warps=num_warps(block),
+            num_stages=1,  # nothing to pipeline
         )
     return pl.pallas_call(
         kernel,
