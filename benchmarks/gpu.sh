@@ -21,7 +21,8 @@
 #            compile, draws apart, -O2/-O1
 #   traincall python -m benchmarks.train_call: the paper-scale train call's stages, and its
 #            compile taken apart (draws, threefry's GPU kernel lowering, the kernel alone,
-#            compiler options, runs per GPU program), each variant in a fresh process
+#            compiler options, runs per GPU program, XLA's own trace events of the call under
+#            jax.profiler: call_profile), each variant in a fresh process
 #   choose   python -m benchmarks.choose_kernel --apply: the fused kernel's default draws layout
 #            and runs per GPU program by the criterion stated before the call (from the blocks
 #            and traincall steps' JSON), written into this copy's jaxattn/chunk_pallas.py so
@@ -101,7 +102,8 @@ head -30 "$OUT/gpu.txt"
 # Every result but checkpoints, in one file (the device tool brings back 8 files at most),
 # packed again after each step so that a call cut off by its time limit still brings back the
 # steps it finished.
-pack() { (cd "$R" && find . \( -name checkpoints -o -name xla-cache -o -name xla-dump \) -prune \
+pack() { (cd "$R" && find . \( -name checkpoints -o -name xla-cache -o -name xla-dump -o -name profile \) \
+  -prune \
   -o -type f -size -8M -print | tar czf "$OUT/results.tgz" -T -); }
 
 for step in $STEPS; do

@@ -16,6 +16,11 @@ an earlier variant filled (XLA keeps compiled GPU kernels for a process's life):
   program's tables small enough for its SM's L1 cache.
 * ``call_lanes`` / ``call_lanes_block_4``: the same with the draws laid out lane by lane
   (:data:`jaxattn.chunk_pallas.DRAWS_LAYOUT`), with 128 or 4 runs per GPU program.
+* ``call_profile``: the ``call`` variant under ``jax.profiler`` (XLA's own trace events, no
+  Python tracer): per event name (and XLA module), how many, their total time and when the
+  first began and the last ended, in seconds from the call; the GPU's kernels apart. It says
+  what the compile is made of (XLA's passes, LLVM, Triton's stages, ptxas) on the machine that
+  runs it; the profiler's own cost makes its marks a little later than ``call``'s.
 * ``call_xla_rng``: the same with the fused chunk's draws lowered to XLA's own ops (JAX's
   default) instead of threefry's GPU kernel (:data:`jaxattn.chunk_pallas.RNG_KERNEL_LOWERING`).
 * ``first_compile``: two tiny programs compiled one after the other, then the fused chunk:
@@ -52,7 +57,7 @@ import time
 from pathlib import Path
 
 VARIANTS = ("call", "call_one_program", "call_block_4", "call_lanes", "call_lanes_block_4",
-            "call_xla_rng", "first_compile",
+            "call_profile", "call_xla_rng", "first_compile",
             "start_serial", "start_overlap", "draws", "draws_rng_kernel", "chunk",
             "chunk_rng_kernel", "kernel_only", "chunk_opts", "blocks")  # fmt: skip
 BLOCKS = (32, 64, 128)
@@ -112,6 +117,64 @@ def call(sets: int, trials: int, chunk: int) -> dict:
     marks = [(name, round(t - start, 4)) for t, name in timeline.MARKS if t >= start]
     return {"marks": marks, "compile_s": r.compile_s, "run_s": r.run_s, "ran": r.chunk_backend,
             "device": r.device, "chunks": n_chunks[0]}  # fmt: skip
+
+
+PROFILE_TOP = 60  # event names kept per kind (host, device) in call_profile's summary
+
+
+def profile_summary(path, call_name: str, top: int = PROFILE_TOP) -> dict:
+    """The events of a ``jax.profiler`` trace (an ``.xplane.pb``), aggregated by name and XLA
+    module: count, total seconds, first start and last end in seconds from the event named
+    ``call_name``; host threads and devices apart, the ``top`` longest in total of each."""
+    from jax.profiler import ProfileData
+
+    data = ProfileData.from_file(str(path))
+    events = []  # (device?, name, start_ns, duration_ns)
+    for plane in data.planes:
+        device = not plane.name.startswith("/host")
+        for line in plane.lines:
+            for ev in line.events:
+                stats = dict(ev.stats) if not device else {}
+                module = stats.get("module") or stats.get("hlo_module")
+                name = ev.name if not module else f"{ev.name} [{module}]"
+                events.append((device, name, ev.start_ns, ev.duration_ns))
+    t0 = min((s for d, n, s, _ in events if n == call_name), default=0.0)
+    out = {}
+    for device in (False, True):
+        rows: dict[str, list] = {}
+        for d, name, start, dur in events:
+            if d != device or name.startswith("ThreadpoolListener"):
+                continue
+            r = rows.setdefault(name, [0, 0.0, start, start + dur])
+            r[0] += 1
+            r[1] += dur
+            r[2] = min(r[2], start)
+            r[3] = max(r[3], start + dur)
+        kept = sorted(rows.items(), key=lambda kv: -kv[1][1])[:top]
+        out["device" if device else "host"] = [
+            {"name": name[:160], "count": c, "total_s": round(tot / 1e9, 4),
+             "first_s": round((a - t0) / 1e9, 4), "last_end_s": round((b - t0) / 1e9, 4)}
+            for name, (c, tot, a, b) in kept
+        ]  # fmt: skip
+    return out
+
+
+def profiled_call(sets: int, trials: int, chunk: int, log_dir: Path) -> dict:
+    """:func:`call` under ``jax.profiler`` (no Python tracer), with its trace summarised."""
+    import jax
+
+    options = jax.profiler.ProfileOptions()
+    options.python_tracer_level = 0  # XLA's and JAX's own events only: the tracer's cost is less
+    name = "jaxattn train call"
+    jax.profiler.start_trace(str(log_dir), profiler_options=options)
+    try:
+        with jax.profiler.TraceAnnotation(name):
+            out = call(sets, trials, chunk)
+    finally:
+        jax.profiler.stop_trace()
+    paths = sorted(log_dir.glob("**/*.xplane.pb"), key=lambda p: p.stat().st_mtime)
+    out["profile"] = profile_summary(paths[-1], name) if paths else {"error": "no trace written"}
+    return out
 
 
 START_MODULES = ("jaxattn.runs", "jaxattn.experiments.capture", "orbax.checkpoint", "jaxattn.plots")
@@ -240,6 +303,8 @@ def _variant(variant: str, sets: int, trials: int, chunk: int) -> dict:
         if variant.startswith("call_lanes"):
             chunk_pallas.DRAWS_LAYOUT = "lanes"
         with _rng_kernel(variant != "call_xla_rng"):
+            if variant == "call_profile":
+                return profiled_call(sets, trials, chunk, Path(os.environ["TRAIN_CALL_PROFILE"]))
             return call(sets, trials, chunk)
     if variant == "first_compile":
         return first_compile(sets, chunk)
@@ -276,6 +341,10 @@ def _table(rows: list[dict]) -> str:
                          f"{m.get('returned')} s; compile_s {r['compile_s']:.3f}, run_s "
                          f"{r['run_s']:.3f}")  # fmt: skip
             lines += [f"{'':<20}{t:8.3f} s  {name}" for name, t in r["marks"]]
+            for kind, events in r.get("profile", {}).items():
+                lines.append(f"{'':<20}profile, {kind}: total s, from s, to s, count, name")
+                lines += [f"{'':<20}{e['total_s']:8.3f} {e['first_s']:8.3f} {e['last_end_s']:8.3f}"
+                          f" {e['count']:6d}  {e['name'][:90]}" for e in events[:25]]  # fmt: skip
         elif v.startswith("draws"):
             extra = f", bits equal {r['bits_equal']}" if "bits_equal" in r else ""
             lines.append(f"{v:<18} lower {r['lower_s']:.3f} s, compile {r['compile_s']:.3f} s, "
@@ -314,7 +383,8 @@ def main(argv=None) -> list[dict]:
         sizes = ["--sets", str(args.sets), "--trials", str(args.trials), "--chunk", str(args.chunk)]
         cmd = [sys.executable, "-m", "benchmarks.train_call", "--child", v, *sizes]
         t0 = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
+        env = dict(os.environ, TRAIN_CALL_PROFILE=str(args.out / "profile"))
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
         wall = round(time.perf_counter() - t0, 3)
         try:
             row = json.loads(proc.stdout.strip().splitlines()[-1])

@@ -270,3 +270,30 @@ def test_choose_kernel_applies_the_stated_criterion(tmp_path):
     src.write_text('x = 1\nBLOCK = 128  # runs\nDRAWS_LAYOUT = "steps"\n')
     ck.apply("lanes", 4, src)
     assert src.read_text() == 'x = 1\nBLOCK = 4  # runs\nDRAWS_LAYOUT = "lanes"\n'
+
+
+def test_train_call_profile_summary_times_events_from_the_call(tmp_path):
+    """call_profile's summary: the annotated call starts at 0, XLA's compile of a program inside
+    it is found with its count, and each event's window lies inside the call's."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxattn.benchmarks.train_call import profile_summary
+
+    options = jax.profiler.ProfileOptions()
+    options.python_tracer_level = 0
+    jax.profiler.start_trace(str(tmp_path), profiler_options=options)
+    with jax.profiler.TraceAnnotation("the call"):
+        for k in (1.0, 2.0):  # two programs, two compiles
+            jax.jit(lambda x, k=k: jnp.sin(x) * k).lower(jnp.ones(8)).compile()
+    jax.profiler.stop_trace()
+    (path,) = tmp_path.glob("**/*.xplane.pb")
+    out = profile_summary(path, "the call", top=500)
+    by = {e["name"]: e for e in out["host"]}
+    call = by["the call"]
+    assert call["count"] == 1 and call["first_s"] == 0.0
+    compiles = by["backend_compile_and_load"]  # JAX's event, and XLA's of the same name inside
+    assert compiles["count"] in (2, 4)
+    assert 0.0 <= compiles["first_s"] <= compiles["last_end_s"] <= call["last_end_s"]
+    assert 0.0 < compiles["total_s"] <= 2 * call["total_s"]
+    assert out["device"] == [] or all("name" in e for e in out["device"])
