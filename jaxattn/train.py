@@ -140,10 +140,30 @@ def sharded_programs(trainer, devices: Sequence[Any]):
     return draws, kernel, _sharding(devices, drawn)
 
 
-def _two_programs(draws, kernel, tables, set_keys, trial0, n_valid, lparams, tparams):
-    """A chunk run as the two compiled programs of :func:`sharded_programs`."""
-    drawn = draws(set_keys, trial0, lparams, tparams)
-    return kernel(tables, drawn, n_valid, lparams, tparams)
+class _TwoPrograms:
+    """A chunk run as the two compiled programs of :func:`sharded_programs`.
+
+    Called with ``next_trial0``, it dispatches the next chunk's draws right after this chunk's
+    kernel, so that the device computes them while the host reads this chunk's outputs (the
+    draws depend on the set keys, the first trial and the parameters only, so they are the same
+    bits whenever they are computed); the next call takes them if its ``trial0`` is that one.
+    """
+
+    def __init__(self, draws, kernel):
+        self.draws, self.kernel = draws, kernel
+        self._ahead = None  # (trial0, its draws)
+
+    def __call__(self, tables, set_keys, trial0, n_valid, lparams, tparams, next_trial0=None):
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None and ahead[0] == int(trial0):
+            drawn = ahead[1]
+        else:
+            drawn = self.draws(set_keys, trial0, lparams, tparams)
+        out = self.kernel(tables, drawn, n_valid, lparams, tparams)
+        if next_trial0 is not None:
+            nxt = np.int32(next_trial0)
+            self._ahead = (int(nxt), self.draws(set_keys, nxt, lparams, tparams))
+        return out
 
 
 def chunk_runner(task, layers: Layers, chunk: int, backend: str = "auto", *,
@@ -335,7 +355,7 @@ def train(
             on_compile()
         run_chunk = lowered.compile(compiler_options=options)
         if two:
-            run_chunk = functools.partial(_two_programs, run_chunk, kernel_compiled.result())
+            run_chunk = _TwoPrograms(run_chunk, kernel_compiled.result())
         compile_s = time.perf_counter() - t0
         keys, *zeros = made.result()
     dev_tables = given or tuple(zeros)
@@ -352,8 +372,10 @@ def train(
     for stop in stops:
         while done < stop:
             n = min(chunk, stop - done)
+            # the two programs' next draws, dispatched before this chunk's outputs are read
+            ahead = {"next_trial0": done + n} if two and done + n < trials else {}
             dev_tables, per_trial = run_chunk(
-                dev_tables, keys, np.int32(done), np.int32(n), lp, tparams
+                dev_tables, keys, np.int32(done), np.int32(n), lp, tparams, **ahead
             )
             finite = distributed.gather(per_trial["finite"])[:n_sets, ..., :n]
             if not finite.all():
