@@ -280,20 +280,21 @@ def test_train_call_profile_summary_times_events_from_the_call(tmp_path):
 
     from jaxattn.benchmarks.train_call import profile_summary
 
+    x = jax.block_until_ready(jnp.ones(8))  # made (and any program it takes) before the trace
     options = jax.profiler.ProfileOptions()
     options.python_tracer_level = 0
     jax.profiler.start_trace(str(tmp_path), profiler_options=options)
     with jax.profiler.TraceAnnotation("the call"):
-        for k in (1.0, 2.0):  # two programs, two compiles
-            jax.jit(lambda x, k=k: jnp.sin(x) * k).lower(jnp.ones(8)).compile()
+        for k in (1.375, 2.625):  # two programs, two compiles, and nothing else compiled
+            jax.jit(lambda x, k=k: jnp.sin(x) * k).lower(x).compile()
     jax.profiler.stop_trace()
     (path,) = tmp_path.glob("**/*.xplane.pb")
     out = profile_summary(path, "the call", top=500)
     by = {e["name"]: e for e in out["host"]}
     call = by["the call"]
     assert call["count"] == 1 and call["first_s"] == 0.0
-    compiles = by["backend_compile_and_load"]  # JAX's event, and XLA's of the same name inside
-    assert compiles["count"] in (2, 4)
+    compiles = by["backend_compile_and_load"]
+    assert compiles["count"] == 2
     assert 0.0 <= compiles["first_s"] <= compiles["last_end_s"] <= call["last_end_s"]
-    assert 0.0 < compiles["total_s"] <= 2 * call["total_s"]
+    assert 0.0 < compiles["total_s"] <= call["total_s"]
     assert out["device"] == [] or all("name" in e for e in out["device"])
