@@ -351,6 +351,16 @@ def _register_triton_lowering():
         import jax._src.pallas.triton.pallas_call_registration  # noqa: F401
 
 
+def preload() -> None:
+    """Import Pallas and its Triton lowering now instead of in the first kernel's trace (about
+    0.1 s of imports on the 2-core CPU): the CLI calls it on its backend thread once the
+    backend is a GPU, while the command's own imports go on."""
+    from jax.experimental import pallas  # noqa: F401
+    from jax.experimental.pallas import triton  # noqa: F401
+
+    _register_triton_lowering()
+
+
 def num_warps(block: int) -> int:
     """The warps of a GPU program of ``block`` runs: one lane per thread (128 runs: 4 warps)."""
     return max(1, block // 32)

@@ -94,8 +94,10 @@ def _use_all_cores(cpu_devices: int | None = None) -> None:
 def _start_backend() -> None:
     """Start JAX's backend on a thread (on a GPU: the CUDA context and the device's allocator)
     while the command goes on importing the trainer and building its config; the command's
-    first use of a device waits for it (JAX starts its backends under a lock). One process only:
-    ``jax.distributed`` must be initialised before any backend starts."""
+    first use of a device waits for it (JAX starts its backends under a lock). On a GPU the
+    thread then imports what the fused kernel's first trace would
+    (:func:`jaxattn.chunk_pallas.preload`). One process only: ``jax.distributed`` must be
+    initialised before any backend starts."""
     import threading
 
     def start():
@@ -103,6 +105,10 @@ def _start_backend() -> None:
             import jax
 
             jax.devices()
+            if jax.default_backend() == "gpu":
+                from jaxattn import chunk_pallas
+
+                chunk_pallas.preload()
         except Exception:  # the command's own first use of a device raises it in its own words
             pass
 

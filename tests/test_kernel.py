@@ -307,3 +307,26 @@ def test_triton_ir_tool_counts_the_kernel_and_its_step_loop():
     body[3] = "FMUL R8, R7, R1 ;"
     body[1] = "FADD R7, R9, R1 ;"
     assert triton_ir.load_to_use(body) == [4, 5]
+
+
+PRELOAD = """
+import sys, threading
+PALLAS = "jax._src.pallas.triton.pallas_call_registration"
+from jaxattn import chunk_pallas, cli
+cli._start_backend()
+for t in threading.enumerate():
+    if t.name == "jaxattn-backend":
+        t.join(60)
+on_cpu = PALLAS in sys.modules
+chunk_pallas.preload()
+print(on_cpu, PALLAS in sys.modules, "jax.experimental.pallas.triton" in sys.modules)
+"""
+
+
+def test_the_backend_thread_preloads_pallas_only_on_a_gpu():
+    """The CLI's backend thread leaves Pallas unimported on a CPU (the command runs the XLA
+    path there); :func:`chunk_pallas.preload` imports what the kernel's first trace needs."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", PRELOAD], env=env, capture_output=True,
+                          text=True, check=True, timeout=120)  # fmt: skip
+    assert proc.stdout.split() == ["False", "True", "True"]
