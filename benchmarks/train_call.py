@@ -5,7 +5,8 @@
 Every variant runs in a fresh process of its own, so that no compile is served by a cache that
 an earlier variant filled (XLA keeps compiled GPU kernels for a process's life):
 
-* ``call``: ``jaxattn.runs.train_capture`` at the default config (``run.backend=auto``), with a
+* ``call``: ``jaxattn.runs.train_capture`` at the default config (``run.backend=auto``), after
+  Pallas' imports on a GPU as the CLI's backend thread makes them (``preload_s``), with a
   mark at each stage of :func:`jaxattn.train.train`: building the parameters, the set keys and
   zero tables, tracing and lowering the chunk, XLA's compile, the first chunk, the other
   chunks, and the copies back to the host.
@@ -323,7 +324,15 @@ def child(variant: str, sets: int, trials: int, chunk: int) -> dict:
     else:
         jax.devices()
         ready = time.perf_counter() - t0
-        out = _variant(variant, sets, trials, chunk)
+        preload_s = None
+        if variant.startswith("call") and jax.default_backend() == "gpu":
+            # as the CLI's backend thread does before the command's train call
+            from jaxattn import chunk_pallas
+
+            t1 = time.perf_counter()
+            chunk_pallas.preload()
+            preload_s = round(time.perf_counter() - t1, 3)
+        out = {"preload_s": preload_s, **_variant(variant, sets, trials, chunk)}
     dev = jax.devices()[0]
     return {"variant": variant, "device": dev.device_kind, "platform": dev.platform,
             "jax": jax.__version__, "import_and_devices_s": round(ready, 3), **out}  # fmt: skip
