@@ -147,6 +147,7 @@ class _TwoPrograms:
     kernel, so that the device computes them while the host reads this chunk's outputs (the
     draws depend on the set keys, the first trial and the parameters only, so they are the same
     bits whenever they are computed); the next call takes them if its ``trial0`` is that one.
+    The device then holds two chunks' draws at once (a paper-scale chunk's are about 40 MB).
     """
 
     def __init__(self, draws, kernel):
