@@ -106,6 +106,31 @@ def test_a_fresh_train_call_compiles_two_programs():
     assert len(names) == 2 and "chunk" in names[1], names
 
 
+def test_two_programs_take_the_draws_dispatched_ahead_only_for_their_trial():
+    """The fused chunk's next draws, dispatched with ``next_trial0``, serve the call for that
+    first trial; a call for another trial (or with none dispatched) draws its own."""
+    from jaxattn.train import _TwoPrograms
+
+    drawn = []
+
+    def draws(keys, trial0, lp, tp):
+        drawn.append(int(trial0))
+        return ("draws of", int(trial0))
+
+    def kernel(tables, d, n_valid, lp, tp):
+        return tables + 1, d
+
+    run = _TwoPrograms(draws, kernel)
+    assert run(0, "k", np.int32(0), 10, None, None, next_trial0=10) == (1, ("draws of", 0))
+    assert drawn == [0, 10]  # this chunk's, then the next one's right after its kernel
+    assert run(1, "k", np.int32(10), 5, None, None, next_trial0=15) == (2, ("draws of", 10))
+    assert drawn == [0, 10, 15]  # trial 10's draws came from the first call
+    assert run(2, "k", np.int32(20), 5, None, None) == (3, ("draws of", 20))  # not 15's
+    assert drawn == [0, 10, 15, 20]
+    assert run(3, "k", np.int32(25), 5, None, None) == (4, ("draws of", 25))  # none ahead
+    assert drawn == [0, 10, 15, 20, 25]
+
+
 def test_sweep_value_equals_its_own_run():
     """A sweep trains every value in the same call; each value equals its run alone."""
     cfg = _cfg(sets=3, trials=30)
