@@ -54,6 +54,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -305,7 +306,8 @@ def _variant(variant: str, sets: int, trials: int, chunk: int) -> dict:
             chunk_pallas.DRAWS_LAYOUT = "lanes"
         with _rng_kernel(variant != "call_xla_rng"):
             if variant == "call_profile":
-                return profiled_call(sets, trials, chunk, Path(os.environ["TRAIN_CALL_PROFILE"]))
+                log_dir = os.environ.get("TRAIN_CALL_PROFILE") or tempfile.mkdtemp()
+                return profiled_call(sets, trials, chunk, Path(log_dir))
             return call(sets, trials, chunk)
     if variant == "first_compile":
         return first_compile(sets, chunk)

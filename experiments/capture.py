@@ -192,7 +192,7 @@ def _write(
     written = {}
     for folder, metrics in records.items():
         metrics["timing"]["checkpoint_write_s"] = writes.busy_s
-        write_json(folder / "metrics.json", metrics)
+        write_json(folder / "metrics.json", metrics, indent=None)  # long per-trial arrays: compact
         written[str(folder)] = metrics
     common.write_summary(out, "capture", sweep[0] if sweep else None, common.summary_rows(by_value))
     return written

@@ -225,7 +225,7 @@ def _write(cfg, out, state, result, estimator_s, diagnose) -> dict:
         "guiding", C.to_dict(cfg), cfg.run.sets, cfg.run.episodes, success[0], result,
         MOVING_AVERAGE, start, estimator_s=estimator_s,
     )  # fmt: skip
-    write_json(out / "metrics.json", metrics)
+    write_json(out / "metrics.json", metrics, indent=None)  # long per-trial arrays: compact
     if diagnose_episodes:
         from .guiding_diagnosis import diagnosis
 
