@@ -126,8 +126,9 @@ PROFILE_TOP = 60  # event names kept per kind (host, device) in call_profile's s
 
 def profile_summary(path, call_name: str, top: int = PROFILE_TOP) -> dict:
     """The events of a ``jax.profiler`` trace (an ``.xplane.pb``), aggregated by name and XLA
-    module: count, total seconds, first start and last end in seconds from the event named
-    ``call_name``; host threads and devices apart, the ``top`` longest in total of each."""
+    module (a device's events by line and name): count, total seconds, first start and last end
+    in seconds from the event named ``call_name``; host threads and devices apart, the ``top``
+    longest in total of each."""
     from jax.profiler import ProfileData
 
     data = ProfileData.from_file(str(path))
@@ -136,9 +137,12 @@ def profile_summary(path, call_name: str, top: int = PROFILE_TOP) -> dict:
         device = not plane.name.startswith("/host")
         for line in plane.lines:
             for ev in line.events:
-                stats = dict(ev.stats) if not device else {}
-                module = stats.get("module") or stats.get("hlo_module")
-                name = ev.name if not module else f"{ev.name} [{module}]"
+                if device:  # a device's lines (streams, XLA modules, XLA ops) apart
+                    name = f"{line.name}: {ev.name}"
+                else:
+                    stats = dict(ev.stats)
+                    module = stats.get("module") or stats.get("hlo_module")
+                    name = ev.name if not module else f"{ev.name} [{module}]"
                 events.append((device, name, ev.start_ns, ev.duration_ns))
     t0 = min((s for d, n, s, _ in events if n == call_name), default=0.0)
     out = {}
@@ -353,6 +357,9 @@ def _table(rows: list[dict]) -> str:
                          f"{r['run_s']:.3f}")  # fmt: skip
             lines += [f"{'':<20}{t:8.3f} s  {name}" for name, t in r["marks"]]
             for kind, events in r.get("profile", {}).items():
+                if not isinstance(events, list):  # {"error": ...}
+                    lines.append(f"{'':<20}profile {kind}: {events}")
+                    continue
                 lines.append(f"{'':<20}profile, {kind}: total s, from s, to s, count, name")
                 lines += [f"{'':<20}{e['total_s']:8.3f} {e['first_s']:8.3f} {e['last_end_s']:8.3f}"
                           f" {e['count']:6d}  {e['name'][:90]}" for e in events[:25]]  # fmt: skip
