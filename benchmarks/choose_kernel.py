@@ -49,6 +49,7 @@ def steps_per_s(rows: list[dict], runs: int, layout: str, block: int) -> float |
         kernel = r.get("kernel") or {}
         rest = {k: v for k, v in kernel.items() if k != "draws_layout"}
         if (r.get("runs") == runs and r.get("block") == block and not rest and "error" not in r
+                and not r.get("compiler_options")
                 and kernel.get("draws_layout", "steps") == layout):  # fmt: skip
             return r["steps_per_s"]
     return None

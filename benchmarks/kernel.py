@@ -131,6 +131,8 @@ KERNEL_VARIANTS = {
     "draws loaded in their step": {"prefetch": False},
     "draws laid out lane by lane": {"draws_layout": "lanes"},
     "draws lane by lane, 4 runs per program": {"draws_layout": "lanes", "block": 4},
+    # not a PallasChunk field: the kernel compiled with these XLA options
+    "compiled at LLVM -O1": {"compiler_options": FAST_CPU_COMPILE},
 }
 
 
@@ -175,10 +177,14 @@ def main(argv=None) -> dict:
                          for name, v in KERNEL_VARIANTS.items()
                          if not words or any(w in name for w in words)]  # fmt: skip
         for block, kernel in variants:
+            kernel = dict(kernel) if kernel is not None else None
+            options = kernel.pop("compiler_options", None) if kernel else None
             try:
                 row = throughput(runs, dev[:1], target_steps=args.target_steps,
                                  repeats=args.repeats, max_chunk=1000, backend="pallas",
-                                 block=block, kernel=kernel)  # fmt: skip
+                                 block=block, kernel=kernel, compiler_options=options)  # fmt: skip
+                if options:
+                    row["compiler_options"] = options
             except Exception as err:  # an OOM or a lowering error is a result
                 row = {"runs": runs, "block": block, "kernel": kernel,
                        "error": f"{type(err).__name__}: {err}"[:600]}  # fmt: skip

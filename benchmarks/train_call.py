@@ -17,6 +17,9 @@ an earlier variant filled (XLA keeps compiled GPU kernels for a process's life):
   program's tables small enough for its SM's L1 cache.
 * ``call_lanes`` / ``call_lanes_block_4``: the same with the draws laid out lane by lane
   (:data:`jaxattn.chunk_pallas.DRAWS_LAYOUT`), with 128 or 4 runs per GPU program.
+* ``call_O1`` / ``call_block_4_O1``: ``call`` or ``call_block_4`` with every compile at LLVM
+  -O1 (XLA's ``xla_backend_optimization_level=1``; on a GPU it is also the optimisation level
+  of the LLVM stage of the kernel's Triton compile).
 * ``call_profile``: the ``call`` variant under ``jax.profiler`` (XLA's own trace events, no
   Python tracer): per event name (and XLA module), how many, their total time and when the
   first began and the last ended, in seconds from the call; the GPU's kernels apart. It says
@@ -59,7 +62,7 @@ import time
 from pathlib import Path
 
 VARIANTS = ("call", "call_one_program", "call_block_4", "call_lanes", "call_lanes_block_4",
-            "call_profile", "call_xla_rng", "first_compile",
+            "call_O1", "call_block_4_O1", "call_profile", "call_xla_rng", "first_compile",
             "start_serial", "start_overlap", "draws", "draws_rng_kernel", "chunk",
             "chunk_rng_kernel", "kernel_only", "chunk_opts", "blocks")  # fmt: skip
 BLOCKS = (32, 64, 128)
@@ -298,14 +301,31 @@ def chunk_compile(sets: int, chunk: int, variant: str) -> dict:
     return rows
 
 
+GPU_O1 = {"xla_backend_optimization_level": 1}
+
+
+def _compile_with(options: dict) -> None:
+    """Every ``jax.stages.Lowered.compile`` of this process with ``options`` added to its own."""
+    import jax
+
+    plain = jax.stages.Lowered.compile
+
+    def compile_(self, compiler_options=None, **kwargs):
+        return plain(self, compiler_options={**(compiler_options or {}), **options}, **kwargs)
+
+    jax.stages.Lowered.compile = compile_
+
+
 def _variant(variant: str, sets: int, trials: int, chunk: int) -> dict:
     if variant.startswith("call"):
         import jaxattn.train as T
         from jaxattn import chunk_pallas
 
         T.TWO_PROGRAMS = variant != "call_one_program"
-        if variant.endswith("block_4"):
+        if "block_4" in variant:
             chunk_pallas.BLOCK = 4
+        if variant.endswith("_O1"):  # every compile of the call with LLVM -O1
+            _compile_with(GPU_O1)
         if variant.startswith("call_lanes"):
             chunk_pallas.DRAWS_LAYOUT = "lanes"
         with _rng_kernel(variant != "call_xla_rng"):

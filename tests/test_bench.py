@@ -257,12 +257,16 @@ def test_choose_kernel_applies_the_stated_criterion(tmp_path):
     kern = (tput("steps", 128, 6e9, 4.1e9) + tput("steps", 4, 6e9, 4.2e9)
             + tput("lanes", 128, 6e9, 4.1e9) + tput("lanes", 4, 6e9, 3.9e9))  # fmt: skip
     kern.append({"runs": 30_000, "block": 128, "kernel": {"prefetch": False}, "steps_per_s": 1.0})
+    o1 = {"block": 4, "kernel": {}, "compiler_options": {"xla_backend_optimization_level": 1}}
+    kern += [{**o1, "runs": 30_000, "steps_per_s": 1.0}, {**o1, "runs": 999_999, "steps_per_s": 1.0}]
+    kern = kern[-2:] + kern[:-2]  # rows of other compiler options, found first, never count
     out = ck.choose(rows, kern)
     # lanes with 4 runs per program has the shortest call but 999,999 runs fall under 4e9
     assert out["chosen"] == ["lanes", 128]
     by = {(c["layout"], c["block"]): c for c in out["candidates"]}
     assert by[("steps", 128)]["train_call_s"] == 1.6  # the median of three
     assert not by[("lanes", 4)]["keeps_throughput"] and by[("lanes", 4)]["shorter_than_default"]
+    assert by[("steps", 4)]["steps_per_s"] == {30_000: 6e9, 999_999: 4.2e9}  # not the -O1 rows
     # a candidate never measured at 30,000 runs cannot win; slower candidates neither
     assert ck.choose(rows, tput("steps", 128, 6e9, 4.1e9))["chosen"] == ["steps", 128]
     assert ck.choose(call("call", 1.0) + call("call_lanes", 1.2), kern)["chosen"] == ["steps", 128]
