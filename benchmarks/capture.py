@@ -178,8 +178,9 @@ def throughput(
     ``repeats`` timed calls after one warm-up call, each call ``chunk`` trials of every run;
     ``compiler_options`` are XLA's, for the chunk's compile."""
     chunk = chunk_for(runs, target_steps, max_chunk)
-    b = build(runs, chunk, devices, cfg, backend, block, kernel=kernel,
-              compiler_options=compiler_options)
+    b = build(
+        runs, chunk, devices, cfg, backend, block, kernel=kernel, compiler_options=compiler_options
+    )
     trial = 0
     jax.block_until_ready(b.call(trial))  # warm-up (first-call allocation, thread start-up)
     trial += chunk

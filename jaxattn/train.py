@@ -26,6 +26,7 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import functools
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -140,30 +141,44 @@ def sharded_programs(trainer, devices: Sequence[Any]):
     return draws, kernel, _sharding(devices, drawn)
 
 
+# The fused chunk's draws of a run's first chunks are dispatched as soon as their program is
+# compiled, while the kernel still compiles (the device is idle then), up to this many bytes of
+# draws on each device: the whole paper-scale run's draws (20 chunks of about 40 MB) then take no
+# time between its kernels. Chunks past that budget are drawn a chunk ahead (_TwoPrograms).
+DRAWS_AHEAD_BYTES = 1 << 30
+
+
 class _TwoPrograms:
     """A chunk run as the two compiled programs of :func:`sharded_programs`.
 
-    Called with ``next_trial0``, it dispatches the next chunk's draws right after this chunk's
-    kernel, so that the device computes them while the host reads this chunk's outputs (the
-    draws depend on the set keys, the first trial and the parameters only, so they are the same
-    bits whenever they are computed); the next call takes them if its ``trial0`` is that one.
-    The device then holds two chunks' draws at once (a paper-scale chunk's are about 40 MB).
+    :meth:`dispatch` sends the draws of chunks to come to the device now. Called with
+    ``next_trial0``, a chunk also dispatches the next chunk's draws right after its kernel, so
+    that the device computes them while the host reads this chunk's outputs. The draws depend
+    on the set keys, the first trial and the parameters only, so they are the same bits whenever
+    they are computed; a call takes the draws dispatched for its own ``trial0`` (and drops any
+    for earlier trials), else draws its own. Draws dispatched ahead stay on the device until
+    their chunk runs (a paper-scale chunk's are about 40 MB).
     """
 
     def __init__(self, draws, kernel):
         self.draws, self.kernel = draws, kernel
-        self._ahead = None  # (trial0, its draws)
+        self._ahead = {}  # first trial -> its chunk's draws, dispatched ahead
+
+    def dispatch(self, set_keys, trial0s, lparams, tparams) -> None:
+        """Dispatch the draws of the chunks that start at ``trial0s``."""
+        for t in map(int, trial0s):
+            if t not in self._ahead:
+                self._ahead[t] = self.draws(set_keys, np.int32(t), lparams, tparams)
 
     def __call__(self, tables, set_keys, trial0, n_valid, lparams, tparams, next_trial0=None):
-        ahead, self._ahead = self._ahead, None
-        if ahead is not None and ahead[0] == int(trial0):
-            drawn = ahead[1]
-        else:
+        t0 = int(trial0)
+        drawn = self._ahead.pop(t0, None)
+        self._ahead = {t: d for t, d in self._ahead.items() if t > t0}
+        if drawn is None:
             drawn = self.draws(set_keys, trial0, lparams, tparams)
         out = self.kernel(tables, drawn, n_valid, lparams, tparams)
         if next_trial0 is not None:
-            nxt = np.int32(next_trial0)
-            self._ahead = (int(nxt), self.draws(set_keys, nxt, lparams, tparams))
+            self.dispatch(set_keys, [next_trial0], lparams, tparams)
         return out
 
 
@@ -320,6 +335,14 @@ def train(
         )()
 
     spec = lambda shape, dtype: jax.ShapeDtypeStruct(shape, dtype, sharding=shard)  # noqa: E731
+    # The chunks, (first trial, trials): snapshots fall between chunks, so the run is split
+    # into segments ending at each snapshot.
+    stops = sorted({t for t in snapshot_trials if start_trial < t < trials} | {trials})
+    schedule, done = [], start_trial
+    for stop in stops:
+        while done < stop:
+            schedule.append((done, min(chunk, stop - done)))
+            done += schedule[-1][1]
     with concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="jaxattn-compile") as pool:
         made = pool.submit(make_inputs)
         given = None if tables is None else tuple(put(to_device(t)) for t in tables)
@@ -355,51 +378,50 @@ def train(
         if on_compile is not None:
             on_compile()
         run_chunk = lowered.compile(compiler_options=options)
-        if two:
-            run_chunk = _TwoPrograms(run_chunk, kernel_compiled.result())
-        compile_s = time.perf_counter() - t0
         keys, *zeros = made.result()
+        if two:
+            # the first chunks' draws, computed on the device while the kernel compiles
+            run_chunk = _TwoPrograms(run_chunk, None)
+            per_chunk = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(drawn))
+            n_ahead = DRAWS_AHEAD_BYTES * n_dev // max(1, per_chunk)
+            run_chunk.dispatch(keys, [t for t, _ in schedule[:n_ahead]], lp, tparams)
+            run_chunk.kernel = kernel_compiled.result()
+        compile_s = time.perf_counter() - t0
     dev_tables = given or tuple(zeros)
 
-    # Snapshots fall between chunks: the run is split into segments ending at each snapshot.
-    stops = sorted({t for t in snapshot_trials if start_trial < t < trials} | {trials})
     snapshots: dict[int, tuple] = {}
     if start_trial in snapshot_trials:
         snapshots[start_trial] = to_host(dev_tables)
     outs, rets = [], []
-    done = start_trial
     host_tables = functools.cache(lambda t=dev_tables: to_host(t))
     t0 = time.perf_counter()
-    for stop in stops:
-        while done < stop:
-            n = min(chunk, stop - done)
-            # the two programs' next draws, dispatched before this chunk's outputs are read
-            ahead = {"next_trial0": done + n} if two and done + n < trials else {}
-            dev_tables, per_trial = run_chunk(
-                dev_tables, keys, np.int32(done), np.int32(n), lp, tparams, **ahead
+    for done, n in schedule:
+        # the two programs' next draws, dispatched before this chunk's outputs are read
+        ahead = {"next_trial0": done + n} if two and done + n < trials else {}
+        dev_tables, per_trial = run_chunk(
+            dev_tables, keys, np.int32(done), np.int32(n), lp, tparams, **ahead
+        )
+        finite = distributed.gather(per_trial["finite"])[:n_sets, ..., :n]
+        if not finite.all():
+            s, w, r, t = np.argwhere(~finite)[np.argmin(np.argwhere(~finite)[:, 3])]
+            raise NonFiniteError(
+                f"non-finite Q-value update in learner {run_names[r]} (set {set_ids[s]}, "
+                f"sweep value {w}) at trial {done + t + 1}"
             )
-            finite = distributed.gather(per_trial["finite"])[:n_sets, ..., :n]
-            if not finite.all():
-                s, w, r, t = np.argwhere(~finite)[np.argmin(np.argwhere(~finite)[:, 3])]
-                raise NonFiniteError(
-                    f"non-finite Q-value update in learner {run_names[r]} (set {set_ids[s]}, "
-                    f"sweep value {w}) at trial {done + t + 1}"
+        outs.append(distributed.gather(per_trial["success"])[:n_sets, ..., :n])
+        if record_returns:
+            rets.append(distributed.gather(per_trial["returns"])[:n_sets, ..., :n])
+        host_tables = functools.cache(lambda t=dev_tables: to_host(t))  # copied once
+        if on_chunk is not None:
+            on_chunk(
+                Progress(
+                    trial=done + n,
+                    tables=host_tables,
+                    success=lambda o=tuple(outs): np.concatenate(o, -1).transpose(1, 0, 2, 3),
                 )
-            outs.append(distributed.gather(per_trial["success"])[:n_sets, ..., :n])
-            if record_returns:
-                rets.append(distributed.gather(per_trial["returns"])[:n_sets, ..., :n])
-            done += n
-            host_tables = functools.cache(lambda t=dev_tables: to_host(t))  # copied once
-            if on_chunk is not None:
-                on_chunk(
-                    Progress(
-                        trial=done,
-                        tables=host_tables,
-                        success=lambda o=tuple(outs): np.concatenate(o, -1).transpose(1, 0, 2, 3),
-                    )
-                )
-        if stop in snapshot_trials:
-            snapshots[stop] = host_tables()
+            )
+        if done + n in snapshot_trials:  # every snapshot trial in the run ends a chunk
+            snapshots[done + n] = host_tables()
     jax.block_until_ready(dev_tables)
     run_s = time.perf_counter() - t0
     final = host_tables()

@@ -258,7 +258,7 @@ def test_choose_kernel_applies_the_stated_criterion(tmp_path):
             + tput("lanes", 128, 6e9, 4.1e9) + tput("lanes", 4, 6e9, 3.9e9))  # fmt: skip
     kern.append({"runs": 30_000, "block": 128, "kernel": {"prefetch": False}, "steps_per_s": 1.0})
     o1 = {"block": 4, "kernel": {}, "compiler_options": {"xla_backend_optimization_level": 1}}
-    kern += [{**o1, "runs": 30_000, "steps_per_s": 1.0}, {**o1, "runs": 999_999, "steps_per_s": 1.0}]
+    kern += [{**o1, "runs": n, "steps_per_s": 1.0} for n in (30_000, 999_999)]
     kern = kern[-2:] + kern[:-2]  # rows of other compiler options, found first, never count
     out = ck.choose(rows, kern)
     # lanes with 4 runs per program has the shortest call but 999,999 runs fall under 4e9

@@ -79,6 +79,22 @@ def test_kernel_equals_xla_on_a_coarse_mesh(monkeypatch):
     monkeypatch.setattr(T, "TWO_PROGRAMS", True)
     monkeypatch.setattr(chunk_pallas, "DRAWS_LAYOUT", "lanes")
     _assert_same(a, train_capture(C.set_field(cfg, "run.backend", "pallas")))
+    # in chunks of 15 trials, all the chunks' draws dispatched while the kernel compiles, or
+    # (no bytes for that) each chunk's a chunk ahead: the same again
+    sent, dispatch = [], T._TwoPrograms.dispatch
+
+    def spy(self, keys, trial0s, *args):  # the first trials whose draws are sent now
+        sent.append([int(t) for t in trial0s if int(t) not in self._ahead])
+        dispatch(self, keys, trial0s, *args)
+
+    monkeypatch.setattr(T._TwoPrograms, "dispatch", spy)
+    by_15 = C.set_field(C.set_field(cfg, "run.backend", "pallas"), "run.chunk", 15)
+    _assert_same(a, train_capture(by_15))
+    assert sent == [[0, 15, 30], [], []]  # all at once, while the kernel compiled
+    sent.clear()
+    monkeypatch.setattr(T, "DRAWS_AHEAD_BYTES", 0)
+    _assert_same(a, train_capture(by_15))
+    assert sent == [[], [15], [30]]  # none at once, then each the chunk before
 
 
 def test_kernel_equals_xla_with_three_layers_and_a_resume():

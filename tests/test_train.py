@@ -107,8 +107,9 @@ def test_a_fresh_train_call_compiles_two_programs():
 
 
 def test_two_programs_take_the_draws_dispatched_ahead_only_for_their_trial():
-    """The fused chunk's next draws, dispatched with ``next_trial0``, serve the call for that
-    first trial; a call for another trial (or with none dispatched) draws its own."""
+    """The fused chunk's draws dispatched ahead (all at once, or the next chunk's with
+    ``next_trial0``) serve the call for their first trial; a call for another trial (or with
+    none dispatched) draws its own, and draws for trials before a call's are dropped."""
     from jaxattn.train import _TwoPrograms
 
     drawn = []
@@ -121,14 +122,18 @@ def test_two_programs_take_the_draws_dispatched_ahead_only_for_their_trial():
         return tables + 1, d
 
     run = _TwoPrograms(draws, kernel)
+    run.dispatch("k", [0, 10], None, None)
+    assert drawn == [0, 10]
     assert run(0, "k", np.int32(0), 10, None, None, next_trial0=10) == (1, ("draws of", 0))
-    assert drawn == [0, 10]  # this chunk's, then the next one's right after its kernel
+    assert drawn == [0, 10]  # both were dispatched already
     assert run(1, "k", np.int32(10), 5, None, None, next_trial0=15) == (2, ("draws of", 10))
-    assert drawn == [0, 10, 15]  # trial 10's draws came from the first call
+    assert drawn == [0, 10, 15]  # the next one's right after this kernel
+    run.dispatch("k", [25], None, None)
     assert run(2, "k", np.int32(20), 5, None, None) == (3, ("draws of", 20))  # not 15's
-    assert drawn == [0, 10, 15, 20]
-    assert run(3, "k", np.int32(25), 5, None, None) == (4, ("draws of", 25))  # none ahead
-    assert drawn == [0, 10, 15, 20, 25]
+    assert drawn == [0, 10, 15, 25, 20] and list(run._ahead) == [25]  # 15's dropped
+    assert run(3, "k", np.int32(25), 5, None, None) == (4, ("draws of", 25))
+    assert run(4, "k", np.int32(30), 5, None, None) == (5, ("draws of", 30))  # none ahead
+    assert drawn == [0, 10, 15, 25, 20, 30] and not run._ahead
 
 
 def test_sweep_value_equals_its_own_run():
