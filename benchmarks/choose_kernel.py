@@ -88,8 +88,15 @@ def main(argv=None) -> dict:
     p.add_argument("--results", type=Path, required=True)
     p.add_argument("--apply", action="store_true")
     args = p.parse_args(argv)
-    train_rows = json.loads((args.results / "train_call" / "train_call.json").read_text())
-    kernel_rows = json.loads((args.results / "blocks" / "kernel.json").read_text())["scaling"]
+    paths = [
+        args.results / "train_call" / "train_call.json",
+        args.results / "blocks" / "kernel.json",
+    ]
+    missing = [str(x) for x in paths if not x.is_file()]
+    if missing:  # a step before this one did not run (or was cut off): the default stays
+        raise SystemExit(f"choose_kernel: no {' or '.join(missing)}; the default stays")
+    train_rows = json.loads(paths[0].read_text())
+    kernel_rows = json.loads(paths[1].read_text()).get("scaling", [])
     out = choose(train_rows, kernel_rows)
     (args.results / "choice.json").write_text(json.dumps(out, indent=1))
     print(json.dumps(out), flush=True)

@@ -188,6 +188,8 @@ def main(argv=None) -> dict:
             except Exception as err:  # an OOM or a lowering error is a result
                 row = {"runs": runs, "block": block, "kernel": kernel,
                        "error": f"{type(err).__name__}: {err}"[:600]}  # fmt: skip
+                if options:
+                    row["compiler_options"] = options
             log("scaling", row)
     for runs in args.xla_runs:
         try:

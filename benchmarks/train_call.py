@@ -18,8 +18,7 @@ an earlier variant filled (XLA keeps compiled GPU kernels for a process's life):
 * ``call_lanes`` / ``call_lanes_block_4``: the same with the draws laid out lane by lane
   (:data:`jaxattn.chunk_pallas.DRAWS_LAYOUT`), with 128 or 4 runs per GPU program.
 * ``call_O1`` / ``call_block_4_O1``: ``call`` or ``call_block_4`` with every compile at LLVM
-  -O1 (XLA's ``xla_backend_optimization_level=1``; on a GPU it is also the optimisation level
-  of the LLVM stage of the kernel's Triton compile).
+  -O1 (XLA's ``xla_backend_optimization_level=1``, passed to each ``Lowered.compile``).
 * ``call_profile``: the ``call`` variant under ``jax.profiler`` (XLA's own trace events, no
   Python tracer): per event name (and XLA module), how many, their total time and when the
   first began and the last ended, in seconds from the call; the GPU's kernels apart. It says

@@ -274,6 +274,9 @@ def test_choose_kernel_applies_the_stated_criterion(tmp_path):
     src.write_text('x = 1\nBLOCK = 128  # runs\nDRAWS_LAYOUT = "steps"\n')
     ck.apply("lanes", 4, src)
     assert src.read_text() == 'x = 1\nBLOCK = 4  # runs\nDRAWS_LAYOUT = "lanes"\n'
+    # a call cut off before both steps' JSON was written: one line, the default stays
+    with pytest.raises(SystemExit, match="train_call.json or .*kernel.json; the default stays"):
+        ck.main(["--results", str(tmp_path), "--apply"])
 
 
 def test_train_call_profile_summary_times_events_from_the_call(tmp_path):
