@@ -300,9 +300,6 @@ def chunk_compile(sets: int, chunk: int, variant: str) -> dict:
     return rows
 
 
-GPU_O1 = {"xla_backend_optimization_level": 1}
-
-
 def _compile_with(options: dict) -> None:
     """Every ``jax.stages.Lowered.compile`` of this process with ``options`` added to its own."""
     import jax
@@ -324,7 +321,7 @@ def _variant(variant: str, sets: int, trials: int, chunk: int) -> dict:
         if "block_4" in variant:
             chunk_pallas.BLOCK = 4
         if variant.endswith("_O1"):  # every compile of the call with LLVM -O1
-            _compile_with(GPU_O1)
+            _compile_with(OPTION_SETS["LLVM -O1"])
         if variant.startswith("call_lanes"):
             chunk_pallas.DRAWS_LAYOUT = "lanes"
         with _rng_kernel(variant != "call_xla_rng"):
