@@ -541,7 +541,10 @@ def _kernel(*refs, spec: _Spec):
                 for j in range(k_layers)
             ]
             store_update(pend, inc, learns & update)
-            finite = finite & all_finite(inc)
+            # x * 0 is 0 for a finite x and NaN otherwise: a NaN in the trial's sum says that
+            # an increment was not finite (one FMA a layer, against isfinite's bit tests)
+            for x in inc:
+                finite = finite + x * 0.0
             vals = [
                 jnp.where((cells[j] == pend.cells[j]) & (a == pend.action) & pend.has,
                           vals[j] + inc[j], vals[j])
@@ -564,7 +567,7 @@ def _kernel(*refs, spec: _Spec):
             succ = succ | (alive & success)
             return state, alive & ~done, succ, finite, ret, fresh, next_draws
 
-        init = (state, ~false, false, ~false, zeros_f, pend, first)
+        init = (state, ~false, false, zeros_f, zeros_f, pend, first)  # finite: sum of inc * 0
         _, _, succ, finite, ret, pend, first = jax.lax.fori_loop(0, n_steps, step_body, init)
         # The last transition is terminal (done or time limit): target = r.
         q_sa = L.total_value(pend.vals, lp)
@@ -574,7 +577,7 @@ def _kernel(*refs, spec: _Spec):
             for j in range(k_layers)
         ]
         store_update(pend, inc, learns & update)
-        finite = finite & all_finite(inc)
+        finite = (finite == 0.0) & all_finite(inc)
         succ_ref[t, lane] = succ.astype(jnp.int32)
         finite_ref[t, lane] = (finite | (policy != 0)).astype(jnp.int32)
         if ret_ref is not None:

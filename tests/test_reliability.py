@@ -253,15 +253,17 @@ def test_golden_checksum():
     assert int(r.success.sum()) == 43
 
 
-def test_non_finite_values_stop_the_run():
+@pytest.mark.parametrize("backend", ["xla", "pallas"])
+def test_non_finite_values_stop_the_run(backend):
+    """Both chunk paths stop at the first non-finite increment, and name the same learner, set
+    and trial (the fused kernel, interpreted here, sums each increment times 0 to find one)."""
     cfg = C.CaptureExperiment(
         learner=C.LearnerConfig(alpha=(1.0, 1.0), lam=(40.0, 40.0)),
-        run=C.RunConfig(sets=2, trials=200, chunk=50),
+        run=C.RunConfig(sets=2, trials=200, chunk=50, backend=backend),
         checkpoint=C.CheckpointConfig(trials=(200,)),
     )
     with pytest.raises(
-        NonFiniteError,
-        match=r"in learner (sarsa1|sarsa2|proposed) \(set \d, sweep value 0\) at trial \d+$",
+        NonFiniteError, match=r"in learner sarsa1 \(set 0, sweep value 0\) at trial 80$"
     ):
         train_capture(cfg)
 

@@ -84,7 +84,9 @@ class CaptureState:
     ydot: jnp.ndarray  # agent's last displacement / dt [m/s] (0 before its first move)
     ydot_prev: jnp.ndarray  # the displacement before the last one / dt [m/s] (0 until 2 moves)
     k: jnp.ndarray  # decisions taken so far (int32)
-    phase: jnp.ndarray  # phi in {0, ..., n - 1}: u flips when (k + phi) mod n == 0 (int32)
+    # (k + phi) mod n, phi in {0, ..., n - 1} the trial's flip phase: u flips after a move that
+    # brings it to 0 (int32; counted up a move at a time, so a step divides nothing)
+    clock: jnp.ndarray
 
 
 @dataclass(frozen=True)
@@ -167,7 +169,7 @@ class CaptureTask:
             ydot=z,
             ydot_prev=z,
             k=jnp.int32(0),
-            phase=jnp.asarray(phase, jnp.int32),
+            clock=jnp.asarray(phase, jnp.int32),
         )
 
     def step_from_noise(self, state: CaptureState, action, z, params: CaptureParams):
@@ -179,7 +181,10 @@ class CaptureTask:
         disp = state.u + jnp.sqrt(params.sigma2) * z
         p = state.p + disp
         k = state.k + 1
-        flip = jax.lax.rem(k + state.phase, params.flip_every) == 0  # k >= 1, phase >= 0
+        # (k + phase) mod n == 0, the clock counted up from the phase (0 <= phase < n)
+        clock = state.clock + 1
+        clock = jnp.where(clock >= params.flip_every, 0, clock)
+        flip = clock == 0
         u = jnp.where(flip, -state.u, state.u)
         done = k >= self.n_steps
         success = done & (jnp.abs(p - x_r) <= params.robot_radius)
@@ -191,7 +196,7 @@ class CaptureTask:
             ydot=disp * (1.0 / self.dt),
             ydot_prev=state.ydot,
             k=k,
-            phase=state.phase,
+            clock=clock,
         )
         return new, reward, done, success
 
