@@ -274,10 +274,10 @@ def _check_uniform(u, q) -> None:
 def act_columns(u: jnp.ndarray, q_columns, epsilon: jnp.ndarray) -> jnp.ndarray:
     """:func:`act` with the action values given as a sequence ``q_columns[a]`` of arrays."""
     explore = u < epsilon
-    v = jnp.where(
-        explore,
-        u / jnp.maximum(epsilon, 1e-30),
-        (u - epsilon) / jnp.maximum(1.0 - epsilon, 1e-30),
+    # u / eps or (u - eps) / (1 - eps) as one division of the chosen operands (the same bits;
+    # the fused GPU kernel's step then holds one division instead of two)
+    v = jnp.where(explore, u, u - epsilon) / jnp.where(
+        explore, jnp.maximum(epsilon, 1e-30), jnp.maximum(1.0 - epsilon, 1e-30)
     )
     best = q_columns[0]
     for q in q_columns[1:]:
