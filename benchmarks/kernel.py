@@ -80,6 +80,57 @@ def same_numbers(sets: int, trials: int, chunk: int = 1000, seed: int = 0) -> di
     return out
 
 
+# The task parameters whose square root a capture step takes (sqrt(sigma2)): the paper's 0.15
+# and those of the depth grid (experiments/depth.py)
+SIGMA2_VALUES = (0.15, 0.0225, 0.01, 0.05, 0.1, 0.3)
+
+
+def _ops(x, y):
+    """The float operations of a capture step whose rounding a compiler may choose: a square
+    root (of sigma2), a division (epsilon-greedy's), and floor and int32 conversion (the
+    mesh's bins)."""
+    return (jnp.sqrt(x), x / y, jnp.floor(x * y).astype(jnp.int32))
+
+
+def ops_agree(n: int = 1 << 20, seed: int = 0, block: int = 128, interpret: bool = False,
+              kernel_ops=_ops) -> dict:  # fmt: skip
+    """The fused kernel's float operations against XLA's, bit for bit, on this device: ``n``
+    random positive floats ``x`` (the sigma2 values of :data:`SIGMA2_VALUES` first) and
+    divisors ``y`` in (1e-3, 1], ``kernel_ops(x, y)`` evaluated in a Pallas kernel lowered as the
+    library's (one lane per element, ``block`` per GPU program) and ``_ops`` under ``jax.jit``.
+    Counts the elements whose bits differ per operation and lists the sigma2 values whose square
+    root does: a difference there would part a run's kernel and XLA paths (the XLA path on a GPU
+    divides with PTX ``div.full``, Triton too; both take their square root from libdevice or
+    LLVM, with flags of their own). On a CPU (``interpret``) both are XLA's operations."""
+    from jax.experimental import pallas as pl
+
+    from jaxattn import chunk_pallas
+
+    rng = np.random.default_rng(seed)
+    n = -(-max(n, len(SIGMA2_VALUES)) // block) * block
+    x = np.exp(rng.uniform(-12.0, 12.0, n)).astype(np.float32)
+    x[: len(SIGMA2_VALUES)] = np.asarray(SIGMA2_VALUES, np.float32)
+    y = rng.uniform(1e-3, 1.0, n).astype(np.float32)
+    want = jax.jit(_ops)(x, y)
+
+    def kernel(x_ref, y_ref, *out_refs):
+        i = pl.program_id(0) * block + jnp.arange(block, dtype=jnp.int32)
+        for ref, v in zip(out_refs, kernel_ops(x_ref[i], y_ref[i]), strict=True):
+            ref[i] = v
+
+    shapes = tuple(jax.ShapeDtypeStruct((n,), w.dtype) for w in want)
+    got = chunk_pallas._pallas_call(kernel, n // block, shapes, {}, interpret, block)(x, y)
+    out = {"n": n, "device": jax.devices()[0].device_kind, "interpret": interpret}
+    for name, a, b in zip(("sqrt", "div", "floor_int"), got, want, strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        out[f"{name}_differ"] = int((a.view(np.uint32) != b.view(np.uint32)).sum())
+    root = np.asarray(got[0])[: len(SIGMA2_VALUES)].view(np.uint32)
+    ref = np.asarray(want[0])[: len(SIGMA2_VALUES)].view(np.uint32)
+    out["sigma2_sqrt_differ"] = [v for v, a, b in zip(SIGMA2_VALUES, root, ref, strict=True)
+                                 if a != b]  # fmt: skip
+    return out
+
+
 def fig3_train(sets: int, trials: int, backend: str) -> dict:
     cfg = C.CaptureExperiment(run=C.RunConfig(sets=sets, trials=trials, backend=backend))
     t0 = time.perf_counter()

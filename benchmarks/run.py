@@ -436,6 +436,16 @@ def table(result: dict) -> str:
             f"{same['first_differing_trial']}; table max |diff| "
             f"{max(same['table_max_abs_diff']):.3g}"
         )
+    ops = result.get("ops")
+    if ops and "error" in ops:
+        lines.append(f"kernel float operations vs XLA: {ops['error'][:300]}")
+    elif ops:
+        lines.append(
+            f"kernel float operations vs XLA ({ops['n']:,} inputs, bits): sqrt "
+            f"{ops['sqrt_differ']:,}, division {ops['div_differ']:,}, floor to int "
+            f"{ops['floor_int_differ']:,} differ; sigma2 whose sqrt differs: "
+            f"{ops['sigma2_sqrt_differ'] or 'none'}"
+        )
     ag = result.get("agreement") or {}
     for label in ("numpy", "python"):
         a = ag.get(label)
@@ -578,6 +588,15 @@ def main(argv: list[str]) -> int:
         except Exception as err:  # a kernel that fails here is a result for the table
             result["same"] = {"error": f"{type(err).__name__}: {str(err)[:1500]}"}
             log(f"  {result['same']['error'][:600]}")
+        from .kernel import ops_agree
+
+        log("the kernel's float operations against XLA's, bit for bit")
+        try:  # a million inputs on a GPU; interpreted (XLA's own operations) on a CPU
+            result["ops"] = ops = ops_agree(1 << 20 if gpu else 1 << 10, interpret=not gpu)
+            log(f"  {ops}")
+        except Exception as err:
+            result["ops"] = {"error": f"{type(err).__name__}: {str(err)[:1500]}"}
+            log(f"  {result['ops']['error'][:600]}")
         save()
     if len(devices) > 1 and s["single_device_runs"]:
         log("capture scaling, one device:")

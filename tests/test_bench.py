@@ -103,6 +103,10 @@ def test_bench_json_shape(bench_json):
     same = data["same"]
     assert (same["sets"], same["trials"], same["trials_total"]) == (2, 20, 1 * 2 * 5 * 20)
     assert same["trials_differ"] == 0 and same["tables_bit_equal"] == [True, True]
+    ops = data["ops"]  # interpreted on a CPU: XLA's own operations on both sides
+    assert (ops["n"], ops["interpret"]) == (1024, True)
+    assert ops["sqrt_differ"] == ops["div_differ"] == ops["floor_int_differ"] == 0
+    assert ops["sigma2_sqrt_differ"] == []
 
     goals = {g["goal"]: g for g in data["goals"]}
     fig3_goal = goals["Paper-scale Fig. 3 train call on the 2-core CPU, xla path, compile included"]
@@ -305,3 +309,23 @@ def test_train_call_profile_summary_times_events_from_the_call(tmp_path):
     assert 0.0 <= compiles["first_s"] <= compiles["last_end_s"] <= call["last_end_s"]
     assert 0.0 < compiles["total_s"] <= call["total_s"]
     assert out["device"] == [] or all("name" in e for e in out["device"])
+
+
+def test_ops_agree_counts_differing_bits():
+    """The GPU bench's check of the kernel's float operations against XLA's counts the elements
+    whose bits differ and names the sigma2 values whose square root does: here the kernel's
+    square root is one ulp up wherever x < 0.05, and its division XLA's own."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxattn.benchmarks.kernel import _ops, ops_agree
+
+    def ulp_up_below(x, y):
+        root, div, floor_int = _ops(x, y)
+        bits = jax.lax.bitcast_convert_type(root, jnp.int32) + (x < 0.05).astype(jnp.int32)
+        return jax.lax.bitcast_convert_type(bits, jnp.float32), div, floor_int
+
+    got = ops_agree(1 << 12, interpret=True, kernel_ops=ulp_up_below)
+    assert got["n"] == 4096 and got["div_differ"] == got["floor_int_differ"] == 0
+    assert 0 < got["sqrt_differ"] < 4096  # x is log-uniform on (e^-12, e^12)
+    assert got["sigma2_sqrt_differ"] == [0.0225, 0.01]
