@@ -425,27 +425,23 @@ def table(result: dict) -> str:
                 f"{c['checkpoint_s'] or 0:.1f}; written on a thread in "
                 f"{c.get('checkpoint_write_s') or 0:.1f}) + rest {c['rest_s']:.1f} s"
             )
-    same = result.get("same")
-    if same and "error" in same:
-        lines.append(f"same numbers, xla vs pallas: {same['error'][:300]}")
-    elif same:
-        lines.append(
-            f"same numbers, xla vs pallas ({same['sets']} sets x {same['trials']:,} trials): "
-            f"{same['trials_differ']:,} of {same['trials_total']:,} trial successes differ, "
-            f"{same['runs_differ']} of {same['runs_total']} runs, first at trial "
-            f"{same['first_differing_trial']}; table max |diff| "
-            f"{max(same['table_max_abs_diff']):.3g}"
-        )
-    ops = result.get("ops")
-    if ops and "error" in ops:
-        lines.append(f"kernel float operations vs XLA: {ops['error'][:300]}")
-    elif ops:
-        lines.append(
-            f"kernel float operations vs XLA ({ops['n']:,} inputs, bits): sqrt "
-            f"{ops['sqrt_differ']:,}, division {ops['div_differ']:,}, floor to int "
-            f"{ops['floor_int_differ']:,} differ; sigma2 whose sqrt differs: "
-            f"{ops['sigma2_sqrt_differ'] or 'none'}"
-        )
+
+    def measured(key, label, text):  # a result's line, or its error's
+        r = result.get(key)
+        if r:
+            lines.append(f"{label}: {r['error'][:300]}" if "error" in r else text(r))
+
+    measured("same", "same numbers, xla vs pallas", lambda same: (
+        f"same numbers, xla vs pallas ({same['sets']} sets x {same['trials']:,} trials): "
+        f"{same['trials_differ']:,} of {same['trials_total']:,} trial successes differ, "
+        f"{same['runs_differ']} of {same['runs_total']} runs, first at trial "
+        f"{same['first_differing_trial']}; table max |diff| "
+        f"{max(same['table_max_abs_diff']):.3g}"))  # fmt: skip
+    measured("ops", "kernel float operations vs XLA", lambda ops: (
+        f"kernel float operations vs XLA ({ops['n']:,} inputs, bits): sqrt "
+        f"{ops['sqrt_differ']:,}, division {ops['div_differ']:,}, floor to int "
+        f"{ops['floor_int_differ']:,} differ; sigma2 whose sqrt differs: "
+        f"{ops['sigma2_sqrt_differ'] or 'none'}"))  # fmt: skip
     ag = result.get("agreement") or {}
     for label in ("numpy", "python"):
         a = ag.get(label)

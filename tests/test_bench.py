@@ -120,6 +120,10 @@ def test_bench_json_shape(bench_json):
 
     assert (out / "bench.txt").read_text().strip() in stdout
     assert "Capture learner throughput" in stdout
+    assert (
+        "kernel float operations vs XLA (1,024 inputs, bits): sqrt 0, division 0, floor to int 0 "
+        "differ; sigma2 whose sqrt differs: none" in stdout
+    )
 
 
 # -- statistical agreement of the baselines with JAX ---------------------------------------------
