@@ -101,7 +101,11 @@ def ops_agree(n: int = 1 << 20, seed: int = 0, block: int = 128, interpret: bool
     Counts the elements whose bits differ per operation and lists the sigma2 values whose square
     root does: a difference there would part a run's kernel and XLA paths (the XLA path on a GPU
     divides with PTX ``div.full``, Triton too; both take their square root from libdevice or
-    LLVM, with flags of their own). On a CPU (``interpret``) both are XLA's operations."""
+    LLVM, with flags of their own). The square root is measured twice, as the library lowers it
+    and under :func:`jaxattn.chunk_pallas.precise_sqrt_lowering` (``sqrt.rn``): ``*_precise``.
+    On a CPU (``interpret``) both sides are XLA's operations."""
+    import contextlib
+
     from jax.experimental import pallas as pl
 
     from jaxattn import chunk_pallas
@@ -111,23 +115,32 @@ def ops_agree(n: int = 1 << 20, seed: int = 0, block: int = 128, interpret: bool
     x = np.exp(rng.uniform(-12.0, 12.0, n)).astype(np.float32)
     x[: len(SIGMA2_VALUES)] = np.asarray(SIGMA2_VALUES, np.float32)
     y = rng.uniform(1e-3, 1.0, n).astype(np.float32)
-    want = jax.jit(_ops)(x, y)
-
-    def kernel(x_ref, y_ref, *out_refs):
-        i = pl.program_id(0) * block + jnp.arange(block, dtype=jnp.int32)
-        for ref, v in zip(out_refs, kernel_ops(x_ref[i], y_ref[i]), strict=True):
-            ref[i] = v
-
+    want = [np.asarray(w) for w in jax.jit(_ops)(x, y)]
     shapes = tuple(jax.ShapeDtypeStruct((n,), w.dtype) for w in want)
-    got = chunk_pallas._pallas_call(kernel, n // block, shapes, {}, interpret, block)(x, y)
+
+    def in_kernel(lowering):  # a kernel of its own each time: JAX caches a function's lowering
+        def kernel(x_ref, y_ref, *out_refs):
+            i = pl.program_id(0) * block + jnp.arange(block, dtype=jnp.int32)
+            for ref, v in zip(out_refs, kernel_ops(x_ref[i], y_ref[i]), strict=True):
+                ref[i] = v
+
+        with lowering():
+            call = chunk_pallas._pallas_call(kernel, n // block, shapes, {}, interpret, block)
+            return [np.asarray(g) for g in call(x, y)]
+
+    def differ(a, b):  # elements whose bits differ
+        return a.view(np.uint32) != b.view(np.uint32)
+
+    got = in_kernel(contextlib.nullcontext)
+    precise = in_kernel(chunk_pallas.precise_sqrt_lowering)[0]
     out = {"n": n, "device": jax.devices()[0].device_kind, "interpret": interpret}
     for name, a, b in zip(("sqrt", "div", "floor_int"), got, want, strict=True):
-        a, b = np.asarray(a), np.asarray(b)
-        out[f"{name}_differ"] = int((a.view(np.uint32) != b.view(np.uint32)).sum())
-    root = np.asarray(got[0])[: len(SIGMA2_VALUES)].view(np.uint32)
-    ref = np.asarray(want[0])[: len(SIGMA2_VALUES)].view(np.uint32)
-    out["sigma2_sqrt_differ"] = [v for v, a, b in zip(SIGMA2_VALUES, root, ref, strict=True)
-                                 if a != b]  # fmt: skip
+        out[f"{name}_differ"] = int(differ(a, b).sum())
+    out["sqrt_precise_differ"] = int(differ(precise, want[0]).sum())
+    k = len(SIGMA2_VALUES)
+    for key, root in (("sigma2_sqrt_differ", got[0]), ("sigma2_sqrt_precise_differ", precise)):
+        flags = differ(root[:k], want[0][:k])
+        out[key] = [v for v, f in zip(SIGMA2_VALUES, flags, strict=True) if f]
     return out
 
 

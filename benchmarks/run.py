@@ -439,9 +439,10 @@ def table(result: dict) -> str:
         f"{max(same['table_max_abs_diff']):.3g}"))  # fmt: skip
     measured("ops", "kernel float operations vs XLA", lambda ops: (
         f"kernel float operations vs XLA ({ops['n']:,} inputs, bits): sqrt "
-        f"{ops['sqrt_differ']:,}, division {ops['div_differ']:,}, floor to int "
-        f"{ops['floor_int_differ']:,} differ; sigma2 whose sqrt differs: "
-        f"{ops['sigma2_sqrt_differ'] or 'none'}"))  # fmt: skip
+        f"{ops['sqrt_differ']:,} (sqrt.rn {ops['sqrt_precise_differ']:,}), division "
+        f"{ops['div_differ']:,}, floor to int {ops['floor_int_differ']:,} differ; sigma2 whose "
+        f"sqrt differs: {ops['sigma2_sqrt_differ'] or 'none'} (sqrt.rn: "
+        f"{ops['sigma2_sqrt_precise_differ'] or 'none'})"))  # fmt: skip
     ag = result.get("agreement") or {}
     for label in ("numpy", "python"):
         a = ag.get(label)

@@ -82,6 +82,37 @@ def rng_kernel_lowering(on: bool = True):
     return state(on) if state is not None else contextlib.nullcontext()
 
 
+@contextlib.contextmanager
+def precise_sqrt_lowering():
+    """A context in which a Pallas kernel's float32 square roots lower to Triton's
+    ``tt.precise_sqrt`` (PTX ``sqrt.rn.f32``, correctly rounded) instead of libdevice's
+    ``__nv_sqrtf``, whose precision follows the NVVM reflect flags that the compiler sets
+    (Triton 3.9 on its own gives ``sqrt.approx.ftz.f32``). Not the library's default: the GPU
+    bench (``benchmarks.kernel.ops_agree``) measures which of the two matches XLA's square root.
+    It swaps one entry of Pallas' private table of Triton lowering rules, for the lowering done
+    inside; a JAX without that table or op keeps its own rule."""
+    try:
+        from jax._src.lib.triton import dialect as tt
+        from jax._src.pallas.triton import lowering as triton_lowering
+
+        rules, precise = triton_lowering.triton_lowering_rules, tt.precise_sqrt
+    except (ImportError, AttributeError):
+        yield
+        return
+    default = rules[jax.lax.sqrt_p]
+
+    def rule(ctx, x, **params):
+        if ctx.avals_in[0].dtype == jnp.float32 and ctx.context.platform == "cuda":
+            return precise(x)
+        return default(ctx, x, **params)
+
+    rules[jax.lax.sqrt_p] = rule
+    try:
+        yield
+    finally:
+        rules[jax.lax.sqrt_p] = default
+
+
 def unsupported(task) -> str | None:
     """Why ``task`` cannot run in the kernel, or None if it can."""
     if getattr(task, "decides", None) is not None:

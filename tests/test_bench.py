@@ -106,7 +106,8 @@ def test_bench_json_shape(bench_json):
     ops = data["ops"]  # interpreted on a CPU: XLA's own operations on both sides
     assert (ops["n"], ops["interpret"]) == (1024, True)
     assert ops["sqrt_differ"] == ops["div_differ"] == ops["floor_int_differ"] == 0
-    assert ops["sigma2_sqrt_differ"] == []
+    assert ops["sqrt_precise_differ"] == 0
+    assert ops["sigma2_sqrt_differ"] == ops["sigma2_sqrt_precise_differ"] == []
 
     goals = {g["goal"]: g for g in data["goals"]}
     fig3_goal = goals["Paper-scale Fig. 3 train call on the 2-core CPU, xla path, compile included"]
@@ -121,8 +122,8 @@ def test_bench_json_shape(bench_json):
     assert (out / "bench.txt").read_text().strip() in stdout
     assert "Capture learner throughput" in stdout
     assert (
-        "kernel float operations vs XLA (1,024 inputs, bits): sqrt 0, division 0, floor to int 0 "
-        "differ; sigma2 whose sqrt differs: none" in stdout
+        "kernel float operations vs XLA (1,024 inputs, bits): sqrt 0 (sqrt.rn 0), division 0, "
+        "floor to int 0 differ; sigma2 whose sqrt differs: none (sqrt.rn: none)" in stdout
     )
 
 
@@ -332,4 +333,5 @@ def test_ops_agree_counts_differing_bits():
     got = ops_agree(1 << 12, interpret=True, kernel_ops=ulp_up_below)
     assert got["n"] == 4096 and got["div_differ"] == got["floor_int_differ"] == 0
     assert 0 < got["sqrt_differ"] < 4096  # x is log-uniform on (e^-12, e^12)
-    assert got["sigma2_sqrt_differ"] == [0.0225, 0.01]
+    assert got["sigma2_sqrt_differ"] == got["sigma2_sqrt_precise_differ"] == [0.0225, 0.01]
+    assert got["sqrt_precise_differ"] == got["sqrt_differ"]  # interpreted: no Triton lowering

@@ -6,6 +6,7 @@ increment out of FMA contraction, as the XLA path's scatter-add does; see
 ``chunk_pallas._rounded``). It also lowers for CUDA (Triton) at 300 and 1,000,000 runs.
 """
 
+import contextlib
 import json
 import os
 import subprocess
@@ -346,3 +347,38 @@ def test_the_backend_thread_preloads_pallas_only_on_a_gpu():
     proc = subprocess.run([sys.executable, "-c", PRELOAD], env=env, capture_output=True,
                           text=True, check=True, timeout=120)  # fmt: skip
     assert proc.stdout.split() == ["False", "True", "True"]
+
+
+def test_precise_sqrt_lowering_swaps_libdevice_for_sqrt_rn_and_back(monkeypatch):
+    """Under chunk_pallas.precise_sqrt_lowering a float32 square root in a kernel lowered for
+    CUDA is Triton's precise_sqrt (PTX sqrt.rn.f32), not libdevice's __nv_sqrtf; outside it
+    Pallas' own rule is back. (The GPU bench measures which one equals XLA's square root.)"""
+    from jax._src.pallas.triton import lowering as triton_lowering
+    from jax.experimental import pallas as pl
+
+    irs = []
+    lower_module = triton_lowering.lower_jaxpr_to_triton_module
+
+    def spy(*args, **kwargs):
+        result = lower_module(*args, **kwargs)
+        irs.append(result.module.operation.get_asm(enable_debug_info=False))
+        return result
+
+    monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", spy)
+    n, block = 256, 128
+    x = jax.ShapeDtypeStruct((n,), jnp.float32)
+
+    def lowered_ir(context):
+        def kernel(x_ref, o_ref):  # a new kernel each time: JAX caches a function's lowering
+            i = pl.program_id(0) * block + jnp.arange(block, dtype=jnp.int32)
+            o_ref[i] = jnp.sqrt(x_ref[i])
+
+        call = chunk_pallas._pallas_call(kernel, n // block, x, {}, False, block)
+        with context():
+            jax.jit(call).trace(x).lower(lowering_platforms=("cuda",))
+        return irs[-1]
+
+    precise = lowered_ir(chunk_pallas.precise_sqrt_lowering)
+    assert "tt.precise_sqrt" in precise and "__nv_sqrtf" not in precise
+    default = lowered_ir(contextlib.nullcontext)
+    assert "__nv_sqrtf" in default and "tt.precise_sqrt" not in default
