@@ -50,7 +50,7 @@ import jax.numpy as jnp
 
 from jaxattn import learners as L
 from jaxattn.chunk_xla import Pending
-from jaxattn.draws import chunk_draws
+from jaxattn.draws import choice_uniforms, chunk_draws
 from jaxattn.learners import Layers, LearnerParams
 from jaxattn.mesh import prefix_cells
 
@@ -216,6 +216,30 @@ class PallasChunk:
         return (
             jax.tree.map(lambda x: laid(x, sw), reset_noise),
             jax.tree.map(lambda x: laid(x, sw), step_noise),
+            laid(uniforms, n_sets * n_learners),
+        )
+
+    def draws_shapes(self, lparams: LearnerParams, tparams):
+        """The shapes and dtypes of :meth:`draws_fn`'s output (``jax.ShapeDtypeStruct``s), from
+        one trial's draw of the task instead of a trace of the whole chunk's draws (about
+        0.015 s against 0.065 s at paper scale on the 2-core CPU): :func:`jaxattn.train.train`
+        traces the kernel with them first, and the draws program beside the kernel's compile.
+        ``lparams`` and ``tparams`` may be arrays or shapes ([S, W, L] and [W] leaves)."""
+        n_sets, n_sweep, n_learners = lparams.epsilon.shape
+        one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), tparams)
+        key = jax.eval_shape(lambda: jax.random.key(0))
+        reset, step = jax.eval_shape(self.task.draw_trial, key, one)
+        uniforms = jax.eval_shape(lambda k: choice_uniforms(self.task, k, 0, 0), key)
+
+        def laid(x, lanes):  # one trial's leaf -> the chunk's 2-D leaf, as draws_fn lays it
+            steps = self.chunk * math.prod(x.shape)
+            shape = (lanes, steps) if self.draws_layout == "lanes" else (steps, lanes)
+            return jax.ShapeDtypeStruct(shape, x.dtype)
+
+        sw = n_sets * n_sweep
+        return (
+            jax.tree.map(lambda x: laid(x, sw), reset),
+            jax.tree.map(lambda x: laid(x, sw), step),
             laid(uniforms, n_sets * n_learners),
         )
 

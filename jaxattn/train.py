@@ -357,14 +357,14 @@ def train(
         with lowering(trainer, per_device, trials - start_trial):
             if two:
                 # The kernel, whose compile is the longer, is lowered first and compiled on a
-                # thread while the draws are lowered and compiled here (their trace, for the
-                # shapes the kernel takes, is done once: jit caches it).
+                # thread while the draws are traced, lowered and compiled here: the kernel is
+                # traced with the draws' shapes from one trial's draw of the task.
                 draws_fn, kernel_fn, draws_shard = sharded_programs(trainer, devices)
                 draws = jax.jit(draws_fn)
                 draw_args = (key_spec, np.int32(0), lp, tparams)
                 drawn = jax.tree.map(
                     lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=draws_shard),
-                    draws.eval_shape(*draw_args),
+                    trainer.draws_shapes(lp, tparams),
                 )
                 kernel = jax.jit(kernel_fn, donate_argnums=0).lower(
                     table_specs, drawn, np.int32(0), lp, tparams

@@ -382,3 +382,26 @@ def test_precise_sqrt_lowering_swaps_libdevice_for_sqrt_rn_and_back(monkeypatch)
     assert "tt.precise_sqrt" in precise and "__nv_sqrtf" not in precise
     default = lowered_ir(contextlib.nullcontext)
     assert "__nv_sqrtf" in default and "tt.precise_sqrt" not in default
+
+
+@pytest.mark.parametrize("layout", chunk_pallas.DRAWS_LAYOUTS)
+def test_draws_shapes_are_the_draws_programs_shapes(layout):
+    """PallasChunk.draws_shapes, from one trial's draw of the task (what the kernel is traced
+    with), equals the shapes and dtypes of draws_fn's output: capture alone and with a sweep of
+    two sigma2, and the episodic chain task (another task's noise), in both layouts."""
+
+    def check(task, layers, tparams, lparams):
+        runner = chunk_pallas.PallasChunk(task=task, layers=layers, chunk=7, draws_layout=layout)
+        keys = jax.eval_shape(lambda: T.set_keys(0, range(lparams.epsilon.shape[0])))
+        want = jax.eval_shape(runner.draws_fn, keys, jnp.int32(0), lparams, tparams)
+        assert runner.draws_shapes(lparams, tparams) == want
+
+    for sweep in (None, ("task.sigma2", (0.15, 0.0225))):
+        task, layers, tparams, lparams, _ = build_capture(_cfg(3, 10, 5), sweep)
+        lp = jax.tree.map(lambda x: np.broadcast_to(x[None], (3,) + x.shape), lparams)
+        check(task, layers, tparams, lp)
+    mesh = Mesh((-0.5, -1.5), (N + 0.5, 1.5), (N + 1, 3))
+    pre = L.presets(2, [0.2, 0.3], [1.0, 1.0], 0.2, 0.9, 0.007)
+    lparams = jax.tree.map(lambda x: np.broadcast_to(x[None, None], (2, 1) + x.shape),
+                           T.stack_learners(pre))  # fmt: skip
+    check(Chain(), L.Layers(mesh, (1, 2), 3), {"unused": jnp.zeros((1,))}, lparams)
