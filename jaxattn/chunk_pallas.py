@@ -42,6 +42,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import sys
 from dataclasses import dataclass
 from typing import Any
 
@@ -404,6 +405,23 @@ def _register_triton_lowering():
     """
     with contextlib.suppress(ImportError):
         import jax._src.pallas.triton.pallas_call_registration  # noqa: F401
+    _name_triton_dialect_module()
+
+
+def _name_triton_dialect_module():
+    """Put JAX's Triton dialect module where MLIR's Python bindings look for the module of the
+    ``tt`` dialect, if nothing holds that name.
+
+    Each time the lowering casts a value of a Triton type, the bindings try to import the
+    dialect's module under ``jaxlib.mlir.dialects`` and two Mosaic prefixes, and remember only
+    a success: lowering the paper-scale kernel made 1,584 failed imports (six modules, 264
+    times), 0.035-0.05 s of its 0.11-0.13 s on the 2-core CPU. With the name held, the first
+    try succeeds and the bindings keep the module; the lowered IR is the same.
+    """
+    with contextlib.suppress(ImportError):
+        from jax._src.lib.triton import dialect
+
+        sys.modules.setdefault("jaxlib.mlir.dialects.tt", dialect)
 
 
 def preload() -> None:

@@ -405,3 +405,35 @@ def test_draws_shapes_are_the_draws_programs_shapes(layout):
     lparams = jax.tree.map(lambda x: np.broadcast_to(x[None, None], (2, 1) + x.shape),
                            T.stack_learners(pre))  # fmt: skip
     check(Chain(), L.Layers(mesh, (1, 2), 3), {"unused": jnp.zeros((1,))}, lparams)
+
+
+def test_lowering_a_kernel_tries_no_missing_dialect_modules(monkeypatch):
+    """With chunk_pallas naming JAX's Triton dialect module where MLIR's bindings look for the
+    ``tt`` dialect, lowering a kernel for CUDA makes no failed imports of it (without the name,
+    the paper-scale kernel made 1,584, about a third of its lowering on the 2-core CPU)."""
+    import importlib._bootstrap as bootstrap
+    import sys
+
+    from jax._src.lib.triton import dialect
+    from jax.experimental import pallas as pl
+
+    tried = []
+    find_and_load = bootstrap._find_and_load
+
+    def spy(name, import_):
+        tried.append(name)
+        return find_and_load(name, import_)
+
+    n, block = 256, 128
+    x = jax.ShapeDtypeStruct((n,), jnp.float32)
+
+    def kernel(x_ref, o_ref):
+        i = pl.program_id(0) * block + jnp.arange(block, dtype=jnp.int32)
+        o_ref[i] = jnp.where(x_ref[i] > 0, x_ref[i] * 2.0, x_ref[i])
+
+    call = chunk_pallas._pallas_call(kernel, n // block, x, {}, False, block)
+    monkeypatch.setattr(bootstrap, "_find_and_load", spy)
+    jax.jit(call).trace(x).lower(lowering_platforms=("cuda",))
+    monkeypatch.undo()
+    assert not [t for t in tried if t.endswith(".tt")]
+    assert sys.modules["jaxlib.mlir.dialects.tt"] is dialect
