@@ -124,16 +124,17 @@ def ops_agree(n: int = 1 << 20, seed: int = 0, block: int = 128, interpret: bool
             for ref, v in zip(out_refs, kernel_ops(x_ref[i], y_ref[i]), strict=True):
                 ref[i] = v
 
-        with lowering():
+        with lowering() as swapped:
             call = chunk_pallas._pallas_call(kernel, n // block, shapes, {}, interpret, block)
-            return [np.asarray(g) for g in call(x, y)]
+            return [np.asarray(g) for g in call(x, y)], bool(swapped)
 
     def differ(a, b):  # elements whose bits differ
         return a.view(np.uint32) != b.view(np.uint32)
 
-    got = in_kernel(contextlib.nullcontext)
-    precise = in_kernel(chunk_pallas.precise_sqrt_lowering)[0]
-    out = {"n": n, "device": jax.devices()[0].device_kind, "interpret": interpret}
+    got, _ = in_kernel(contextlib.nullcontext)
+    (precise, *_), swapped = in_kernel(chunk_pallas.precise_sqrt_lowering)
+    out = {"n": n, "device": jax.devices()[0].device_kind, "interpret": interpret,
+           "sqrt_precise_lowered": swapped and not interpret}  # fmt: skip
     for name, a, b in zip(("sqrt", "div", "floor_int"), got, want, strict=True):
         out[f"{name}_differ"] = int(differ(a, b).sum())
     out["sqrt_precise_differ"] = int(differ(precise, want[0]).sum())

@@ -91,14 +91,14 @@ def precise_sqrt_lowering():
     (Triton 3.9 on its own gives ``sqrt.approx.ftz.f32``). Not the library's default: the GPU
     bench (``benchmarks.kernel.ops_agree``) measures which of the two matches XLA's square root.
     It swaps one entry of Pallas' private table of Triton lowering rules, for the lowering done
-    inside; a JAX without that table or op keeps its own rule."""
+    inside, and yields True; a JAX without that table or op keeps its own rule (yields False)."""
     try:
         from jax._src.lib.triton import dialect as tt
         from jax._src.pallas.triton import lowering as triton_lowering
 
         rules, precise = triton_lowering.triton_lowering_rules, tt.precise_sqrt
     except (ImportError, AttributeError):
-        yield
+        yield False
         return
     default = rules[jax.lax.sqrt_p]
 
@@ -109,7 +109,7 @@ def precise_sqrt_lowering():
 
     rules[jax.lax.sqrt_p] = rule
     try:
-        yield
+        yield True
     finally:
         rules[jax.lax.sqrt_p] = default
 

@@ -104,7 +104,7 @@ def test_bench_json_shape(bench_json):
     assert (same["sets"], same["trials"], same["trials_total"]) == (2, 20, 1 * 2 * 5 * 20)
     assert same["trials_differ"] == 0 and same["tables_bit_equal"] == [True, True]
     ops = data["ops"]  # interpreted on a CPU: XLA's own operations on both sides
-    assert (ops["n"], ops["interpret"]) == (1024, True)
+    assert (ops["n"], ops["interpret"], ops["sqrt_precise_lowered"]) == (1024, True, False)
     assert ops["sqrt_differ"] == ops["div_differ"] == ops["floor_int_differ"] == 0
     assert ops["sqrt_precise_differ"] == 0
     assert ops["sigma2_sqrt_differ"] == ops["sigma2_sqrt_precise_differ"] == []

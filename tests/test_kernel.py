@@ -374,8 +374,10 @@ def test_precise_sqrt_lowering_swaps_libdevice_for_sqrt_rn_and_back(monkeypatch)
             o_ref[i] = jnp.sqrt(x_ref[i])
 
         call = chunk_pallas._pallas_call(kernel, n // block, x, {}, False, block)
-        with context():
+        with context() as swapped:
             jax.jit(call).trace(x).lower(lowering_platforms=("cuda",))
+        # the context says it swapped the rule (nullcontext yields None)
+        assert swapped is (True if context is chunk_pallas.precise_sqrt_lowering else None)
         return irs[-1]
 
     precise = lowered_ir(chunk_pallas.precise_sqrt_lowering)
