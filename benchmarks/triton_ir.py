@@ -24,6 +24,7 @@ machine, never GPU figures. Writes ``DIR/triton_ir.json``, the IR (``kernel.ttir
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
@@ -37,20 +38,11 @@ def kernel_ttir(sets: int, chunk: int, block: int, draws_layout: str) -> dict:
     """The paper-scale kernel's Triton IR (text) and its trace and lowering times."""
     import jax
     import jax.numpy as jnp
-    from jax._src.pallas.triton import lowering as triton_lowering
 
     from jaxattn import chunk_pallas
     from jaxattn import config as C
     from jaxattn import train as T
     from jaxattn.runs import build_capture
-
-    captured = []
-    lower_module = triton_lowering.lower_jaxpr_to_triton_module
-
-    def spy(*args, **kwargs):
-        result = lower_module(*args, **kwargs)
-        captured.append(result.module.operation.get_asm(enable_debug_info=False))
-        return result
 
     task, layers, tparams, lparams, names = build_capture(C.CaptureExperiment())
     runner = chunk_pallas.PallasChunk(
@@ -67,16 +59,34 @@ def kernel_ttir(sets: int, chunk: int, block: int, draws_layout: str) -> dict:
     )
     i32 = jax.ShapeDtypeStruct((), jnp.int32)
     drawn = jax.eval_shape(runner.draws_fn, keys, i32, lp, tparams)
-    triton_lowering.lower_jaxpr_to_triton_module = spy
-    try:
+    with captured_ttir() as captured:
         t0 = time.perf_counter()
         traced = jax.jit(runner.kernel_fn, donate_argnums=0).trace(tables, drawn, i32, lp, tparams)
         t1 = time.perf_counter()
         traced.lower(lowering_platforms=("cuda",))
         t2 = time.perf_counter()
+    return {"ttir": captured[-1], "trace_s": t1 - t0, "lower_s": t2 - t1}
+
+
+@contextlib.contextmanager
+def captured_ttir():
+    """A list that collects the Triton IR (text) of every kernel Pallas lowers inside, as Pallas
+    hands it to the GPU compiler."""
+    from jax._src.pallas.triton import lowering as triton_lowering
+
+    captured = []
+    lower_module = triton_lowering.lower_jaxpr_to_triton_module
+
+    def spy(*args, **kwargs):
+        result = lower_module(*args, **kwargs)
+        captured.append(result.module.operation.get_asm(enable_debug_info=False))
+        return result
+
+    triton_lowering.lower_jaxpr_to_triton_module = spy
+    try:
+        yield captured
     finally:
         triton_lowering.lower_jaxpr_to_triton_module = lower_module
-    return {"ttir": captured[-1], "trace_s": t1 - t0, "lower_s": t2 - t1}
 
 
 def op_counts(ir: str) -> dict:

@@ -349,22 +349,14 @@ def test_the_backend_thread_preloads_pallas_only_on_a_gpu():
     assert proc.stdout.split() == ["False", "True", "True"]
 
 
-def test_precise_sqrt_lowering_swaps_libdevice_for_sqrt_rn_and_back(monkeypatch):
+def test_precise_sqrt_lowering_swaps_libdevice_for_sqrt_rn_and_back():
     """Under chunk_pallas.precise_sqrt_lowering a float32 square root in a kernel lowered for
     CUDA is Triton's precise_sqrt (PTX sqrt.rn.f32), not libdevice's __nv_sqrtf; outside it
     Pallas' own rule is back. (The GPU bench measures which one equals XLA's square root.)"""
-    from jax._src.pallas.triton import lowering as triton_lowering
     from jax.experimental import pallas as pl
 
-    irs = []
-    lower_module = triton_lowering.lower_jaxpr_to_triton_module
+    from jaxattn.benchmarks.triton_ir import captured_ttir
 
-    def spy(*args, **kwargs):
-        result = lower_module(*args, **kwargs)
-        irs.append(result.module.operation.get_asm(enable_debug_info=False))
-        return result
-
-    monkeypatch.setattr(triton_lowering, "lower_jaxpr_to_triton_module", spy)
     n, block = 256, 128
     x = jax.ShapeDtypeStruct((n,), jnp.float32)
 
@@ -374,7 +366,7 @@ def test_precise_sqrt_lowering_swaps_libdevice_for_sqrt_rn_and_back(monkeypatch)
             o_ref[i] = jnp.sqrt(x_ref[i])
 
         call = chunk_pallas._pallas_call(kernel, n // block, x, {}, False, block)
-        with context() as swapped:
+        with captured_ttir() as irs, context() as swapped:
             jax.jit(call).trace(x).lower(lowering_platforms=("cuda",))
         # the context says it swapped the rule (nullcontext yields None)
         assert swapped is (True if context is chunk_pallas.precise_sqrt_lowering else None)
