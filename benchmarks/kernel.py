@@ -80,9 +80,12 @@ def same_numbers(sets: int, trials: int, chunk: int = 1000, seed: int = 0) -> di
     return out
 
 
-# The task parameters whose square root a capture step takes (sqrt(sigma2)): the paper's 0.15
-# and those of the depth grid (experiments/depth.py)
-SIGMA2_VALUES = (0.15, 0.0225, 0.01, 0.05, 0.1, 0.3)
+def sigma2_values() -> tuple[float, ...]:
+    """The task parameters whose square root a capture step takes (sqrt(sigma2)): the paper's
+    0.15 first, then the rest of the depth grid's (:data:`jaxattn.experiments.depth.SIGMA2`)."""
+    from jaxattn.experiments.depth import SIGMA2
+
+    return (0.15,) + tuple(v for v in SIGMA2 if v != 0.15)
 
 
 def _ops(x, y):
@@ -95,7 +98,7 @@ def _ops(x, y):
 def ops_agree(n: int = 1 << 20, seed: int = 0, block: int = 128, interpret: bool = False,
               kernel_ops=_ops) -> dict:  # fmt: skip
     """The fused kernel's float operations against XLA's, bit for bit, on this device: ``n``
-    random positive floats ``x`` (the sigma2 values of :data:`SIGMA2_VALUES` first) and
+    random positive floats ``x`` (the sigma2 values of :func:`sigma2_values` first) and
     divisors ``y`` in (1e-3, 1], ``kernel_ops(x, y)`` evaluated in a Pallas kernel lowered as the
     library's (one lane per element, ``block`` per GPU program) and ``_ops`` under ``jax.jit``.
     Counts the elements whose bits differ per operation and lists the sigma2 values whose square
@@ -110,10 +113,11 @@ def ops_agree(n: int = 1 << 20, seed: int = 0, block: int = 128, interpret: bool
 
     from jaxattn import chunk_pallas
 
+    sigma2 = sigma2_values()
     rng = np.random.default_rng(seed)
-    n = -(-max(n, len(SIGMA2_VALUES)) // block) * block
+    n = -(-max(n, len(sigma2)) // block) * block
     x = np.exp(rng.uniform(-12.0, 12.0, n)).astype(np.float32)
-    x[: len(SIGMA2_VALUES)] = np.asarray(SIGMA2_VALUES, np.float32)
+    x[: len(sigma2)] = np.asarray(sigma2, np.float32)
     y = rng.uniform(1e-3, 1.0, n).astype(np.float32)
     want = [np.asarray(w) for w in jax.jit(_ops)(x, y)]
     shapes = tuple(jax.ShapeDtypeStruct((n,), w.dtype) for w in want)
@@ -138,10 +142,10 @@ def ops_agree(n: int = 1 << 20, seed: int = 0, block: int = 128, interpret: bool
     for name, a, b in zip(("sqrt", "div", "floor_int"), got, want, strict=True):
         out[f"{name}_differ"] = int(differ(a, b).sum())
     out["sqrt_precise_differ"] = int(differ(precise, want[0]).sum())
-    k = len(SIGMA2_VALUES)
+    k = len(sigma2)
     for key, root in (("sigma2_sqrt_differ", got[0]), ("sigma2_sqrt_precise_differ", precise)):
         flags = differ(root[:k], want[0][:k])
-        out[key] = [v for v, f in zip(SIGMA2_VALUES, flags, strict=True) if f]
+        out[key] = [v for v, f in zip(sigma2, flags, strict=True) if f]
     return out
 
 

@@ -222,8 +222,8 @@ class PallasChunk:
 
     def draws_shapes(self, lparams: LearnerParams, tparams):
         """The shapes and dtypes of :meth:`draws_fn`'s output (``jax.ShapeDtypeStruct``s), from
-        one trial's draw of the task instead of a trace of the whole chunk's draws (about
-        0.015 s against 0.065 s at paper scale on the 2-core CPU): :func:`jaxattn.train.train`
+        one trial's draw of the task instead of a trace of the whole chunk's draws (0.018 s
+        against 0.061 s at paper scale on the 2-core CPU): :func:`jaxattn.train.train`
         traces the kernel with them first, and the draws program beside the kernel's compile.
         ``lparams`` and ``tparams`` may be arrays or shapes ([S, W, L] and [W] leaves)."""
         n_sets, n_sweep, n_learners = lparams.epsilon.shape

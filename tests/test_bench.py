@@ -333,5 +333,5 @@ def test_ops_agree_counts_differing_bits():
     got = ops_agree(1 << 12, interpret=True, kernel_ops=ulp_up_below)
     assert got["n"] == 4096 and got["div_differ"] == got["floor_int_differ"] == 0
     assert 0 < got["sqrt_differ"] < 4096  # x is log-uniform on (e^-12, e^12)
-    assert got["sigma2_sqrt_differ"] == got["sigma2_sqrt_precise_differ"] == [0.0225, 0.01]
+    assert got["sigma2_sqrt_differ"] == got["sigma2_sqrt_precise_differ"] == [0.01, 0.0225]
     assert got["sqrt_precise_differ"] == got["sqrt_differ"]  # interpreted: no Triton lowering
