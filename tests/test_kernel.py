@@ -406,7 +406,6 @@ def test_lowering_a_kernel_tries_no_missing_dialect_modules(monkeypatch):
     ``tt`` dialect, lowering a kernel for CUDA makes no failed imports of it (without the name,
     the paper-scale kernel made 1,584, about a third of its lowering on the 2-core CPU)."""
     import importlib._bootstrap as bootstrap
-    import sys
 
     from jax._src.lib.triton import dialect
     from jax.experimental import pallas as pl
