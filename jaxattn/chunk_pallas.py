@@ -203,8 +203,13 @@ class PallasChunk:
         for x in jax.tree.leaves(step_noise):
             if x.ndim != 4:
                 raise ValueError("run.backend = 'pallas': step noise leaves must be [max_steps]")
-        sw = n_sets * n_sweep
+        return self._laid(reset_noise, step_noise, uniforms, n_sets * n_sweep, n_sets * n_learners)
 
+    def _laid(self, reset_noise, step_noise, uniforms, sw: int, sl: int):
+        """The chunk's draws ([C, S, W, ...] and [C, S, L, T] leaves) laid out as the kernel
+        reads them (:meth:`draws_fn`): ``sw`` = S*W lanes of task noise, ``sl`` = S*L of
+        choice uniforms."""
+        n_trials = self.chunk
         if self.draws_layout == "lanes":
 
             def laid(x, lanes):  # [C, lanes(, T)] -> [lanes, C(* T)]
@@ -217,14 +222,15 @@ class PallasChunk:
         return (
             jax.tree.map(lambda x: laid(x, sw), reset_noise),
             jax.tree.map(lambda x: laid(x, sw), step_noise),
-            laid(uniforms, n_sets * n_learners),
+            laid(uniforms, sl),
         )
 
     def draws_shapes(self, lparams: LearnerParams, tparams):
         """The shapes and dtypes of :meth:`draws_fn`'s output (``jax.ShapeDtypeStruct``s), from
-        one trial's draw of the task instead of a trace of the whole chunk's draws (0.018 s
-        against 0.061 s at paper scale on the 2-core CPU): :func:`jaxattn.train.train`
-        traces the kernel with them first, and the draws program beside the kernel's compile.
+        one trial's draw of the task, laid out by the same code as the chunk's draws, instead
+        of a trace of the whole chunk's draws (0.02 s against 0.06 s at paper scale on the
+        2-core CPU): :func:`jaxattn.train.train` traces the kernel with them first, and the
+        draws program beside the kernel's compile.
         ``lparams`` and ``tparams`` may be arrays or shapes ([S, W, L] and [W] leaves)."""
         n_sets, n_sweep, n_learners = lparams.epsilon.shape
         one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), tparams)
@@ -232,16 +238,15 @@ class PallasChunk:
         reset, step = jax.eval_shape(self.task.draw_trial, key, one)
         uniforms = jax.eval_shape(lambda k: choice_uniforms(self.task, k, 0, 0), key)
 
-        def laid(x, lanes):  # one trial's leaf -> the chunk's 2-D leaf, as draws_fn lays it
-            steps = self.chunk * math.prod(x.shape)
-            shape = (lanes, steps) if self.draws_layout == "lanes" else (steps, lanes)
-            return jax.ShapeDtypeStruct(shape, x.dtype)
+        def chunk_of(x, lanes):  # one trial's leaf -> the chunk's, [C, lanes, ...]
+            return jax.ShapeDtypeStruct((self.chunk, lanes) + x.shape, x.dtype)
 
-        sw = n_sets * n_sweep
-        return (
-            jax.tree.map(lambda x: laid(x, sw), reset),
-            jax.tree.map(lambda x: laid(x, sw), step),
-            laid(uniforms, n_sets * n_learners),
+        sw, sl = n_sets * n_sweep, n_sets * n_learners
+        return jax.eval_shape(
+            functools.partial(self._laid, sw=sw, sl=sl),
+            jax.tree.map(lambda x: chunk_of(x, sw), reset),
+            jax.tree.map(lambda x: chunk_of(x, sw), step),
+            chunk_of(uniforms, sl),
         )
 
     def kernel_fn(self, tables, drawn, n_valid, lparams: LearnerParams, tparams):
