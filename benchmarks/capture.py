@@ -38,6 +38,19 @@ from jaxattn.train import chunk_runner, lowering, sharded_chunk_fn
 
 LEARNERS = ("sarsa1", "sarsa2", "proposed")
 ROOT = Path(jaxattn.__file__).resolve().parents[1]  # holds jaxattn: a checkout or site-packages
+# What a bench JSON keeps of a caught error: a Triton or XLA message names its cause past its
+# first few hundred characters, and a GPU call is rare, so every section keeps the same length.
+ERROR_CHARS = 2000
+
+
+def error_text(err: BaseException) -> str:
+    """A caught exception as ``Type: message``, its first :data:`ERROR_CHARS` characters."""
+    return f"{type(err).__name__}: {err}"[:ERROR_CHARS]
+
+
+def stderr_tail(stderr: str) -> str:
+    """A failed subprocess's stderr: its last :data:`ERROR_CHARS` characters (where it ends)."""
+    return stderr.strip()[-ERROR_CHARS:]
 
 
 @dataclass(frozen=True)
@@ -302,7 +315,7 @@ def whole_command(sets: int = 100, trials: int = 20_000, timeout_s: float = 900)
             return {"sets": sets, "trials": trials, "error": f"timed out after {timeout_s} s"}
         wall = time.perf_counter() - t0
         if out.returncode != 0:
-            return {"sets": sets, "trials": trials, "error": out.stderr.strip()[-2000:]}
+            return {"sets": sets, "trials": trials, "error": stderr_tail(out.stderr)}
         timing = json.loads(Path(f"{tmp}/capture/metrics.json").read_text())["timing"]
     modules = "jaxattn.cli, jaxattn.experiments.capture, jaxattn.experiments.qtables, jaxattn.plots"
     imp = [sys.executable, "-c", f"import jax; jax.devices(); import {modules}"]
@@ -386,7 +399,7 @@ def fig3_paper_scale(
         return {"sets": sets, "trials": trials, "error": f"timed out after {timeout_s} s"}
     process_s = time.perf_counter() - t0
     if out.returncode != 0:
-        return {"sets": sets, "trials": trials, "error": out.stderr.strip()[-2000:]}
+        return {"sets": sets, "trials": trials, "error": stderr_tail(out.stderr)}
     result = json.loads(out.stdout.strip().splitlines()[-1])
     result["process_wall_s"] = process_s  # interpreter start and jax import included
     return result

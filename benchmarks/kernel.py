@@ -38,7 +38,7 @@ from jaxattn.draws import chunk_draws, set_keys
 from jaxattn.runs import build_capture, train_capture
 from jaxattn.train import FAST_CPU_COMPILE
 
-from .capture import build, throughput
+from .capture import build, error_text, throughput
 
 
 def same_numbers(sets: int, trials: int, chunk: int = 1000, seed: int = 0) -> dict:
@@ -190,7 +190,7 @@ def compile_split(sets: int, chunk: int) -> dict:
                           compiler_options=options)  # fmt: skip
                 row[backend] = {"lower_s": b.lower_s, "compile_s": b.compile_s - b.lower_s}
             except Exception as err:  # a lowering error is a result
-                row[backend] = {"error": f"{type(err).__name__}: {err}"[:600]}
+                row[backend] = {"error": error_text(err)}
         out[label] = row
     return out
 
@@ -256,7 +256,7 @@ def main(argv=None) -> dict:
                     row["compiler_options"] = options
             except Exception as err:  # an OOM or a lowering error is a result
                 row = {"runs": runs, "block": block, "kernel": kernel,
-                       "error": f"{type(err).__name__}: {err}"[:600]}  # fmt: skip
+                       "error": error_text(err)}  # fmt: skip
                 if options:
                     row["compiler_options"] = options
             log("scaling", row)
@@ -265,7 +265,7 @@ def main(argv=None) -> dict:
             row = throughput(runs, dev[:1], target_steps=min(args.target_steps, 3e7),
                              repeats=args.repeats, max_chunk=1000, backend="xla")  # fmt: skip
         except Exception as err:
-            row = {"runs": runs, "backend": "xla", "error": f"{type(err).__name__}: {err}"[:600]}
+            row = {"runs": runs, "backend": "xla", "error": error_text(err)}
         log("scaling", row)
     if len(args.fig3) == 2:
         for backend in ("pallas", "xla"):

@@ -229,7 +229,7 @@ def _scaling(jax, bc, runs, devices, s, log, backend="xla") -> list[dict]:
             row = {
                 "runs": r,
                 "backend": backend,
-                "error": f"{type(err).__name__}: {str(err)[:500]}",
+                "error": bc.error_text(err),
             }
         out.append(row)
         log(_scaling_line(row))
@@ -273,7 +273,7 @@ def _arena(worlds, quick: bool, timeout: float) -> dict:
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout:.0f} s (worlds {list(worlds)})"}
     if p.returncode != 0:
-        return {"error": p.stderr.strip()[-1500:]}
+        return {"error": p.stderr.strip()[-2000:]}  # capture.ERROR_CHARS, without importing jax
     return {
         "worlds": json.loads(p.stdout.strip().splitlines()[-1]),
         "wall_s": time.perf_counter() - t0,
@@ -581,8 +581,8 @@ def main(argv: list[str]) -> int:
                 result[key] = r = compute()
                 log(f"  {summary(r)}")
             except Exception as err:
-                result[key] = {"error": f"{type(err).__name__}: {str(err)[:1500]}"}
-                log(f"  {result[key]['error'][:600]}")
+                result[key] = {"error": bc.error_text(err)}
+                log(f"  {result[key]['error']}")
 
         sets, trials = s["same"]
         log(f"same numbers: xla and pallas, {sets} sets x {trials} trials, one seed")
@@ -647,7 +647,7 @@ def main(argv: list[str]) -> int:
             with tempfile.TemporaryDirectory() as trace:
                 result["profile"] = bc.profile(runs, chunk, devices[:1], trace)
         except Exception as err:
-            result["profile"] = {"error": f"{type(err).__name__}: {str(err)[:500]}"}
+            result["profile"] = {"error": bc.error_text(err)}
 
     result["load_after"] = _load()
     result["goals"] = _goals(result, gpu)

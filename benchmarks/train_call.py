@@ -423,7 +423,7 @@ def main(argv=None) -> list[dict]:
         try:
             row = json.loads(proc.stdout.strip().splitlines()[-1])
         except (IndexError, json.JSONDecodeError):
-            row = {"variant": v, "error": proc.stderr[-600:]}
+            row = {"variant": v, "error": proc.stderr.strip()[-2000:]}  # capture.ERROR_CHARS
         row["process_wall_s"] = wall
         rows.append(row)
         print(_table([row]), flush=True)

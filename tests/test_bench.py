@@ -335,3 +335,16 @@ def test_ops_agree_counts_differing_bits():
     assert 0 < got["sqrt_differ"] < 4096  # x is log-uniform on (e^-12, e^12)
     assert got["sigma2_sqrt_differ"] == got["sigma2_sqrt_precise_differ"] == [0.01, 0.0225]
     assert got["sqrt_precise_differ"] == got["sqrt_differ"]  # interpreted: no Triton lowering
+
+
+def test_a_caught_error_keeps_its_head_and_a_stderr_its_tail():
+    from jaxattn.benchmarks.capture import ERROR_CHARS, error_text, stderr_tail
+
+    msg = "cause " + "x" * (3 * ERROR_CHARS)
+    text = error_text(RuntimeError(msg))
+    assert len(text) == ERROR_CHARS
+    assert text.startswith("RuntimeError: cause xx")
+    tail = stderr_tail("Traceback\n" + "y" * (3 * ERROR_CHARS) + "\nValueError: the end\n\n")
+    assert len(tail) == ERROR_CHARS
+    assert tail.endswith("ValueError: the end")
+    assert error_text(ValueError("short")) == "ValueError: short"
