@@ -1,1 +1,16 @@
 """The throughput suite (``jaxattn bench``) and its NumPy / pure-Python baselines."""
+
+# What a bench JSON keeps of a caught error: a Triton or XLA message names its cause past its
+# first few hundred characters, and a GPU call is rare, so every section keeps the same length.
+# Here, without jax, for the scripts that start jax only in their subprocesses.
+ERROR_CHARS = 2000
+
+
+def error_text(err: BaseException) -> str:
+    """A caught exception as ``Type: message``, its first :data:`ERROR_CHARS` characters."""
+    return f"{type(err).__name__}: {err}"[:ERROR_CHARS]
+
+
+def stderr_tail(stderr: str) -> str:
+    """A failed subprocess's stderr: its last :data:`ERROR_CHARS` characters (where it ends)."""
+    return stderr.strip()[-ERROR_CHARS:]

@@ -36,21 +36,10 @@ from jaxattn.runs import build_capture, capture_task, train_capture
 from jaxattn.tasks.capture import CaptureTask
 from jaxattn.train import chunk_runner, lowering, sharded_chunk_fn
 
+from . import stderr_tail
+
 LEARNERS = ("sarsa1", "sarsa2", "proposed")
 ROOT = Path(jaxattn.__file__).resolve().parents[1]  # holds jaxattn: a checkout or site-packages
-# What a bench JSON keeps of a caught error: a Triton or XLA message names its cause past its
-# first few hundred characters, and a GPU call is rare, so every section keeps the same length.
-ERROR_CHARS = 2000
-
-
-def error_text(err: BaseException) -> str:
-    """A caught exception as ``Type: message``, its first :data:`ERROR_CHARS` characters."""
-    return f"{type(err).__name__}: {err}"[:ERROR_CHARS]
-
-
-def stderr_tail(stderr: str) -> str:
-    """A failed subprocess's stderr: its last :data:`ERROR_CHARS` characters (where it ends)."""
-    return stderr.strip()[-ERROR_CHARS:]
 
 
 @dataclass(frozen=True)

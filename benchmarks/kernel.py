@@ -38,7 +38,8 @@ from jaxattn.draws import chunk_draws, set_keys
 from jaxattn.runs import build_capture, train_capture
 from jaxattn.train import FAST_CPU_COMPILE
 
-from .capture import build, error_text, throughput
+from . import error_text
+from .capture import build, throughput
 
 
 def same_numbers(sets: int, trials: int, chunk: int = 1000, seed: int = 0) -> dict:

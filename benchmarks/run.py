@@ -39,6 +39,8 @@ from pathlib import Path
 
 import jaxattn
 
+from . import error_text, stderr_tail
+
 ROOT = Path(jaxattn.__file__).resolve().parents[1]  # holds jaxattn: a checkout or site-packages
 SCHEMA = 1
 CPU_RUNS = (1, 30, 300, 3_000, 30_000)
@@ -229,7 +231,7 @@ def _scaling(jax, bc, runs, devices, s, log, backend="xla") -> list[dict]:
             row = {
                 "runs": r,
                 "backend": backend,
-                "error": bc.error_text(err),
+                "error": error_text(err),
             }
         out.append(row)
         log(_scaling_line(row))
@@ -273,7 +275,7 @@ def _arena(worlds, quick: bool, timeout: float) -> dict:
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout:.0f} s (worlds {list(worlds)})"}
     if p.returncode != 0:
-        return {"error": p.stderr.strip()[-2000:]}  # capture.ERROR_CHARS, without importing jax
+        return {"error": stderr_tail(p.stderr)}
     return {
         "worlds": json.loads(p.stdout.strip().splitlines()[-1]),
         "wall_s": time.perf_counter() - t0,
@@ -581,7 +583,7 @@ def main(argv: list[str]) -> int:
                 result[key] = r = compute()
                 log(f"  {summary(r)}")
             except Exception as err:
-                result[key] = {"error": bc.error_text(err)}
+                result[key] = {"error": error_text(err)}
                 log(f"  {result[key]['error']}")
 
         sets, trials = s["same"]
@@ -647,7 +649,7 @@ def main(argv: list[str]) -> int:
             with tempfile.TemporaryDirectory() as trace:
                 result["profile"] = bc.profile(runs, chunk, devices[:1], trace)
         except Exception as err:
-            result["profile"] = {"error": bc.error_text(err)}
+            result["profile"] = {"error": error_text(err)}
 
     result["load_after"] = _load()
     result["goals"] = _goals(result, gpu)

@@ -60,6 +60,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from . import stderr_tail
+
 VARIANTS = ("call", "call_one_program", "call_block_4", "call_lanes", "call_lanes_block_4",
             "call_O1", "call_block_4_O1", "call_profile", "call_xla_rng", "first_compile",
             "start_serial", "start_overlap", "draws", "draws_rng_kernel", "chunk",
@@ -423,7 +425,7 @@ def main(argv=None) -> list[dict]:
         try:
             row = json.loads(proc.stdout.strip().splitlines()[-1])
         except (IndexError, json.JSONDecodeError):
-            row = {"variant": v, "error": proc.stderr.strip()[-2000:]}  # capture.ERROR_CHARS
+            row = {"variant": v, "error": stderr_tail(proc.stderr)}
         row["process_wall_s"] = wall
         rows.append(row)
         print(_table([row]), flush=True)

@@ -338,7 +338,7 @@ def test_ops_agree_counts_differing_bits():
 
 
 def test_a_caught_error_keeps_its_head_and_a_stderr_its_tail():
-    from jaxattn.benchmarks.capture import ERROR_CHARS, error_text, stderr_tail
+    from jaxattn.benchmarks import ERROR_CHARS, error_text, stderr_tail
 
     msg = "cause " + "x" * (3 * ERROR_CHARS)
     text = error_text(RuntimeError(msg))
