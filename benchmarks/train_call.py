@@ -60,7 +60,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from . import stderr_tail
+from . import error_text, stderr_tail
 
 VARIANTS = ("call", "call_one_program", "call_block_4", "call_lanes", "call_lanes_block_4",
             "call_O1", "call_block_4_O1", "call_profile", "call_xla_rng", "first_compile",
@@ -298,7 +298,7 @@ def chunk_compile(sets: int, chunk: int, variant: str) -> dict:
                 rows[key] = {"lower_s": b.lower_s, "compile_s": b.compile_s - b.lower_s,
                              "run_ms": run_ms}  # fmt: skip
             except Exception as err:  # an unknown option or a lowering error is a result
-                rows[key] = {"error": f"{type(err).__name__}: {err}"[:400]}
+                rows[key] = {"error": error_text(err)}
     return rows
 
 
