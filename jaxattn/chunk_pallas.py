@@ -54,20 +54,7 @@ from jaxattn.chunk_xla import Pending
 from jaxattn.draws import choice_uniforms, chunk_draws
 from jaxattn.learners import Layers, LearnerParams
 from jaxattn.mesh import prefix_cells
-
-BLOCK = 128  # runs per GPU program, one lane each (4 warps)
-# How the draws lie in memory (PallasChunk.draws_layout): "steps", each step's draws of all lanes
-# side by side ([trials * steps, lanes]), or "lanes", each lane's draws of the chunk side by side
-# ([lanes, trials * steps]); see PallasChunk.
-DRAWS_LAYOUT = "steps"
-DRAWS_LAYOUTS = ("steps", "lanes")
-RNG_KERNEL_LOWERING = True  # see the module docstring; benchmarks turn it off to compare
-# Threefry's GPU kernel reads the counters it is handed from memory, where XLA's own ops
-# compute them in place: on one H100 it added about 1.5 ns per run and trial to a chunk's run
-# time (a paper-scale chunk of 500 runs x 1,000 trials: 27.8 -> 28.5 ms) and saved 0.8 s of
-# compile (1.46 -> 0.64 s). So it pays for a run of up to 0.8 s / 1.5 ns, about 5 x 10^8 runs
-# x trials (paper scale: 10^7); a longer run keeps XLA's ops (BENCHMARKS.md, fifth session).
-RNG_KERNEL_MAX_RUN_TRIALS = 500_000_000
+from jaxattn.options import DEFAULT, CompileOptions
 
 
 def rng_kernel_lowering(on: bool = True):
@@ -142,22 +129,20 @@ class PallasChunk:
     chunk: int
     record_returns: bool = False
     interpret: bool = False
-    block: int = BLOCK
-    prefetch: bool = True  # load the draws a step ahead (see _kernel); off for benchmarks
-    # "steps": a step's draws of neighbouring lanes are neighbours in memory (one load of a warp
-    # reads one cache line); "lanes": a lane's draws of neighbouring steps are (one sector read
-    # from memory serves a lane's next 8 steps from the cache). See DRAWS_LAYOUT.
-    draws_layout: str = DRAWS_LAYOUT
+    options: CompileOptions = DEFAULT  # block, draws_layout, prefetch, threefry lowering
 
     def __post_init__(self):
         why = unsupported(self.task)
         if why is not None:
             raise ValueError(f"run.backend = 'pallas': task {type(self.task).__name__}: {why}")
-        if self.draws_layout not in DRAWS_LAYOUTS:
-            raise ValueError(
-                f"PallasChunk.draws_layout = {self.draws_layout!r}: must be one of "
-                f"{', '.join(DRAWS_LAYOUTS)}"
-            )
+
+    @property
+    def block(self) -> int:
+        return self.options.block
+
+    @property
+    def draws_layout(self) -> str:
+        return self.options.draws_layout
 
     @property
     def draws_axis(self) -> int:
@@ -171,10 +156,9 @@ class PallasChunk:
     def lowering(self, runs: int | None = None, trials: int | None = None):
         """The context to lower :meth:`chunk_fn` in (``jax.jit(...).lower``) for a run of
         ``runs`` (per device) x ``trials`` (None: unknown, taken as short): threefry's GPU kernel
-        lowering up to :data:`RNG_KERNEL_MAX_RUN_TRIALS` runs x trials, unless
-        :data:`RNG_KERNEL_LOWERING` is off; XLA's own ops above."""
-        short = runs is None or trials is None or runs * trials <= RNG_KERNEL_MAX_RUN_TRIALS
-        return rng_kernel_lowering(RNG_KERNEL_LOWERING and short)
+        lowering where :meth:`~jaxattn.options.CompileOptions.threefry_kernel_for` says so, XLA's
+        own ops elsewhere."""
+        return rng_kernel_lowering(self.options.threefry_kernel_for(runs, trials))
 
     def chunk_fn(self, tables, set_keys, trial0, n_valid, lparams: LearnerParams, tparams):
         """Advance all runs by ``chunk`` trials; see :meth:`XlaChunk.chunk_fn`: the draws
@@ -311,7 +295,7 @@ class PallasChunk:
                 n_reset=len(r_in),
                 n_step=len(z_in),
                 record_returns=self.record_returns,
-                prefetch=self.prefetch,
+                prefetch=self.options.prefetch,
                 lanes_major=self.draws_layout == "lanes",
             ),
         )

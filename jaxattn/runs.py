@@ -15,8 +15,9 @@ import numpy as np
 
 from jaxattn import config as C
 from jaxattn import learners as L
+from jaxattn.options import FAST_CPU_COMPILE, CompileOptions
 from jaxattn.tasks.capture import CaptureParams, CaptureTask
-from jaxattn.train import FAST_CPU_COMPILE, TrainResult, train
+from jaxattn.train import TrainResult, train
 
 
 def capture_task(tc: C.CaptureConfig, n_layers: int = 2) -> CaptureTask:
@@ -117,7 +118,7 @@ def train_configs(
     kwargs.setdefault("chunk", cfg.run.chunk)
     kwargs.setdefault("backend", cfg.run.backend)
     kwargs.setdefault("snapshot_trials", cfg.checkpoint.trials)
-    kwargs.setdefault("cpu_compiler_options", FAST_CPU_COMPILE)
+    kwargs.setdefault("options", CompileOptions(cpu_compiler_options=FAST_CPU_COMPILE))
     return train(
         task,
         layers,

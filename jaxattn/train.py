@@ -41,12 +41,7 @@ from jaxattn.chunk_xla import XlaChunk
 from jaxattn.config import BACKENDS
 from jaxattn.draws import set_keys
 from jaxattn.learners import Layers, LearnerParams, stack_learners  # noqa: F401 (re-export)
-
-# XLA's CPU backend at LLVM -O1 instead of its default -O2. For the capture task's chunk it
-# compiles in about two thirds of the time and runs as fast (BENCHMARKS.md); the guiding task's
-# heavier step ran up to 10 % slower, so it keeps the default. Without fast-math, LLVM's
-# optimisation level changes no floating-point result: the golden checksum test pins that.
-FAST_CPU_COMPILE = {"xla_backend_optimization_level": 1}
+from jaxattn.options import DEFAULT, FAST_CPU_COMPILE, CompileOptions  # noqa: F401 (re-export)
 
 
 class NonFiniteError(FloatingPointError):
@@ -91,11 +86,6 @@ class TrainResult:
 
 
 P = jax.sharding.PartitionSpec
-# The fused chunk as two programs, its draws and its kernel (PallasChunk.draws_fn, kernel_fn),
-# compiled on two threads at once: the chunk's compile then takes about the longer of the two
-# instead of their sum (XLA's compile releases the interpreter; BENCHMARKS.md). Benchmarks turn
-# it off to compare with the chunk as one program.
-TWO_PROGRAMS = True
 
 
 def _mesh(devices: Sequence[Any]):
@@ -141,13 +131,6 @@ def sharded_programs(trainer, devices: Sequence[Any]):
     return draws, kernel, _sharding(devices, drawn)
 
 
-# The fused chunk's draws of a run's first chunks are dispatched as soon as their program is
-# compiled, while the kernel still compiles (the device is idle then), up to this many bytes of
-# draws on each device: the whole paper-scale run's draws (20 chunks of about 40 MB) then take no
-# time between its kernels. Chunks past that budget are drawn a chunk ahead (_TwoPrograms).
-DRAWS_AHEAD_BYTES = 1 << 30
-
-
 class _TwoPrograms:
     """A chunk run as the two compiled programs of :func:`sharded_programs`.
 
@@ -183,7 +166,8 @@ class _TwoPrograms:
 
 
 def chunk_runner(task, layers: Layers, chunk: int, backend: str = "auto", *,
-                 record_returns: bool = False, platform: str | None = None):  # fmt: skip
+                 record_returns: bool = False, platform: str | None = None,
+                 options: CompileOptions = DEFAULT):  # fmt: skip
     """The object that runs a chunk (``XlaChunk`` or ``PallasChunk``) for ``backend``.
 
     ``auto`` takes the fused kernel on a GPU when the task supports it
@@ -204,8 +188,7 @@ def chunk_runner(task, layers: Layers, chunk: int, backend: str = "auto", *,
         chunk=chunk,
         record_returns=record_returns,
         interpret=platform != "gpu",
-        block=chunk_pallas.BLOCK,  # read now: a benchmark may set them
-        draws_layout=chunk_pallas.DRAWS_LAYOUT,
+        options=options,
     )
 
 
@@ -244,7 +227,7 @@ def train(
     devices: Sequence[Any] | None = None,
     backend: str = "auto",
     record_returns: bool = False,
-    cpu_compiler_options: dict | None = None,
+    options: CompileOptions = DEFAULT,
     on_compile: Callable[[], None] | None = None,
 ) -> TrainResult:
     """Train every set x learner x sweep value for ``trials`` trials with one compiled function.
@@ -268,8 +251,8 @@ def train(
       backend: how a chunk runs: ``auto`` (the fused kernel on a GPU when the task supports
         it, else XLA), ``xla`` or ``pallas`` (see :func:`chunk_runner`).
       record_returns: also return each trial's return (``TrainResult.returns``).
-      cpu_compiler_options: XLA options for compiling the chunk on a CPU (``compiler_options``
-        of ``jax.stages.Lowered.compile``), e.g. :data:`FAST_CPU_COMPILE`; ignored elsewhere.
+      options: kernel and compile choices (:class:`jaxattn.options.CompileOptions`); none of
+        them changes a number.
       on_compile: called once the chunk is traced and lowered, just before XLA compiles it
         (the fused chunk's second program: its first compiles on a thread meanwhile). XLA's
         compile releases the interpreter, so work a caller starts on a thread here (its own
@@ -286,7 +269,13 @@ def train(
     # multi-process mesh keeps every device (padding sets), so that every process takes part.
     devices = list(devices) if devices is not None else jax.devices()
     trainer = chunk_runner(
-        task, layers, chunk, backend, record_returns=record_returns, platform=devices[0].platform
+        task,
+        layers,
+        chunk,
+        backend,
+        record_returns=record_returns,
+        platform=devices[0].platform,
+        options=options,
     )
     n_refs = len(trainer.reference_names)
     n_runs = n_learners + n_refs
@@ -319,7 +308,7 @@ def train(
     )
     run_names = tuple(learner_names) + trainer.reference_names
     shard = _sharding(devices)
-    two = TWO_PROGRAMS and hasattr(trainer, "kernel_fn")
+    two = options.two_programs and hasattr(trainer, "kernel_fn")
     # Host arrays go to the device(s) by slices, each process building its own shards.
     put = lambda x, s=shard: jax.make_array_from_callback(x.shape, s, lambda i: x[i])  # noqa: E731
     # The set keys and, for a fresh run, the zero tables, made on the device(s) by one small
@@ -352,7 +341,7 @@ def train(
         t0 = time.perf_counter()
         key_spec = spec((padded,), jax.eval_shape(lambda: set_keys(seed, [0])).dtype)
         table_specs = given or tuple(spec((rows, w), jnp.float32) for w in widths)
-        options = cpu_compiler_options if devices[0].platform == "cpu" else None
+        compile_options = options.compiler_options(devices[0].platform)
         per_device = padded // n_dev * n_sweep * n_runs
         with lowering(trainer, per_device, trials - start_trial):
             if two:
@@ -369,7 +358,7 @@ def train(
                 kernel = jax.jit(kernel_fn, donate_argnums=0).lower(
                     table_specs, drawn, np.int32(0), lp, tparams
                 )
-                kernel_compiled = pool.submit(kernel.compile, compiler_options=options)
+                kernel_compiled = pool.submit(kernel.compile, compiler_options=compile_options)
                 lowered = draws.lower(*draw_args)
             else:
                 fn, _ = sharded_chunk_fn(trainer, devices)
@@ -377,13 +366,13 @@ def train(
                 lowered = jax.jit(fn, donate_argnums=0).lower(table_specs, key_spec, *args)
         if on_compile is not None:
             on_compile()
-        run_chunk = lowered.compile(compiler_options=options)
+        run_chunk = lowered.compile(compiler_options=compile_options)
         keys, *zeros = made.result()
         if two:
             # the first chunks' draws, computed on the device while the kernel compiles
             run_chunk = _TwoPrograms(run_chunk, None)
             per_chunk = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(drawn))
-            n_ahead = DRAWS_AHEAD_BYTES * n_dev // max(1, per_chunk)
+            n_ahead = options.draws_ahead_bytes * n_dev // max(1, per_chunk)
             run_chunk.dispatch(keys, [t for t, _ in schedule[:n_ahead]], lp, tparams)
             run_chunk.kernel = kernel_compiled.result()
         compile_s = time.perf_counter() - t0

@@ -24,6 +24,7 @@ from jaxattn import learners as L
 from jaxattn import train as T
 from jaxattn.cli import main
 from jaxattn.mesh import Mesh
+from jaxattn.options import DRAWS_LAYOUTS, CompileOptions
 from jaxattn.runs import build_capture, train_capture
 
 
@@ -74,12 +75,10 @@ def test_kernel_equals_xla_on_a_coarse_mesh(monkeypatch):
     cfg = _cfg(2, 40, 40, dx_cells=3, dy_cells=5, ydot_cells=2)
     a, b = _both(cfg)
     _assert_same(a, b)
-    monkeypatch.setattr(T, "TWO_PROGRAMS", False)
-    _assert_same(a, train_capture(C.set_field(cfg, "run.backend", "pallas")))
+    pallas = C.set_field(cfg, "run.backend", "pallas")
+    _assert_same(a, train_capture(pallas, options=CompileOptions(two_programs=False)))
     # the draws laid out lane by lane (each lane's steps side by side) give the same numbers
-    monkeypatch.setattr(T, "TWO_PROGRAMS", True)
-    monkeypatch.setattr(chunk_pallas, "DRAWS_LAYOUT", "lanes")
-    _assert_same(a, train_capture(C.set_field(cfg, "run.backend", "pallas")))
+    _assert_same(a, train_capture(pallas, options=CompileOptions(draws_layout="lanes")))
     # in chunks of 15 trials, all the chunks' draws dispatched while the kernel compiles, or
     # (no bytes for that) each chunk's a chunk ahead: the same again
     sent, dispatch = [], T._TwoPrograms.dispatch
@@ -93,8 +92,7 @@ def test_kernel_equals_xla_on_a_coarse_mesh(monkeypatch):
     _assert_same(a, train_capture(by_15))
     assert sent == [[0, 15, 30], [], []]  # all at once, while the kernel compiled
     sent.clear()
-    monkeypatch.setattr(T, "DRAWS_AHEAD_BYTES", 0)
-    _assert_same(a, train_capture(by_15))
+    _assert_same(a, train_capture(by_15, options=CompileOptions(draws_ahead_bytes=0)))
     assert sent == [[], [15], [30]]  # none at once, then each the chunk before
 
 
@@ -212,7 +210,8 @@ def test_kernel_draws_lower_to_the_threefry_kernel_for_cuda():
         return chunk_pallas.rng_kernel_lowering(False)
 
     def long_run(runner):  # past the runs x trials where the kernel's run time costs more
-        return T.lowering(runner, 300, chunk_pallas.RNG_KERNEL_MAX_RUN_TRIALS // 300 + 1)
+        limit = runner.options.threefry_kernel_max_run_trials
+        return T.lowering(runner, 300, limit // 300 + 1)
 
     kernel, _, _ = _export_for_cuda(300, T.lowering)
     paper, _, _ = _export_for_cuda(300, lambda runner: T.lowering(runner, 300, 20_000))
@@ -246,14 +245,14 @@ def test_cli_pallas_backend_writes_the_same_metrics(tmp_path):
 
 SHARDED = """
 import hashlib, json
-from jaxattn import chunk_pallas, config as C
+from jaxattn import config as C
+from jaxattn.options import CompileOptions
 from jaxattn.runs import train_capture
 cfg = C.CaptureExperiment(run=C.RunConfig(sets=4, trials=30, chunk=20, backend="{backend}"),
                           checkpoint=C.CheckpointConfig(trials=(30,)))
 hashes = {{}}
 for layout in {layouts}:
-    chunk_pallas.DRAWS_LAYOUT = layout
-    r = train_capture(cfg)
+    r = train_capture(cfg, options=CompileOptions(draws_layout=layout))
     hashes[layout] = hashlib.sha256(
         r.success.tobytes() + b"".join(t.tobytes() for t in r.tables)).hexdigest()
 print(json.dumps({{"device": r.device, "ran": r.chunk_backend, "hash": hashes}}))
@@ -267,7 +266,7 @@ def test_kernel_on_sets_sharded_over_two_devices_equals_xla_on_one():
     the XLA path's numbers on one device, bit for bit."""
     out = {}
     for backend, devices, layouts in (("xla", 1, ("steps",)),
-                                      ("pallas", 2, chunk_pallas.DRAWS_LAYOUTS)):  # fmt: skip
+                                      ("pallas", 2, DRAWS_LAYOUTS)):  # fmt: skip
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
         code = SHARDED.format(backend=backend, layouts=layouts)
         proc = subprocess.run([sys.executable, "-c", code], env=env,
@@ -306,7 +305,7 @@ def test_triton_ir_tool_counts_the_kernel_and_its_step_loop():
 
     counts = {
         layout: triton_ir.op_counts(triton_ir.kernel_ttir(2, 4, 128, layout)["ttir"])
-        for layout in chunk_pallas.DRAWS_LAYOUTS
+        for layout in DRAWS_LAYOUTS
     }
     assert counts["steps"]["loops"] == 2 and counts["steps"]["ops"] > 100
     assert counts["steps"]["loads"] == counts["lanes"]["loads"] > 8
@@ -378,14 +377,16 @@ def test_precise_sqrt_lowering_swaps_libdevice_for_sqrt_rn_and_back():
     assert "__nv_sqrtf" in default and "tt.precise_sqrt" not in default
 
 
-@pytest.mark.parametrize("layout", chunk_pallas.DRAWS_LAYOUTS)
+@pytest.mark.parametrize("layout", DRAWS_LAYOUTS)
 def test_draws_shapes_are_the_draws_programs_shapes(layout):
     """PallasChunk.draws_shapes, from one trial's draw of the task (what the kernel is traced
     with), equals the shapes and dtypes of draws_fn's output: capture alone and with a sweep of
     two sigma2, and the episodic chain task (another task's noise), in both layouts."""
 
     def check(task, layers, tparams, lparams):
-        runner = chunk_pallas.PallasChunk(task=task, layers=layers, chunk=7, draws_layout=layout)
+        runner = chunk_pallas.PallasChunk(
+            task=task, layers=layers, chunk=7, options=CompileOptions(draws_layout=layout)
+        )
         keys = jax.eval_shape(lambda: T.set_keys(0, range(lparams.epsilon.shape[0])))
         want = jax.eval_shape(runner.draws_fn, keys, jnp.int32(0), lparams, tparams)
         assert runner.draws_shapes(lparams, tparams) == want
