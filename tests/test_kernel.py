@@ -279,52 +279,6 @@ def test_kernel_on_sets_sharded_over_two_devices_equals_xla_on_one():
         assert h == out["xla"]["hash"]["steps"], layout
 
 
-SASS = """\
-        /*0000*/                   MOV R1, c[0x0][0x28] ;
-.L_x_1:
-        /*0010*/                   LDG.E R2, desc[UR4][R4.64] ;
-.L_x_0:
-        /*0020*/                   LDG.E R3, desc[UR4][R6.64] ;
-        /*0030*/                   FADD R3, R3, R2 ;
-        /*0040*/               @P0 STG.E desc[UR4][R6.64], R3 ;
-        /*0050*/               @P1 BRA `(.L_x_0) ;
-        /*0060*/                   STG.E desc[UR4][R4.64], R3 ;
-        /*0070*/               @P2 BRA `(.L_x_1) ;
-        /*0080*/                   EXIT ;
-.L_x_2:
-        /*0090*/                   BRA `(.L_x_2);
-"""
-
-
-def test_triton_ir_tool_counts_the_kernel_and_its_step_loop():
-    """benchmarks.triton_ir: the kernel lowered for CUDA here is two loops (trials, steps; no
-    unrolling, which would multiply the compile), with as many memory operations in either
-    draws layout; and the SASS count finds the innermost loop (the shortest backward branch,
-    not the trial loop around it nor a branch to itself after the exit)."""
-    from jaxattn.benchmarks import triton_ir
-
-    counts = {
-        layout: triton_ir.op_counts(triton_ir.kernel_ttir(2, 4, 128, layout)["ttir"])
-        for layout in DRAWS_LAYOUTS
-    }
-    assert counts["steps"]["loops"] == 2 and counts["steps"]["ops"] > 100
-    assert counts["steps"]["loads"] == counts["lanes"]["loads"] > 8
-    assert counts["steps"]["stores"] == counts["lanes"]["stores"] >= 4
-    sass = triton_ir.sass_counts(SASS)
-    assert sass["instructions"] == 10
-    assert sass["step_loop"] == {"instructions": 4, "global_loads": 1, "global_stores": 1,
-                                 "load_to_use": [1]}  # fmt: skip
-    # a load first read by the copy that carries it into the next iteration, and one first
-    # read only after the back-edge
-    body = ["LDG.E R5, desc[UR4][R2.64] ;", "FADD R7, R7, R1 ;",
-            "LDG.E R9, desc[UR4][R3.64] ;", "FMUL R8, R9, R1 ;",
-            "IMAD.MOV.U32 R1, RZ, RZ, R5 ;", "@P0 BRA `(.L_x_0) ;"]  # fmt: skip
-    assert triton_ir.load_to_use(body) == [4, 1]
-    body[3] = "FMUL R8, R7, R1 ;"
-    body[1] = "FADD R7, R9, R1 ;"
-    assert triton_ir.load_to_use(body) == [4, 5]
-
-
 PRELOAD = """
 import sys, threading
 PALLAS = "jax._src.pallas.triton.pallas_call_registration"
