@@ -1,8 +1,8 @@
-"""The throughput suite (``jaxattn bench``) and its NumPy / pure-Python baselines."""
+"""The throughput suite (``jaxattn bench``) and its NumPy and pure-Python baselines."""
 
 # What a bench JSON keeps of a caught error: a Triton or XLA message names its cause past its
-# first few hundred characters, and a GPU call is rare, so every section keeps the same length.
-# Here, without jax, for the scripts that start jax only in their subprocesses.
+# first few hundred characters. Here, without jax, for the code that starts jax only in its
+# subprocesses.
 ERROR_CHARS = 2000
 
 

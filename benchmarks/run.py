@@ -1,31 +1,31 @@
-"""``jaxattn bench [--quick] [--out DIR]``: the throughput suite; writes ``DIR/bench.json`` and
-prints a table.
+"""``jaxattn bench [--quick] [--out DIR]``: the throughput suite. Writes ``DIR/bench.json`` (after
+every section, ``partial`` until the end) and ``DIR/bench.txt``, the table it prints.
 
-Sections (all in one process, one machine, one run):
-  * capture scaling: learner steps/s of the library's compiled chunk at 1, 30, 300, ...
-    parallel runs, for each chunk backend (``xla``; ``pallas``, the fused kernel, by default on
-    a GPU), on every local device (sets spread with ``shard_map``, as the CLI does) and, on the
-    CPU, on one device; compile time apart, median of repeats;
-  * baselines: NumPy vectorised over runs (:mod:`benchmarks.numpy_baseline`) and a plain Python
-    loop over one run (:mod:`benchmarks.python_baseline`), with the ratios;
-  * agreement: success rates of both baselines against ``train_capture`` (same config, their own
-    random numbers), z-scores with the stated tolerance, so the ratios compare equal work;
-  * paper-scale Fig. 3 (100 sets x 3 learners x 20,000 trials, references included): wall time of
-    ``train_capture`` compile included, and its peak memory, in a fresh subprocess, per backend;
-  * the whole command: ``jaxattn reproduce capture`` at paper scale from a cold process to its
-    exit (import, compile, snapshots, train-state saves, figures), with its own time split;
-  * same numbers: both backends on one config and seed, how many trials' successes differ;
-  * arena (``benchmarks/arena.py``, when it exists): physics and primitive steps/s, in a
-    subprocess with a time limit (MJX rollouts have hung on the CPU, see PERFORMANCE.md);
-  * goals: each goal of the benchmark issue with its measured figure.
-
-``--quick`` keeps every section but shrinks it (under two minutes on the 2-core CPU); the
-``--runs``, ``--fig3``, ``--agree`` ... options shrink it further (the tests use them).
+Sections, on this machine's devices:
+  * ``capture.fig3``: paper Fig. 3's train call (100 sets x 3 learners x 20,000 trials,
+    references included) per chunk path, compile included, in a fresh process each
+    (:func:`benchmarks.capture.fig3`); the interpreted fused kernel (off a GPU) at a tiny size;
+  * ``command``: the whole ``jaxattn reproduce capture`` command at paper scale, from a cold
+    process to its exit, split into import, compile, run, files and exit
+    (:func:`benchmarks.capture.whole_command`);
+  * ``arena``: the guiding arena's physics and primitive steps/s (:mod:`benchmarks.arena`), in
+    a subprocess with a time limit;
+  * ``kernel_ir``: the operations of the fused kernel's Triton IR lowered for CUDA, whole kernel
+    and step loop, in both draws layouts (:mod:`benchmarks.kernel`);
+  * ``capture.scaling``: learner steps/s of each chunk path (``xla``; ``pallas``, the fused
+    kernel, interpreted and so at a tiny size off a GPU) over parallel runs on every local
+    device, and (``capture.single_device``) of the XLA path on one; compile time and the median
+    run time of timed calls apart (:func:`benchmarks.capture.throughput`);
+  * ``baselines`` and ``ratios``: NumPy vectorised over runs and plain Python over one run;
+  * ``agreement``: success rates of both baselines against ``train_capture`` (their own random
+    numbers) as z-scores, so that the ratios compare equal work.
+``--quick`` keeps every section, shrunk; the size options shrink or skip one (``0``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import math
@@ -33,54 +33,19 @@ import os
 import platform
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
-import jaxattn
+from jaxattn.options import DEFAULT, CompileOptions
 
 from . import error_text, stderr_tail
 
-ROOT = Path(jaxattn.__file__).resolve().parents[1]  # holds jaxattn: a checkout or site-packages
-SCHEMA = 1
+SCHEMA = 2
 CPU_RUNS = (1, 30, 300, 3_000, 30_000)
-GPU_RUNS = CPU_RUNS + (300_000, 1_000_000)
-QUICK_RUNS = (1, 30, 300, 3_000)
+GPU_RUNS = CPU_RUNS + (300_000, 999_999)
+PAPER = (100, 20_000)  # sets, trials
 Z_TOLERANCE = 4.0  # |z| below this is agreement (two-sided; 6e-5 false-alarm rate per test)
-
-
-def _use_all_cores() -> None:
-    """As ``jaxattn.cli``: every CPU core a JAX device; must run before jax is imported."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n or 1}".strip()
-
-
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="jaxattn bench", description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="every section, shrunk (< 2 min on CPU)")
-    p.add_argument("--out", type=Path, default=Path("results/bench"))
-    p.add_argument("--runs", type=_ints, help="parallel runs to time, e.g. 1,30,300")
-    p.add_argument("--single-device-runs", type=_ints, help="runs to time on one device (CPU)")
-    p.add_argument("--repeats", type=int, help="timed calls per size (median reported)")
-    p.add_argument("--target-steps", type=float, help="learner steps per timed call")
-    p.add_argument("--fig3", type=_ints, metavar="SETS,TRIALS", help="Fig. 3 size (0,0: skip)")
-    p.add_argument("--agree", type=_ints, metavar="SETS,TRIALS,PY_SETS", help="agreement size")
-    p.add_argument("--numpy", type=_ints, metavar="RUNS,...", help="NumPy baseline runs")
-    p.add_argument("--numpy-trials", type=int, help="trials per NumPy timing")
-    p.add_argument("--python-trials", type=int, help="trials per learner of the Python timing")
-    p.add_argument("--arena", type=_ints, metavar="W,...", help="arena worlds (0: skip)")
-    p.add_argument("--arena-timeout", type=float, default=300.0)
-    p.add_argument("--profile", type=_ints, metavar="RUNS,TRIALS", help="profile one chunk")
-    p.add_argument("--backends", help="chunk backends to time: xla,pallas (default: xla on a "
-                   "CPU, both on a GPU; pallas on a CPU is the interpreted kernel)")  # fmt: skip
-    p.add_argument("--pallas-runs", type=_ints, help="run counts of the pallas scaling")
-    p.add_argument("--command", type=_ints, metavar="SETS,TRIALS",
-                   help="time the whole reproduce capture command (0,0: skip)")  # fmt: skip
-    p.add_argument("--same", type=_ints, metavar="SETS,TRIALS",
-                   help="both backends on one seed: differing successes (0,0: skip)")  # fmt: skip
-    return p
+PAIRS = ("fig3", "pallas_fig3", "command", "kernel_ir", "agree")  # sizes; a 0 skips the section
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -90,577 +55,347 @@ def _ints(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated integers") from None
 
 
-def _settings(args, backend: str) -> dict:
-    gpu = backend != "cpu"
+# settings: name -> (type, metavar, help); defaults in _settings
+SIZES = {
+    "runs": (_ints, "N,...", "xla path: parallel runs to time"),
+    "pallas_runs": (_ints, "N,...", "pallas path: parallel runs to time"),
+    "single_device_runs": (_ints, "N,...", "xla path on one device (several devices only)"),
+    "repeats": (int, "N", "timed calls per size (the median is reported)"),
+    "target_steps": (float, "N", "learner steps per timed call"),
+    "pallas_target_steps": (float, "N", "the same, pallas path"),
+    "fig3": (_ints, "SETS,TRIALS", "Fig. 3 train call, xla path"),
+    "pallas_fig3": (_ints, "SETS,TRIALS", "Fig. 3 train call, pallas path"),
+    "command": (_ints, "SETS,TRIALS", "the whole reproduce capture command"),
+    "kernel_ir": (_ints, "SETS,CHUNK", "the fused kernel's Triton IR"),
+    "numpy": (_ints, "RUNS,...", "NumPy baseline runs"),
+    "numpy_trials": (int, "N", "trials per NumPy timing at 300 runs (fewer above)"),
+    "python_trials": (int, "N", "trials per learner of the Python timing (0: skip)"),
+    "agree": (_ints, "SETS,TRIALS,PY_SETS", "baselines' agreement with JAX"),
+    "arena": (_ints, "W,...", "arena worlds (0: skip)"),
+}
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="jaxattn bench", description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="every section, shrunk")
+    p.add_argument("--out", type=Path, default=Path("results/bench"))
+    p.add_argument("--backends", help="chunk paths to time: xla,pallas (default: both)")
+    p.add_argument("--option", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a CompileOptions field for every chunk compiled, e.g. block=4, "
+                   "draws_layout=lanes, prefetch=false (repeatable)")  # fmt: skip
+    p.add_argument("--arena-timeout", type=float, default=600.0, metavar="S")
+    for key, (kind, meta, text) in SIZES.items():
+        p.add_argument(f"--{key.replace('_', '-')}", type=kind, metavar=meta, help=text)
+    return p
+
+
+def _settings(args, gpu: bool) -> dict:
     q = args.quick
+    fig3 = (100, 1_000) if q else PAPER
     s = {
-        "runs": QUICK_RUNS if q else (GPU_RUNS if gpu else CPU_RUNS),
+        "runs": (1, 30, 300, 3_000) if q else (GPU_RUNS if gpu else CPU_RUNS),
+        "pallas_runs": ((300, 30_000) if q else (300, 3_000, 30_000, 300_000, 999_999))
+        if gpu else (30,),
         "single_device_runs": () if gpu else ((300,) if q else CPU_RUNS),
         "repeats": 3 if q else 5,
-        "target_steps": (2e8 if gpu else (5e5 if q else 2e6)),
-        "fig3": (100, 1_000) if q else (100, 20_000),
-        "agree": (40, 300, 6) if q else (60, 2_000, 6),
-        "numpy": (300,) if q else (30, 300, 3_000),
-        "numpy_trials": 60 if q else 300,
+        "target_steps": 2e8 if gpu else (5e5 if q else 2e6),
+        "pallas_target_steps": 2e8 if gpu else 1e4,
+        "fig3": fig3, "pallas_fig3": fig3 if gpu else (2, 40), "command": fig3,
+        "kernel_ir": (100, 1_000),
+        "numpy": (300,) if q else (30, 300, 3_000), "numpy_trials": 60 if q else 300,
         "python_trials": 100 if q else 1_000,
-        "arena": ((64,) if q else ((4_096, 16_384) if gpu else (1, 64, 1_024))),
-        "backends": ("xla", "pallas") if gpu else ("xla",),
-        "pallas_runs": (300, 30_000) if q else (300, 3_000, 30_000, 300_000, 999_999),
-        "command": (100, 1_000) if q else (100, 20_000),
-        "same": ((20, 500) if q else (100, 20_000)) if gpu else ((2, 60) if q else (4, 300)),
-    }
-    if args.backends:
-        s["backends"] = tuple(b for b in args.backends.split(",") if b)
-        if any(b not in ("xla", "pallas") for b in s["backends"]):
-            raise SystemExit("--backends takes xla and/or pallas")
-    for key in s:
-        v = getattr(args, key, None)
-        if v is not None and key != "backends":
-            s[key] = v
-    if s["fig3"] and len(s["fig3"]) != 2:
-        raise SystemExit("--fig3 takes SETS,TRIALS")
-    if s["agree"] and len(s["agree"]) != 3:
-        raise SystemExit("--agree takes SETS,TRIALS,PY_SETS")
-    s["fig3"] = tuple(s["fig3"]) if s["fig3"] and all(s["fig3"]) else ()
-    s["agree"] = tuple(s["agree"]) if s["agree"] and all(s["agree"][:2]) else ()
-    s["arena"] = tuple(w for w in s["arena"] if w > 0)
-    s["command"] = tuple(s["command"]) if s["command"] and all(s["command"]) else ()
-    s["same"] = tuple(s["same"]) if s["same"] and all(s["same"]) else ()
-    s["pallas_runs"] = tuple(r for r in s["pallas_runs"] if r > 0)
-    s["numpy"] = tuple(r for r in s["numpy"] if r > 0)
-    s["runs"] = tuple(r for r in s["runs"] if r > 0)
-    s["single_device_runs"] = tuple(r for r in s["single_device_runs"] if r > 0)
+        "agree": (40, 300, 6) if q else (60, 2_000, 6),
+        "arena": (64,) if q else ((4_096, 16_384) if gpu else (1, 64, 1_024)),
+        "backends": tuple((args.backends or "xla,pallas").split(",")),
+        "options": _option_fields(args.option),
+    }  # fmt: skip
+    s.update({k: v for k in SIZES if (v := getattr(args, k)) is not None})
+    if set(s["backends"]) - {"xla", "pallas"}:
+        raise SystemExit("--backends takes xla and/or pallas")
+    for key in PAIRS:
+        s[key] = tuple(s[key]) if len(s[key]) >= 2 and all(s[key][:2]) else ()
+    for key in ("runs", "pallas_runs", "single_device_runs", "numpy", "arena"):
+        s[key] = tuple(r for r in s[key] if r > 0)
     return s
 
 
-def _machine(jax) -> dict:
-    cpu = platform.processor()
+def _option_fields(pairs: list[str]) -> dict:
+    """``FIELD=VALUE`` pairs as :class:`CompileOptions` fields (checked by its constructor)."""
+    kinds = {f.name: type(getattr(DEFAULT, f.name)) for f in dataclasses.fields(CompileOptions)}
+    kinds.pop("cpu_compiler_options")
+    out = {}
+    for pair in pairs:
+        key, _, value = pair.partition("=")
+        if key not in kinds:
+            raise SystemExit(f"--option {pair}: the fields are {', '.join(kinds)}")
+        kind = kinds[key]
+        out[key] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    mem = None
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemTotal"):
-                mem = int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    devices = jax.local_devices()
-    return {
-        "hostname": platform.node(),
-        "platform": platform.platform(),
-        "cpu": cpu,
-        "cpu_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "memory_bytes": mem,
-        "backend": jax.default_backend(),
-        "device_kind": devices[0].device_kind,
-        "devices": len(devices),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-    }
-
-
-def _load() -> list[float]:
-    return [round(x, 2) for x in os.getloadavg()]
-
-
-# -- statistics --------------------------------------------------------------------------------
-
-
-def _set_means(success, names, window) -> dict:
-    """name -> per-set mean success over trials ``window`` (a slice)."""
-    import numpy as np
-
-    s = np.asarray(success, dtype=np.float64)  # [sets, runs, trials]
-    return {n: s[:, i, window].mean(axis=1) for i, n in enumerate(names)}
-
-
-def agreement(jax_s, jax_names, other_s, other_names, label: str) -> dict:
-    """Per run name and trial window: mean success over sets of JAX and of a baseline, the
-    standard error of each (across sets), and ``z = diff / sqrt(se_a^2 + se_b^2)``."""
-    import numpy as np
-
-    trials = np.asarray(jax_s).shape[-1]
-    half = trials // 2
-    rows = []
-    for wname, window in (("first half", slice(0, half)), ("second half", slice(half, trials))):
-        a = _set_means(jax_s, jax_names, window)
-        b = _set_means(other_s, other_names, window)
-        for n in other_names:
-            ma, mb = float(a[n].mean()), float(b[n].mean())
-            sa = float(a[n].std(ddof=1) / math.sqrt(len(a[n])))
-            sb = float(b[n].std(ddof=1) / math.sqrt(len(b[n])))
-            se = math.sqrt(sa**2 + sb**2)
-            z = (mb - ma) / se if se > 0 else (0.0 if ma == mb else math.inf)
-            rows.append(
-                {
-                    "run": n,
-                    "window": wname,
-                    "jax": ma,
-                    "jax_se": sa,
-                    label: mb,
-                    f"{label}_se": sb,
-                    "z": z,
-                    "agree": abs(z) < Z_TOLERANCE,
-                }
-            )
-    return {
-        "baseline": label,
-        "sets_jax": int(np.asarray(jax_s).shape[0]),
-        "sets_baseline": int(np.asarray(other_s).shape[0]),
-        "trials": int(trials),
-        "z_tolerance": Z_TOLERANCE,
-        "rows": rows,
-        "all_agree": all(r["agree"] for r in rows),
-    }
-
-
-# -- sections ----------------------------------------------------------------------------------
-
-
-def _scaling(jax, bc, runs, devices, s, log, backend="xla") -> list[dict]:
-    out = []
-    for r in runs:
-        try:
-            row = bc.throughput(r, devices, target_steps=s["target_steps"], repeats=s["repeats"],
-                                backend=backend)  # fmt: skip
-        except Exception as err:  # an OOM at the largest sizes is a result, not a crash
-            row = {
-                "runs": r,
-                "backend": backend,
-                "error": error_text(err),
-            }
-        out.append(row)
-        log(_scaling_line(row))
+        CompileOptions(**out)
+    except ValueError as err:
+        raise SystemExit(f"--option: {err}") from None
     return out
 
 
-def _scaling_line(r: dict) -> str:
-    if "error" in r:
-        return f"  runs {r['runs']:>9,}: {r['error'][:120]}"
-    return (
-        f"  {r['backend']:<6} runs {r['runs']:>9,} dev {r['devices']} "
-        f"chunk {r['chunk_trials']:>4}: "
-        f"{r['steps_per_s']:>14,.0f} steps/s  {r['us_per_dependent_step']:>9.1f} us/step  "
-        f"compile {r['compile_s']:5.1f} s"
-    )
+def _machine(jax) -> dict:
+    info = {"hostname": platform.node(), "platform": platform.platform(),
+            "cpu": platform.processor(), "cpu_cores": len(os.sched_getaffinity(0)),
+            "backend": jax.default_backend(), "device_kind": jax.local_devices()[0].device_kind,
+            "devices": len(jax.local_devices()),
+            "xla_flags": os.environ.get("XLA_FLAGS", "")}  # fmt: skip
+    try:
+        cpu = [ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if "model name" in ln]
+        info["cpu"] = cpu[0].split(":", 1)[1].strip()
+    except (OSError, IndexError):
+        pass
+    return info
+
+
+def agreement(jax_s, jax_names, other_s, other_names, label: str) -> dict:
+    """Per run name and half of the trials: the mean success over sets of JAX and of a
+    baseline, the standard error of each (across sets), ``z = diff / sqrt(se_a^2 + se_b^2)``,
+    and whether ``|z| < Z_TOLERANCE``."""
+    import numpy as np
+
+    a_all, b_all = np.asarray(jax_s, np.float64), np.asarray(other_s, np.float64)
+    trials, rows = a_all.shape[-1], []
+    for window, part in (("first half", slice(0, trials // 2)),
+                         ("second half", slice(trials // 2, trials))):  # fmt: skip
+        for n in other_names:
+            a = a_all[:, jax_names.index(n), part].mean(axis=1)
+            b = b_all[:, other_names.index(n), part].mean(axis=1)
+            ma, mb = float(a.mean()), float(b.mean())
+            sa, sb = (float(x.std(ddof=1) / math.sqrt(len(x))) for x in (a, b))
+            se = math.sqrt(sa**2 + sb**2)
+            z = (mb - ma) / se if se > 0 else (0.0 if ma == mb else math.inf)
+            rows.append({"run": n, "window": window, "jax": ma, "jax_se": sa, label: mb,
+                         f"{label}_se": sb, "z": z, "agree": abs(z) < Z_TOLERANCE})  # fmt: skip
+    return {"baseline": label, "sets_jax": len(a_all), "sets_baseline": len(b_all),
+            "trials": int(trials), "z_tolerance": Z_TOLERANCE, "rows": rows,
+            "all_agree": all(r["agree"] for r in rows)}  # fmt: skip
+
+
+# -- sections: each fills its keys of the result -------------------------------------------------
+
+
+def _subprocesses(result: dict, s: dict, log, save, timeout: float) -> None:
+    """Fig. 3 per path, the whole command and the arena, each in a fresh process (run first: on
+    a GPU they need the card before this process fills it)."""
+    from . import capture as bc
+
+    for path in s["backends"]:
+        size = s["fig3" if path == "xla" else "pallas_fig3"]
+        if size:
+            log(f"Fig. 3, {path} path: {size[0]} sets x {size[1]} trials (subprocess)")
+            result["capture"]["fig3"].append(bc.fig3(*size, path, s["options"]))
+            log(_fig3_line(result["capture"]["fig3"][-1]))
+            save()
+    if s["command"]:
+        log(
+            "whole command: reproduce capture --sets {} --trials {} (subprocess)".format(
+                *s["command"]
+            )
+        )
+        result["command"] = bc.whole_command(*s["command"])
+        log(_command_line(result["command"]))
+        save()
+    result["arena"] = _arena(s["arena"], result["quick"], timeout)
+    log(f"arena: {str(result['arena'])[:200]}")
+    save()
 
 
 def _arena(worlds, quick: bool, timeout: float) -> dict:
-    if not Path(__file__).with_name("arena.py").exists():
-        return {"skipped": "benchmarks/arena.py does not exist yet"}
     if not worlds:
         return {"skipped": "no worlds asked for"}
-    code = (
-        "import json, sys; from jaxattn.benchmarks import arena; "
-        f"r = arena.run(worlds={tuple(worlds)!r}, quick={quick!r}); "
-        "print(json.dumps({str(k): v for k, v in r.items()}))"
-    )
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
+    from .capture import ROOT, _env
+
+    code = ("import json; from jaxattn.benchmarks import arena; "
+            f"print(json.dumps(arena.run(worlds={tuple(worlds)!r}, quick={quick!r})))")  # fmt: skip
     t0 = time.perf_counter()
     try:
-        p = subprocess.run(
-            [sys.executable, "-c", code],
-            cwd=ROOT,
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=timeout,
-            check=False,
-        )
+        p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_env(), text=True,
+                           capture_output=True, timeout=timeout, check=False)  # fmt: skip
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout:.0f} s (worlds {list(worlds)})"}
     if p.returncode != 0:
         return {"error": stderr_tail(p.stderr)}
-    return {
-        "worlds": json.loads(p.stdout.strip().splitlines()[-1]),
-        "wall_s": time.perf_counter() - t0,
-    }
+    rows = json.loads(p.stdout.strip().splitlines()[-1])
+    return {"worlds": rows, "wall_s": time.perf_counter() - t0}
 
 
-def _goals(result: dict, gpu: bool) -> list[dict]:
-    goals = []
+def _kernel_ir(result: dict, s: dict, log) -> None:
+    from .kernel import kernel_ops
 
-    def goal(name, target, measured, unit, better, note=""):
-        met = (
-            None
-            if measured is None
-            else (measured <= target if better == "<=" else measured >= target)
-        )
-        goals.append(
-            {"goal": name, "target": f"{better} {target:g} {unit}", "measured": measured,
-             "unit": unit, "met": met, "note": note}
-        )  # fmt: skip
-
-    def paper_scale(row) -> str:
-        if row is None:
-            return "not run"
-        if "wall_s" not in row:
-            return row.get("error", "not run")[:200]
-        if (row.get("sets"), row.get("trials")) != (100, 20_000):
-            return f"not paper scale ({row['sets']} sets x {row['trials']} trials): not judged"
-        return ""
-
-    where = "one GPU" if gpu else "the 2-core CPU"
-    cmd = result.get("command")
-    note = paper_scale(cmd)
-    goal(f"Paper-scale Fig. 3, the whole command on {where} (cold process to exit)",
-         5 if gpu else 20, (cmd or {}).get("wall_s"), "s", "<=", note)  # fmt: skip
-    if note:
-        goals[-1]["met"] = None
-    fig3 = {r.get("requested"): r for r in result["capture"].get("fig3") or []}
-    for b, target in (("pallas", 1), ("xla", 5)) if gpu else (("xla", 20),):
-        row = fig3.get(b)
-        note = paper_scale(row)
-        goal(f"Paper-scale Fig. 3 train call on {where}, {b} path, compile included", target,
-             (row or {}).get("wall_s"), "s", "<=", note)  # fmt: skip
-        if note:
-            goals[-1]["met"] = None
-    scaling = result["capture"]["scaling"]
-    np300 = _rate(result["baselines"]["numpy"], 300)
-    jax300 = _best(scaling, 300)
-    ratio = jax300 / np300 if jax300 and np300 else None
-    if gpu:
-        goal("GPU learner steps/s at 30,000 runs, pallas path", 5e9,
-             _rate(scaling, 30_000, "pallas"), "steps/s", ">=")  # fmt: skip
-        big = [
-            r["steps_per_s"]
-            for r in scaling
-            if r.get("runs", 0) >= 999_999 and r.get("backend") == "pallas" and "steps_per_s" in r
-        ]
-        goal("GPU learner steps/s at >= 1 M runs, pallas path", 4e9, max(big, default=None),
-             "steps/s", ">=", "999,999 runs = 333,333 sets x 3 learners")  # fmt: skip
-        goal("GPU learner steps/s at 300 runs (best path) / NumPy (this host's CPU) at 300 runs",
-             1000, ratio, "x", ">=", "NumPy on the 2-core CPU: BENCHMARKS.md")  # fmt: skip
-        arena = result.get("arena", {}).get("worlds") or {}
-        rates = [v.get("physics_steps_per_s") for k, v in arena.items() if int(k) >= 4096]
-        rates = [x for x in rates if x is not None]
-        goal("Arena physics steps/s on one GPU at >= 4,096 worlds", 1e7,
-             max(rates) if rates else None, "steps/s", ">=")  # fmt: skip
-    else:
-        goal("Learner steps/s at 300 runs, JAX / NumPy (CPU)", 30, ratio, "x", ">=")
-    same = result.get("same")
-    if same and "error" not in same:
-        size = f"{same['sets']} sets x {same['trials']} trials, one seed"
-        goal(f"Trials whose success differs between the xla and pallas paths ({size})",
-             0, same["trials_differ"], "trials", "<=",
-             "CPU: the interpreted kernel; GPU: two compilers' rounding")  # fmt: skip
-    return goals
+    if not s["kernel_ir"]:
+        return
+    try:
+        result["kernel_ir"] = kernel_ops(*s["kernel_ir"][:2], _options(s))
+    except Exception as err:  # a lowering error is a result
+        result["kernel_ir"] = {"error": error_text(err)}
+    log(_kernel_line(result["kernel_ir"]))
 
 
-def _rate(rows, runs, backend: str | None = None) -> float | None:
-    for r in rows:
-        if r.get("runs") == runs and "steps_per_s" in r and backend in (None, r.get("backend")):
-            return r["steps_per_s"]
-    return None
+def _options(s: dict) -> CompileOptions:
+    from .capture import BASE_OPTIONS
+
+    return dataclasses.replace(BASE_OPTIONS, **s["options"])
 
 
-def _best(rows, runs) -> float | None:
-    """The fastest backend's steps/s at ``runs``."""
-    rates = [r["steps_per_s"] for r in rows if r.get("runs") == runs and "steps_per_s" in r]
-    return max(rates, default=None)
-
-
-# -- table -------------------------------------------------------------------------------------
-
-
-def table(result: dict) -> str:
-    m = result["machine"]
-    lines = [
-        f"jaxattn bench{' --quick' if result['quick'] else ''}  {result['date']}",
-        f"machine: {m['cpu']} x {m['cpu_cores']} cores; {m['backend']} {m['devices']} x "
-        f"{m['device_kind']}; jax {result['versions'].get('jax')}; load {result['load_before']}"
-        f" -> {result['load_after']}",
-        "",
-        "Capture learner throughput (learner steps/s; one step = one decision + one update)",
-        f"{'path':<6} {'runs':>10} {'devices':>7} {'chunk':>6} {'steps/s':>15} {'us/step':>9} "
-        f"{'compile s':>9} {'1-dev steps/s':>15} {'NumPy steps/s':>14} {'JAX/NumPy':>9}",
-    ]
-    single = {r["runs"]: r for r in result["capture"]["single_device"] if "steps_per_s" in r}
-    numpy = {r["runs"]: r for r in result["baselines"]["numpy"]}
-    for r in result["capture"]["scaling"]:
-        path = r.get("backend", "xla")
-        if "error" in r:
-            lines.append(f"{path:<6} {r['runs']:>10,} error: {r['error'][:90]}")
-            continue
-        one = single.get(r["runs"], {}).get("steps_per_s") if path == "xla" else None
-        npr = numpy.get(r["runs"], {}).get("steps_per_s")
-        ratio = f"{r['steps_per_s'] / npr:.1f}" if npr else "-"
-        lines.append(
-            f"{path:<6} {r['runs']:>10,} {r['devices']:>7} {r['chunk_trials']:>6} "
-            f"{r['steps_per_s']:>15,.0f}"
-            f" {r['us_per_dependent_step']:>9.1f} {r['compile_s']:>9.2f} "
-            f"{(f'{one:,.0f}' if one else '-'):>15} {(f'{npr:,.0f}' if npr else '-'):>14} "
-            f"{ratio:>9}"
-        )
-    py = result["baselines"]["python"]
-    if py:
-        lines.append(f"Python, one run: {py['steps_per_s']:,.0f} steps/s")
-        for k, v in result["ratios"].items():
-            lines.append(f"  {k}: {v:,.1f}" if v is not None else f"  {k}: -")
-    for f3 in result["capture"].get("fig3") or []:
-        lines.append("")
-        size = f"Fig. 3 ({f3.get('requested')}), {f3['sets']} sets x 3 learners x {f3['trials']:,}"
-        if "error" in f3:
-            lines.append(f"{size} trials: {f3['error'][:300]}")
-        else:
-            mem = f3.get("device_peak_bytes") or f3.get("peak_rss_bytes")
-            kind = "device peak" if f3.get("device_peak_bytes") else "peak RSS"
-            lines.append(
-                f"{size} trials + references: {f3['wall_s']:.2f} s wall (compile "
-                f"{f3['compile_s']:.2f} s, run {f3['run_s']:.2f} s), {kind} "
-                f"{mem / 2**20:,.0f} MiB, {f3['device']}, ran {f3.get('backend')}"
-            )
-    c = result.get("command")
-    if c:
-        if "error" in c:
-            lines.append(f"whole command: {c['error'][:300]}")
-        else:
-            lines.append(
-                f"whole command, reproduce capture {c['sets']} sets x {c['trials']:,} trials "
-                f"({c['backend']}): {c['wall_s']:.1f} s = import {c['import_s']:.1f} + compile "
-                f"{c['compile_s']:.1f} + run {c['run_s']:.1f} (checkpoints "
-                f"{c['checkpoint_s'] or 0:.1f}; written on a thread in "
-                f"{c.get('checkpoint_write_s') or 0:.1f}) + rest {c['rest_s']:.1f} s"
-            )
-
-    def measured(key, label, detail):  # a result's line, or its error's, after its label
-        r = result.get(key)
-        if r:
-            lines.append(f"{label}: {r['error'][:300]}" if "error" in r else f"{label} {detail(r)}")
-
-    measured("same", "same numbers, xla vs pallas", lambda same: (
-        f"({same['sets']} sets x {same['trials']:,} trials): "
-        f"{same['trials_differ']:,} of {same['trials_total']:,} trial successes differ, "
-        f"{same['runs_differ']} of {same['runs_total']} runs, first at trial "
-        f"{same['first_differing_trial']}; table max |diff| "
-        f"{max(same['table_max_abs_diff']):.3g}"))  # fmt: skip
-    measured("ops", "kernel float operations vs XLA", lambda ops: (
-        f"({ops['n']:,} inputs, bits): sqrt "
-        f"{ops['sqrt_differ']:,} (sqrt.rn {ops['sqrt_precise_differ']:,}), division "
-        f"{ops['div_differ']:,}, floor to int {ops['floor_int_differ']:,} differ; sigma2 whose "
-        f"sqrt differs: {ops['sigma2_sqrt_differ'] or 'none'} (sqrt.rn: "
-        f"{ops['sigma2_sqrt_precise_differ'] or 'none'})"))  # fmt: skip
-    ag = result.get("agreement") or {}
-    for label in ("numpy", "python"):
-        a = ag.get(label)
-        if a:
-            worst = max(a["rows"], key=lambda r: abs(r["z"]))
-            lines.append(
-                f"agreement {label} vs JAX ({a['sets_baseline']} vs {a['sets_jax']} sets x "
-                f"{a['trials']} trials): {'agree' if a['all_agree'] else 'DISAGREE'}, worst |z| = "
-                f"{abs(worst['z']):.2f} ({worst['run']}, {worst['window']})"
-            )
-    ar = result.get("arena", {})
-    lines.append("")
-    if "worlds" in ar:
-        lines.append(
-            f"{'worlds':>8} {'physics steps/s':>16} {'primitive steps/s':>18} "
-            f"{'async primitives/s':>18} {'async world-s/s':>16}"
-        )
-        for w, r in ar["worlds"].items():
-            lines.append(
-                f"{int(w):>8,} {r.get('physics_steps_per_s', float('nan')):>16,.0f} "
-                f"{r.get('primitive_steps_per_s', float('nan')):>18,.1f} "
-                f"{r.get('async_primitive_steps_per_s', float('nan')):>18,.1f} "
-                f"{r.get('async_world_seconds_per_s', float('nan')):>16,.0f}"
-            )
-    else:
-        lines.append(f"arena: {ar.get('skipped') or ar.get('error', '')[:300]}")
-    prof = result.get("profile") or {}
-    if prof.get("ops"):
-        lines.append("")
-        lines.append(
-            f"Profile, {prof['runs']:,} runs x {prof['chunk_trials']} trials: "
-            f"{prof['call_s_untraced'] * 1e6 / prof['dependent_steps']:.1f} us per dependent "
-            f"step untraced, {prof['call_s_traced'] * 1e6 / prof['dependent_steps']:.1f} traced"
-        )
-        for o in prof["ops"][:15]:
-            lines.append(
-                f"  {o['us_per_step']:9.2f} us/step {o['count']:>7} x  {o['op'][:60]}"
-                f"  [{o['process'][:24]}]"
-            )
-    lines.append("")
-    lines.append("Goals")
-    for g in result["goals"]:
-        v = g["measured"]
-        shown = "-" if v is None else (f"{v:,.3g}" if v < 1e4 else f"{v:,.3e}")
-        mark = {
-            True: "met",
-            False: "NOT met",
-            None: "not judged" if v is not None else "not measured",
-        }[g["met"]]
-        lines.append(f"  {g['goal']}: {shown} {g['unit']} (target {g['target']}): {mark}"
-                     + (f" [{g['note']}]" if g["note"] else ""))  # fmt: skip
-    return "\n".join(lines)
-
-
-# -- main --------------------------------------------------------------------------------------
-
-
-def main(argv: list[str]) -> int:
-    args = _parser().parse_args(argv)
-    _use_all_cores()
-    # On a GPU: no preallocation, so that the Fig. 3 and arena subprocesses (run first) find the
-    # card free and the 1 M-run tables (44 GB) may use most of it.
-    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-    os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.92")
-    load_before = _load()
-    t_start = time.perf_counter()
-
-    import jax
-    import numpy as np
-
-    from jaxattn.experiments.common import versions, write_json
-
+def _scaling(result: dict, s: dict, log, save, jax) -> None:
     from . import capture as bc
+
+    devices = jax.local_devices()
+    plan = [("scaling", b, r, devices) for b in s["backends"]
+            for r in s["runs" if b == "xla" else "pallas_runs"]]  # fmt: skip
+    if len(devices) > 1:
+        plan += [("single_device", "xla", r, devices[:1]) for r in s["single_device_runs"]]
+    for key, path, runs, devs in plan:
+        steps = s["target_steps" if path == "xla" else "pallas_target_steps"]
+        try:
+            row = bc.throughput(runs, devs, target_steps=steps, repeats=s["repeats"],
+                                backend=path, options=_options(s))  # fmt: skip
+        except Exception as err:  # an OOM at the largest sizes is a result, not a crash
+            row = {"backend": path, "runs": runs, "error": error_text(err)}
+        result["capture"][key].append(row)
+        log(_scaling_line(row))
+        save()
+
+
+def _baselines(result: dict, s: dict, log) -> None:
     from . import numpy_baseline as nb
     from . import python_baseline as pb
 
-    backend = jax.default_backend()
-    gpu = backend != "cpu"
-    s = _settings(args, backend)
-    out = Path(args.out)
-
-    def log(msg):
-        print(msg, flush=True)
-
-    def save(final: bool = False):
-        result["partial"] = not final
-        result["elapsed_s"] = time.perf_counter() - t_start
-        return write_json(out / "bench.json", _jsonable(result))
-
-    log(f"jaxattn bench: {backend}, {len(jax.local_devices())} device(s), load {load_before}")
-    devices = jax.local_devices()
-    result: dict = {
-        "schema": SCHEMA,
-        "quick": bool(args.quick),
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "machine": _machine(jax),
-        "versions": versions(),
-        "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in s.items()},
-        "load_before": load_before,
-        "capture": {"scaling": [], "single_device": [], "fig3": []},
-        "baselines": {"numpy": [], "python": {}},
-    }
-
-    # Subprocesses first: on a GPU they need the card before this process fills it.
-    if s["fig3"]:
-        sets, trials = s["fig3"]
-        for b in s["backends"]:
-            log(f"Fig. 3 ({b}): {sets} sets x {trials} trials, references included (subprocess)")
-            f3 = bc.fig3_paper_scale(sets, trials, backend=b)
-            f3["requested"] = b
-            result["capture"]["fig3"].append(f3)
-            log(f"  wall {f3['wall_s']:.1f} s" if "wall_s" in f3 else f"  {f3['error'][-300:]}")
-            save()
-    if s["command"]:
-        sets, trials = s["command"]
-        log(f"whole command: reproduce capture --sets {sets} --trials {trials} (subprocess)")
-        result["command"] = c = bc.whole_command(sets, trials)
-        log(f"  wall {c['wall_s']:.1f} s" if "wall_s" in c else f"  {c['error'][-300:]}")
-        save()
-    log(f"arena: worlds {list(s['arena'])}")
-    result["arena"] = _arena(s["arena"], bool(args.quick), args.arena_timeout)
-    log(f"  {str(result['arena'])[:200]}")
-    save()
-
-    log("capture scaling, all devices:")
-    scaling = result["capture"]["scaling"]
-    for b in s["backends"]:
-        runs = s["runs"] if b == "xla" else s["pallas_runs"]
-        scaling += _scaling(jax, bc, runs, devices, s, log, backend=b)
-        save()
-    if s["same"] and "pallas" in s["backends"]:
-        from .kernel import ops_agree, same_numbers
-
-        def attempt(key, compute, summary):  # a kernel that fails is a result for the table
-            try:
-                result[key] = r = compute()
-                log(f"  {summary(r)}")
-            except Exception as err:
-                result[key] = {"error": error_text(err)}
-                log(f"  {result[key]['error']}")
-
-        sets, trials = s["same"]
-        log(f"same numbers: xla and pallas, {sets} sets x {trials} trials, one seed")
-        attempt("same", lambda: same_numbers(sets, trials), lambda same: (
-            f"{same['trials_differ']} of {same['trials_total']} trial successes differ; "
-            f"table max |diff| {max(same['table_max_abs_diff']):.3g}"))  # fmt: skip
-        log("the kernel's float operations against XLA's, bit for bit")
-        # a million inputs on a GPU; interpreted (XLA's own operations) on a CPU
-        attempt("ops", lambda: ops_agree(1 << 20 if gpu else 1 << 10, interpret=not gpu), str)
-        save()
-    if len(devices) > 1 and s["single_device_runs"]:
-        log("capture scaling, one device:")
-        result["capture"]["single_device"] = _scaling(
-            jax, bc, s["single_device_runs"], devices[:1], s, log
-        )
-        save()
-
-    log("NumPy baseline:")
-    numpy_rows = result["baselines"]["numpy"]
+    rows = result["baselines"]["numpy"]
     for r in s["numpy"]:
-        sets = max(1, r // 3)
         trials = max(2, int(s["numpy_trials"] * 300 / max(r, 300)))
-        row = nb.throughput(sets, trials)
-        numpy_rows.append(row)
-        log(f"  runs {row['runs']:>6,}: {row['steps_per_s']:,.0f} steps/s ({trials} trials)")
-    log("Python baseline:")
-    py = {}
-    if s["python_trials"]:
-        py = pb.throughput(s["python_trials"], repeats=1 if args.quick else 3)
-        log(f"  one run: {py['steps_per_s']:,.0f} steps/s")
+        rows.append(nb.throughput(max(1, r // 3), trials))
+        log(f"NumPy, {rows[-1]['runs']:,} runs: {rows[-1]['steps_per_s']:,.0f} steps/s")
+    py = pb.throughput(s["python_trials"]) if s["python_trials"] else {}
     result["baselines"]["python"] = py
-    j1, j300, n300 = _rate(scaling, 1), _best(scaling, 300), _rate(numpy_rows, 300)
+    if py:
+        log(f"Python, one run: {py['steps_per_s']:,.0f} steps/s")
+
+    def rate(rows, runs, best=False):
+        got = [r["steps_per_s"] for r in rows if r.get("runs") == runs and "steps_per_s" in r]
+        return (max(got) if best else got[0]) if got else None
+
+    def ratio(a, b):
+        return a / b if a and b else None
+
+    scaling = result["capture"]["scaling"]
+    j1, j300, n300 = rate(scaling, 1), rate(scaling, 300, best=True), rate(rows, 300)
     best = max((r["steps_per_s"] for r in scaling if "steps_per_s" in r), default=None)
-    pys = py.get("steps_per_s")
     result["ratios"] = {
-        "jax_300_runs / numpy_300_runs": j300 / n300 if j300 and n300 else None,
-        "jax_best / numpy_300_runs": best / n300 if best and n300 else None,
-        "jax_1_run / python_1_run": j1 / pys if j1 and pys else None,
-        "jax_300_runs / python_1_run": j300 / pys if j300 and pys else None,
-        "numpy_300_runs / python_1_run": n300 / pys if n300 and pys else None,
+        "jax_300_runs / numpy_300_runs": ratio(j300, n300),
+        "jax_best / numpy_300_runs": ratio(best, n300),
+        "jax_1_run / python_1_run": ratio(j1, py.get("steps_per_s")),
+        "numpy_300_runs / python_1_run": ratio(n300, py.get("steps_per_s")),
     }
-    save()
+
+
+def _agreement(result: dict, s: dict, log) -> None:
+    from . import numpy_baseline as nb
+    from . import python_baseline as pb
+    from .capture import jax_success
 
     result["agreement"] = {}
-    if s["agree"]:
-        sets, trials, py_sets = s["agree"]
-        log(f"agreement: JAX and NumPy {sets} sets, Python {py_sets} sets, {trials} trials")
-        js, jn = bc.jax_success(sets, trials, seed=11)
-        ns, nn, _ = nb.run(sets, trials, seed=12)
-        result["agreement"]["numpy"] = agreement(js, jn, ns, nn, "numpy")
-        if py_sets:
-            ps, pn, _ = pb.run(py_sets, trials, seed=13)
-            result["agreement"]["python"] = agreement(js, jn, np.asarray(ps), pn, "python")
-        for a in result["agreement"].values():
-            log(f"  {a['baseline']}: {'agree' if a['all_agree'] else 'DISAGREE'}")
-        save()
+    if not s["agree"]:
+        return
+    sets, trials, py_sets = (tuple(s["agree"]) + (0,))[:3]
+    js, jn = jax_success(sets, trials, seed=11)
+    ns, nn, _ = nb.run(sets, trials, seed=12)
+    result["agreement"]["numpy"] = agreement(js, jn, ns, nn, "numpy")
+    if py_sets:
+        ps, pn, _ = pb.run(py_sets, trials, seed=13)
+        result["agreement"]["python"] = agreement(js, jn, ps, pn, "python")
+    for a in result["agreement"].values():
+        log(_agreement_line(a))
 
-    if args.profile:
-        runs, chunk = args.profile
-        log(f"profile: {runs} runs, {chunk} trials")
-        try:
-            with tempfile.TemporaryDirectory() as trace:
-                result["profile"] = bc.profile(runs, chunk, devices[:1], trace)
-        except Exception as err:
-            result["profile"] = {"error": error_text(err)}
 
-    result["load_after"] = _load()
-    result["goals"] = _goals(result, gpu)
-    result["total_s"] = time.perf_counter() - t_start
-    path = save(final=True)
-    text = table(result)
-    (out / "bench.txt").write_text(text + "\n")
-    print()
-    print(text)
-    print(f"\nwrote {path} ({result['total_s']:.0f} s)")
-    return 0
+# -- the table -----------------------------------------------------------------------------------
+
+
+def _scaling_line(r: dict) -> str:
+    if "error" in r:
+        return f"{r['backend']:<6} {r['runs']:>9,}  error: {r['error'][:100]}"
+    mark = " (interpreted)" if r["interpreted"] else ""
+    return (f"{r['backend']:<6} {r['runs']:>9,} {r['devices']:>3} {r['chunk_trials']:>5} "
+            f"{r['steps_per_s']:>15,.0f} {r['us_per_dependent_step']:>9.1f} "
+            f"{r['compile_s']:>9.2f} {r['run_s']:>8.3f}{mark}")  # fmt: skip
+
+
+def _fig3_line(f: dict) -> str:
+    size = f"Fig. 3, {f['requested']} path, {f['sets']} sets x 3 learners x {f['trials']:,} trials"
+    if "error" in f:
+        return f"{size}: {f['error'][:300]}"
+    mem, kind = f["device_peak_bytes"] or f["peak_rss_bytes"], "device peak" if f[
+        "device_peak_bytes"] else "peak RSS"  # fmt: skip
+    return (
+        f"{size}: {f['wall_s']:.2f} s (compile {f['compile_s']:.2f} s, run "
+        f"{f['run_s']:.2f} s), {kind} {mem / 2**20:,.0f} MiB, ran {f['backend']}"
+    )
+
+
+def _command_line(c: dict) -> str:
+    if "error" in c:
+        return f"whole command: {c['error'][:300]}"
+    return (f"whole command, reproduce capture {c['sets']} sets x {c['trials']:,} trials "
+            f"({c['backend']}): {c['wall_s']:.2f} s = import {c['import_s']:.2f} + compile "
+            f"{c['compile_s']:.2f} + run {c['run_s']:.2f} + files {c['files_s']:.2f} + exit "
+            f"{c['exit_s']:.2f} s")  # fmt: skip
+
+
+def _kernel_line(k: dict) -> str:
+    if "error" in k:
+        return f"kernel Triton IR: {k['error'][:300]}"
+    return "\n".join(
+        f"kernel Triton IR, draws by {lay}, {r['sets']} sets x {r['chunk']} trials: {r['ops']} "
+        f"ops ({r['loads']} loads, {r['stores']} stores, {r['loops']} loops); step loop "
+        f"{r['step_loop']['ops']} ops ({r['step_loop']['loads']} loads, "
+        f"{r['step_loop']['stores']} stores)"
+        for lay, r in k.items()
+    )
+
+
+def _agreement_line(a: dict) -> str:
+    worst = max(a["rows"], key=lambda r: abs(r["z"]))
+    return (f"agreement {a['baseline']} vs JAX ({a['sets_baseline']} vs {a['sets_jax']} sets x "
+            f"{a['trials']} trials): {'agree' if a['all_agree'] else 'DISAGREE'}, worst |z| "
+            f"{abs(worst['z']):.2f} ({worst['run']}, {worst['window']})")  # fmt: skip
+
+
+def table(result: dict) -> str:
+    """The bench's result as the text table it prints."""
+    m, cap = result["machine"], result["capture"]
+    lines = [
+        f"jaxattn bench{' --quick' if result['quick'] else ''}  {result['date']}",
+        f"machine: {m['cpu']} x {m['cpu_cores']} cores; {m['backend']} {m['devices']} x "
+        f"{m['device_kind']}; jax {result['versions']['jax']}; load {result['load_before']} -> "
+        f"{result['load_after']}",
+        "",
+        "Capture learner throughput (one step: one decision and one update of one run)",
+        f"{'path':<6} {'runs':>9} {'dev':>3} {'chunk':>5} {'steps/s':>15} {'us/step':>9} "
+        f"{'compile s':>9} {'run s':>8}",
+    ]
+    lines += [_scaling_line(r) for r in cap["scaling"] + cap["single_device"]]
+    lines += [f"NumPy, {r['runs']:,} runs: {r['steps_per_s']:,.0f} steps/s"
+              for r in result["baselines"]["numpy"]]  # fmt: skip
+    if result["baselines"]["python"]:
+        lines.append(f"Python, one run: {result['baselines']['python']['steps_per_s']:,.0f}")
+    lines += [f"  {k}: {'-' if v is None else f'{v:,.1f}'}" for k, v in result["ratios"].items()]
+    lines += [""] + [_fig3_line(f) for f in cap["fig3"]]
+    lines += [_command_line(result["command"])] if result.get("command") else []
+    lines += [_kernel_line(result["kernel_ir"])] if result.get("kernel_ir") else []
+    lines += [_agreement_line(a) for a in result["agreement"].values()]
+    ar = result["arena"]
+    lines.append("")
+    if "worlds" not in ar:
+        lines.append(f"arena: {ar.get('skipped') or ar.get('error', '')[:300]}")
+    for w, r in ar.get("worlds", {}).items():
+        lines.append(f"arena, {int(w):,} worlds: {r['physics_steps_per_s']:,.0f} physics steps/s, "
+                     f"{r['primitive_steps_per_s']:,.1f} primitive steps/s, "
+                     f"{r['async_world_seconds_per_s']:,.0f} async world-s/s")  # fmt: skip
+    return "\n".join(lines)
 
 
 def _jsonable(x):
@@ -670,9 +405,50 @@ def _jsonable(x):
         return [_jsonable(v) for v in x]
     if isinstance(x, float) and not math.isfinite(x):
         return None
-    if hasattr(x, "item"):
-        return _jsonable(x.item())
-    return x
+    return _jsonable(x.item()) if hasattr(x, "item") else x
+
+
+def main(argv: list[str]) -> int:
+    from jaxattn.cli import _use_all_cores
+
+    args = _parser().parse_args(argv)
+    _use_all_cores()  # as the CLI: every CPU core a JAX device; before jax is imported
+    # on a GPU: no preallocation, so that the subprocesses (run first) find the card free
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.92")
+    load_before, t_start = [round(x, 2) for x in os.getloadavg()], time.perf_counter()
+    import jax
+
+    from jaxattn.experiments.common import versions, write_json
+
+    s = _settings(args, jax.default_backend() == "gpu")
+    result = {"schema": SCHEMA, "quick": args.quick, "partial": True,
+              "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+              "machine": _machine(jax), "versions": versions(), "settings": s,
+              "options": dataclasses.asdict(_options(s)), "load_before": load_before,
+              "capture": {"scaling": [], "single_device": [], "fig3": []},
+              "baselines": {"numpy": [], "python": {}}, "ratios": {}, "agreement": {}}  # fmt: skip
+
+    def save():
+        result["elapsed_s"] = time.perf_counter() - t_start
+        return write_json(args.out / "bench.json", _jsonable(result))
+
+    def log(msg: str) -> None:
+        print(msg, flush=True)
+
+    log(f"jaxattn bench: {jax.default_backend()}, {len(jax.local_devices())} device(s)")
+    _subprocesses(result, s, log, save, args.arena_timeout)
+    _kernel_ir(result, s, log)
+    _scaling(result, s, log, save, jax)
+    _baselines(result, s, log)
+    save()
+    _agreement(result, s, log)
+    result.update(partial=False, load_after=[round(x, 2) for x in os.getloadavg()])
+    path = save()
+    text = table(result)
+    (args.out / "bench.txt").write_text(text + "\n")
+    print(f"\n{text}\n\nwrote {path} ({time.perf_counter() - t_start:.0f} s)")
+    return 0
 
 
 if __name__ == "__main__":
