@@ -1,6 +1,6 @@
 """The learner API for those who import it (issue 14): refusals of wrong arguments, list dims,
 ``stack_learners`` in ``jaxattn.learners``, and the one-transition helper against a hand
-computation and in the README's own-task example."""
+computation, and the README's quick start (an own task through the batched trainer)."""
 
 import re
 from pathlib import Path
@@ -127,19 +127,37 @@ def test_transition_by_hand(jit, eps, u, terminal, a_next, delta):
 
 
 def _readme_example() -> str:
-    text = README.read_text()
-    section = text.split("### Your own task, one transition at a time", 1)[1]
+    """The README's quick start: the first Python block of its section "The library"."""
+    section = README.read_text().split("\n## The library\n", 1)[1]
     return re.search(r"```python\n(.*?)```", section, re.S).group(1)
 
 
-def test_readme_own_task_example_learns_the_chain():
+def _always_right_success(slip=0.3, start=3, end=6, steps=12) -> float:
+    """P(the chain's reference, always moving right, reaches ``end`` before 0 within ``steps``
+    moves): the README's chain, by dynamic programming over the position."""
+    p = np.zeros(end + 1)
+    p[start], won = 1.0, 0.0
+    for _ in range(steps):
+        q = np.zeros_like(p)
+        q[2:] += (1 - slip) * p[1:-1]  # from 1..end-1, one to the right
+        q[:-2] += slip * p[1:-1]  # and one to the left
+        won += q[end]
+        q[0] = q[end] = 0.0  # the episode has ended there
+        p = q
+    return won
+
+
+def test_readme_quick_start_trains_its_own_task():
+    code = _readme_example()
+    assert len(code.splitlines()) <= 25  # the README promises a short example
     ns: dict = {}
-    exec(compile(_readme_example(), "README.md", "exec"), ns)
-    q, rewards = ns["q"], ns["rewards"]
-    # From the middle, the best return after right / stay / left is gamma^2, gamma^3, gamma^4
-    # (0.81, 0.729, 0.656: +1 three, four, five steps on); epsilon-greedy values lie below.
-    assert float(q[2]) > float(q[1]) > float(q[0])
-    assert 0.7 < float(q[2]) <= 0.81 + 1e-6
-    # most episodes end at the rewarding end once learned: far more +1 than -1 in the last third
-    last = np.asarray(rewards)[-1000:]
-    assert (last == 1).sum() > 5 * (last == -1).sum()
+    exec(compile(code, "README.md", "exec"), ns)
+    result = ns["result"]
+    assert result.run_names == ("sarsa1", "sarsa2", "proposed", "right")
+    s = np.asarray(result.success[0], np.float64)  # [sets, runs, trials]
+    assert s.shape == (8, 4, 1000)
+    first, last = s[:, :, :100].mean(axis=(0, 2)), s[:, :, -100:].mean(axis=(0, 2))
+    assert (last[:3] > first[:3] + 0.05).all(), (first, last)  # every learner learns
+    # the reference does not learn: its success is the walk's, within 4 standard errors
+    p = _always_right_success()
+    assert abs(s[:, 3].mean() - p) < 4 * np.sqrt(p * (1 - p) / s[:, 3].size)
