@@ -1,8 +1,7 @@
 """The throughput suite (``jaxattn bench``) and its NumPy and pure-Python baselines."""
 
-# What a bench JSON keeps of a caught error: a Triton or XLA message names its cause past its
-# first few hundred characters. Here, without jax, for the code that starts jax only in its
-# subprocesses.
+# What a bench JSON keeps of a caught error (a Triton or XLA message names its cause past its
+# first few hundred characters); without jax, for code that starts jax only in subprocesses.
 ERROR_CHARS = 2000
 
 

@@ -1,23 +1,19 @@
-"""Throughput of the MJX guiding arena: physics steps/s and primitive steps/s per world count.
+"""Throughput of the MJX guiding arena per number of worlds W: physics and primitive steps/s.
 
-Three measurements per number of worlds W (a fourth with several local devices), each compiled
-once (compile time reported apart) and timed over whole calls ended by ``block_until_ready``:
+Each measurement is compiled once (compile time reported apart) and timed over whole calls
+ended by ``block_until_ready``, every world in a ``lax.scan`` under ``vmap``:
 
-- physics: ``vmap`` of ``mjx.step`` over W worlds inside a ``lax.scan``, both robots driven by
-  fixed random commands (the arena's raw simulation rate; world-seconds/s = steps/s x dt);
-- primitives: ``vmap`` of ``env.step`` over W worlds inside a ``lax.scan``, uniformly random
-  primitives, episodes reset when done. Sensing, both robots' controllers and the guided robot's
-  rules run at the control rate. world-seconds/s counts each world's own primitive durations
-  (a batch runs as long as its longest primitive, so this is below the physics rate);
-- asynchronous primitives: ``vmap`` over W worlds of a ``lax.scan`` of ``env.async_step`` (one
-  segment, 1 s, per call): every world runs its own random primitive and takes a new one
-  when it ends, so no world waits for the batch's longest primitive. world-seconds/s counts
-  W x segments x 1 s, all of it primitive time; primitive steps/s counts the primitives that
-  ended. With several local devices (the CLI's XLA flags give the 2-core CPU two host devices),
-  it is measured once more with the worlds split over all of them by ``shard_map``, as the
-  trainer splits its sets.
+- physics: ``mjx.step`` with both robots driven by fixed random commands (the raw simulation
+  rate; world-seconds/s = steps/s x dt);
+- primitives: ``env.step`` with uniformly random primitives, episodes reset when done (sensing,
+  both controllers and the guided robot's rules at the control rate); world-seconds/s counts
+  each world's own primitive durations (a batch runs as long as its longest primitive);
+- asynchronous primitives: ``env.async_step``, one 1 s segment a call, every world taking a new
+  random primitive when its own ends; world-seconds/s counts W x segments x 1 s, primitive
+  steps/s the primitives that ended. With several local devices, once more with the worlds
+  split over all of them by ``shard_map`` (``async_sharded_*``).
 
-Run ``python -m benchmarks.arena`` for the table (``--quick`` for a short run).
+``python -m benchmarks.arena [--quick] [--worlds W ...]`` prints the rows as JSON.
 """
 
 from __future__ import annotations
@@ -67,11 +63,8 @@ def physics_rate(worlds: int, steps: int, params: guiding.GuidingParams, repeats
     if bool(jnp.isnan(out.qpos).any()):
         raise FloatingPointError("NaN in the physics benchmark")
     rate = worlds * steps / wall
-    return {
-        "physics_steps_per_s": rate,
-        "physics_world_seconds_per_s": rate * params.physics.timestep,
-        "physics_compile_s": compile_s,
-    }
+    return {"physics_steps_per_s": rate, "physics_compile_s": compile_s,
+            "physics_world_seconds_per_s": rate * params.physics.timestep}  # fmt: skip
 
 
 def primitive_rate(worlds: int, primitives: int, params: guiding.GuidingParams, repeats: int):
@@ -80,20 +73,17 @@ def primitive_rate(worlds: int, primitives: int, params: guiding.GuidingParams, 
         k_act, k_step, k_reset = jax.random.split(key, 3)
         actions = jax.random.randint(k_act, (worlds,), 0, guiding.N_ACTIONS)
         step_keys = jax.random.split(k_step, worlds)
-        states, obs, reward, done, info = jax.vmap(lambda k, s, a: guiding.step(k, s, a, params))(
-            step_keys, states, actions
-        )
+        step = jax.vmap(lambda k, s, a: guiding.step(k, s, a, params))
+        states, obs, reward, done, info = step(step_keys, states, actions)
         fresh = jax.vmap(lambda k: guiding.reset(k, params))(jax.random.split(k_reset, worlds))
-        states = jax.tree.map(
-            lambda a, b: jnp.where(done.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fresh, states
-        )
+        states = jax.tree.map(lambda a, b: jnp.where(done.reshape((-1,) + (1,) * (a.ndim - 1)),
+                                                     a, b), fresh, states)  # fmt: skip
         return (states, sim + info["duration"].sum()), reward
 
     @jax.jit
     def roll(states, key):
-        (states, sim), rewards = jax.lax.scan(
-            episode_step, (states, jnp.zeros(())), jax.random.split(key, primitives)
-        )
+        keys = jax.random.split(key, primitives)
+        (states, sim), rewards = jax.lax.scan(episode_step, (states, jnp.zeros(())), keys)
         return states, sim, rewards
 
     keys = jax.random.split(jax.random.PRNGKey(2), worlds)
@@ -101,16 +91,12 @@ def primitive_rate(worlds: int, primitives: int, params: guiding.GuidingParams, 
     (out, sim, _), compile_s, wall = _timed(roll, states, jax.random.PRNGKey(3), repeats=repeats)
     if bool(jnp.isnan(out.data.qpos).any()):
         raise FloatingPointError("NaN in the primitive benchmark")
-    return {
-        "primitive_steps_per_s": worlds * primitives / wall,
-        "primitive_world_seconds_per_s": float(sim) / wall,
-        "primitive_compile_s": compile_s,
-    }
+    return {"primitive_steps_per_s": worlds * primitives / wall, "primitive_compile_s": compile_s,
+            "primitive_world_seconds_per_s": float(sim) / wall}  # fmt: skip
 
 
 def async_rate(worlds: int, segments: int, params: guiding.GuidingParams, repeats: int, devices=1):
-    """Asynchronous primitives; the worlds are split over the first ``devices`` local devices
-    with ``shard_map`` (the 2-core CPU shows 2 host devices under the CLI's XLA flags)."""
+    """Asynchronous primitives, the worlds split over the first ``devices`` local devices."""
     import numpy as np
 
     def one_world(state, key):
@@ -132,23 +118,17 @@ def async_rate(worlds: int, segments: int, params: guiding.GuidingParams, repeat
     mesh = jax.sharding.Mesh(np.array(devs), ("worlds",))
     spec = jax.sharding.PartitionSpec("worlds")
     shard = jax.sharding.NamedSharding(mesh, spec)
-    roll = jax.jit(
-        jax.shard_map(
-            jax.vmap(one_world), mesh=mesh, in_specs=(spec, spec), out_specs=spec, check_vma=False
-        )
-    )
+    roll = jax.jit(jax.shard_map(jax.vmap(one_world), mesh=mesh, in_specs=(spec, spec),
+                                 out_specs=spec, check_vma=False))  # fmt: skip
     init = jax.jit(jax.vmap(lambda k: guiding.async_reset(k, params)), out_shardings=shard)
     states = init(jax.random.split(jax.random.PRNGKey(2), worlds))
     keys = jax.device_put(jax.random.split(jax.random.PRNGKey(3), worlds), shard)
     (out, ended), compile_s, wall = _timed(roll, states, keys, repeats=repeats)
     if bool(jnp.isnan(out.env.data.qpos).any()):
         raise FloatingPointError("NaN in the asynchronous primitive benchmark")
-    return {
-        "async_primitive_steps_per_s": int(ended.sum()) / wall,
-        "async_world_seconds_per_s": worlds * segments * guiding.segment_seconds(params) / wall,
-        "async_compile_s": compile_s,
-        "async_devices": len(devs),
-    }
+    return {"async_primitive_steps_per_s": int(ended.sum()) / wall,
+            "async_world_seconds_per_s": worlds * segments * guiding.segment_seconds(params) / wall,
+            "async_compile_s": compile_s, "async_devices": len(devs)}  # fmt: skip
 
 
 def run(worlds=(1, 64, 1024), seconds: float = 2.0, quick: bool = False, params=None) -> dict:
@@ -178,32 +158,12 @@ def run(worlds=(1, 64, 1024), seconds: float = 2.0, quick: bool = False, params=
     return results
 
 
-def _table(results: dict) -> str:
-    head = (
-        f"{'worlds':>7} {'physics steps/s':>16} {'phys world-s/s':>15} {'compile s':>9} "
-        f"{'primitive steps/s':>18} {'prim world-s/s':>15} {'compile s':>9} "
-        f"{'async prim steps/s':>18} {'async world-s/s':>15} {'compile s':>9} "
-        f"{'devices':>7} {'sharded world-s/s':>17}"
-    )
-    lines = [head]
-    for r in results.values():
-        lines.append(
-            f"{r['worlds']:>7} {r['physics_steps_per_s']:>16,.0f} "
-            f"{r['physics_world_seconds_per_s']:>15,.0f} {r['physics_compile_s']:>9.1f} "
-            f"{r['primitive_steps_per_s']:>18,.1f} {r['primitive_world_seconds_per_s']:>15,.0f} "
-            f"{r['primitive_compile_s']:>9.1f} "
-            f"{r['async_primitive_steps_per_s']:>18,.1f} {r['async_world_seconds_per_s']:>15,.0f} "
-            f"{r['async_compile_s']:>9.1f} {r.get('async_sharded_devices', 1):>7} "
-            f"{r.get('async_sharded_world_seconds_per_s', float('nan')):>17,.0f}"
-        )
-    return "\n".join(lines)
-
-
 if __name__ == "__main__":
+    import json
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--worlds", type=int, nargs="+", default=[1, 64, 1024])
     parser.add_argument("--seconds", type=float, default=2.0)
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
-    print(f"jax {jax.__version__}, devices {jax.devices()}")
-    print(_table(run(tuple(args.worlds), args.seconds, args.quick)))
+    print(json.dumps(run(tuple(args.worlds), args.seconds, args.quick), indent=1))

@@ -1,11 +1,9 @@
-"""JAX throughput of the capture learners, measured with the trainer's own compiled chunk.
+"""JAX throughput of the capture learners, with the trainer's own chunk and entry points.
 
-* :func:`throughput`: a learners-only batch (sets x the three learners, no reference policies,
-  so ``runs`` counts exactly the learner runs) laid out as :func:`jaxattn.train.train` lays it
-  out (flat ``[runs, cells * A]`` tables per layer, sets spread over devices with
-  ``shard_map``), its chunk compiled ahead of time, then timed call by call.
-* :func:`fig3`: ``jaxattn.runs.train_capture`` (references included), compile included, in a
-  fresh subprocess so that its peak memory is its own.
+* :func:`throughput`: a learners-only batch (no reference policies, so ``runs`` counts exactly
+  the learner runs) laid out as :func:`jaxattn.train.train` lays it out (flat tables per layer,
+  sets spread over devices with ``shard_map``), compiled ahead of time, timed call by call;
+* :func:`fig3`: ``jaxattn.runs.train_capture`` in a fresh process (its peak memory its own);
 * :func:`whole_command`: ``jaxattn reproduce capture`` from a cold process to its exit.
 
 One learner step is one decision plus one table update of one run.
@@ -61,46 +59,6 @@ def runs_layout(runs: int) -> tuple[int, tuple[str, ...]]:
     return runs // len(LEARNERS), LEARNERS
 
 
-def build(runs: int, chunk: int, devices, backend: str = "xla", options=BASE_OPTIONS) -> dict:
-    """``runs`` learner runs of the paper's config laid out for ``chunk`` trials a call on
-    ``devices`` (one only when the sets do not split evenly) and compiled for the chunk
-    ``backend`` with ``options``: the compiled call, its inputs and the compile's seconds
-    (tracing and lowering included)."""
-    cfg = C.CaptureExperiment()
-    sets, names = runs_layout(runs)
-    _, layers, tparams, lparams, all_names = build_capture(cfg)
-    pick = np.asarray([all_names.index(n) for n in names])
-    full = capture_task(cfg.task)
-    task = LearnersOnly(**{f.name: getattr(full, f.name) for f in dataclasses.fields(full)
-                           if f.name != "name"})  # fmt: skip
-    devices = list(devices)[: max(1, min(len(devices), sets))]
-    if sets % len(devices):
-        devices = devices[:1]
-    trainer = chunk_runner(
-        task, layers, chunk, backend, platform=devices[0].platform, options=options
-    )
-    lp = jax.tree.map(lambda x: np.broadcast_to(x[:, pick][None], (sets, 1, len(names))
-                                                + x.shape[2:]), lparams)  # fmt: skip
-    fn, shard = sharded_chunk_fn(trainer, devices)
-    n = sets * len(names)
-    shapes = [(n, size * layers.n_actions) for size in layers.sizes]
-    tables = tuple(jax.jit(lambda s=s: jnp.zeros(s, jnp.float32), out_shardings=shard)()
-                   for s in shapes)  # fmt: skip
-    keys = jax.device_put(set_keys(cfg.run.seed, range(sets)), shard)
-    lp = jax.tree.map(lambda x: jax.device_put(x, shard), lp)
-    tparams = jax.device_put(tparams, replicated(shard))
-    t0 = time.perf_counter()
-    with lowering(trainer, n // len(devices), cfg.run.trials):
-        lowered = jax.jit(fn, donate_argnums=0).lower(
-            tables, keys, jnp.int32(0), jnp.int32(chunk), lp, tparams
-        )
-    compiled = lowered.compile(compiler_options=options.compiler_options(devices[0].platform))
-    return {"call": compiled, "tables": tables, "args": (keys, lp, tparams), "runs": n,
-            "devices": len(devices), "steps": task.max_steps,
-            "compile_s": time.perf_counter() - t0,
-            "table_bytes": int(sum(np.prod(s) for s in shapes) * 4)}  # fmt: skip
-
-
 def chunk_for(runs: int, target_steps: float, max_chunk: int = 1000, n_steps: int = 25) -> int:
     """Trials per call so that one call does about ``target_steps`` learner steps."""
     return int(min(max_chunk, max(1, round(target_steps / (runs * n_steps)))))
@@ -108,36 +66,51 @@ def chunk_for(runs: int, target_steps: float, max_chunk: int = 1000, n_steps: in
 
 def throughput(runs: int, devices, *, target_steps: float, repeats: int, backend: str = "xla",
                options=BASE_OPTIONS) -> dict:  # fmt: skip
-    """Learner steps/s of ``runs`` parallel learner runs on the chunk ``backend``: the compile
-    apart, then one warm-up call and the median of ``repeats`` timed calls of ``chunk_trials``
-    trials each (each ended by ``block_until_ready``). ``interpreted``: the fused kernel ran
-    as Pallas' interpreter (off a GPU)."""
-    chunk = chunk_for(runs, target_steps)
-    b = build(runs, chunk, devices, backend, options)
-    times, success, tables = [], [], b["tables"]
-    for i in range(repeats + 1):
+    """Learner steps/s of ``runs`` parallel learner runs of the paper's config on the chunk
+    ``backend`` compiled with ``options``, on ``devices`` (on one when the sets do not split
+    evenly): the compile's seconds (tracing and lowering included), then one warm-up call and
+    the median of ``repeats`` timed calls of ``chunk_trials`` trials each, each ended by
+    ``block_until_ready``. ``interpreted``: the fused kernel ran in Pallas' interpreter."""
+    cfg, chunk = C.CaptureExperiment(), chunk_for(runs, target_steps)
+    sets, names = runs_layout(runs)
+    _, layers, tparams, lparams, all_names = build_capture(cfg)
+    pick = np.asarray([all_names.index(n) for n in names])
+    full = capture_task(cfg.task)
+    task = LearnersOnly(**{f.name: getattr(full, f.name) for f in dataclasses.fields(full)
+                           if f.name != "name"})  # fmt: skip
+    devices = list(devices)[: max(1, min(len(devices), sets))]
+    devices = devices if sets % len(devices) == 0 else devices[:1]
+    platform, n = devices[0].platform, sets * len(names)
+    trainer = chunk_runner(task, layers, chunk, backend, platform=platform, options=options)
+    fn, shard = sharded_chunk_fn(trainer, devices)
+    shapes = [(n, size * layers.n_actions) for size in layers.sizes]
+    tables = tuple(jax.jit(lambda s=s: jnp.zeros(s, jnp.float32), out_shardings=shard)()
+                   for s in shapes)  # fmt: skip
+    keys = jax.device_put(set_keys(cfg.run.seed, range(sets)), shard)
+    lp = jax.tree.map(lambda x: jax.device_put(np.broadcast_to(
+        x[:, pick][None], (sets, 1, len(names)) + x.shape[2:]), shard), lparams)  # fmt: skip
+    tparams = jax.device_put(tparams, replicated(shard))
+    t0 = time.perf_counter()
+    with lowering(trainer, n // len(devices), cfg.run.trials):
+        lowered = jax.jit(fn, donate_argnums=0).lower(
+            tables, keys, jnp.int32(0), jnp.int32(chunk), lp, tparams
+        )
+    call = lowered.compile(compiler_options=options.compiler_options(platform))
+    compile_s, times, success = time.perf_counter() - t0, [], []
+    for i in range(repeats + 1):  # the first call is the warm-up (allocation, threads' start)
         t0 = time.perf_counter()
-        tables, out = b["call"](tables, b["args"][0], jnp.int32(i * chunk), jnp.int32(chunk),
-                                *b["args"][1:])  # fmt: skip
+        tables, out = call(tables, keys, jnp.int32(i * chunk), jnp.int32(chunk), lp, tparams)
         jax.block_until_ready((tables, out))
-        if i:  # the first call is the warm-up (first-call allocation, thread start-up)
-            times.append(time.perf_counter() - t0)
-            success.append(float(np.asarray(out["success"]).mean()))
-    sec, steps = float(np.median(times)), b["runs"] * chunk * b["steps"]
-    return {"backend": backend, "runs": b["runs"], "devices": b["devices"],
-            "interpreted": backend == "pallas" and devices[0].platform != "gpu",
-            "chunk_trials": chunk, "learner_steps_per_call": steps, "compile_s": b["compile_s"],
-            "run_s": sec, "run_s_all": times, "steps_per_s": steps / sec,
-            "us_per_dependent_step": 1e6 * sec / (chunk * b["steps"]),
-            "table_bytes": b["table_bytes"], "success_rate": float(np.mean(success))}  # fmt: skip
-
-
-def jax_success(sets: int, trials: int, seed: int = 0) -> tuple[np.ndarray, tuple]:
-    """``train_capture`` at ``sets`` x ``trials`` (references included): success bool
-    ``[sets, runs, trials]`` and the run names."""
-    cfg = C.CaptureExperiment(run=C.RunConfig(sets=sets, trials=trials, seed=seed))
-    res = train_capture(C.set_field(cfg, "checkpoint.trials", (trials,)))
-    return np.asarray(res.success[0]), res.run_names
+        times += [time.perf_counter() - t0] if i else []
+        success += [float(np.asarray(out["success"]).mean())] if i else []
+    sec, steps = float(np.median(times)), n * chunk * task.max_steps
+    return {"backend": backend, "runs": n, "devices": len(devices),
+            "interpreted": backend == "pallas" and platform != "gpu", "chunk_trials": chunk,
+            "learner_steps_per_call": steps, "compile_s": compile_s, "run_s": sec,
+            "run_s_all": times, "steps_per_s": steps / sec,
+            "us_per_dependent_step": 1e6 * sec / (chunk * task.max_steps),
+            "table_bytes": int(sum(np.prod(s) for s in shapes) * 4),
+            "success_rate": float(np.mean(success))}  # fmt: skip
 
 
 def _env() -> dict:

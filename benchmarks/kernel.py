@@ -1,11 +1,10 @@
-"""The fused kernel as Triton sees it, on any machine (no GPU needed): the paper-scale kernel
-(:meth:`jaxattn.chunk_pallas.PallasChunk.kernel_fn`) lowered for CUDA on this machine's CPU,
-and the operations of its Triton IR (TTIR), as Pallas hands it to the GPU compiler.
+"""The fused kernel as Triton sees it, on any machine: the capture kernel
+(:meth:`jaxattn.chunk_pallas.PallasChunk.kernel_fn`) lowered for CUDA (no GPU needed), and the
+operations of its Triton IR (TTIR) as Pallas hands it to the GPU compiler.
 
 The kernel is two nested ``scf.for`` loops, the trials and, innermost, the steps of a trial:
-the step loop's operations are the instructions every lane runs at every step, and Triton's
-coalescing pass, the longest of its compile, walks a slice of the whole kernel for each memory
-operation (``tt.load``, ``tt.store``).
+the step loop's operations are what every lane runs at every step. Triton's coalescing pass
+walks a slice of the whole kernel for each memory operation (``tt.load``, ``tt.store``).
 """
 
 from __future__ import annotations
@@ -55,13 +54,10 @@ def kernel_ttir(sets: int = 100, chunk: int = 1000, options: CompileOptions = DE
 
     task, layers, tparams, lparams, names = build_capture(C.CaptureExperiment())
     runner = chunk_pallas.PallasChunk(task=task, layers=layers, chunk=chunk, options=options)
-    lp = jax.tree.map(
-        lambda x: jax.ShapeDtypeStruct((sets, 1, len(names)) + x.shape[2:], x.dtype), lparams
-    )
-    tables = tuple(
-        jax.ShapeDtypeStruct((sets * len(names), size * layers.n_actions), jnp.float32)
-        for size in layers.sizes
-    )
+    lp = jax.tree.map(lambda x: jax.ShapeDtypeStruct((sets, 1, len(names)) + x.shape[2:],
+                                                     x.dtype), lparams)  # fmt: skip
+    tables = tuple(jax.ShapeDtypeStruct((sets * len(names), size * layers.n_actions),
+                                        jnp.float32) for size in layers.sizes)  # fmt: skip
     i32 = jax.ShapeDtypeStruct((), jnp.int32)
     keys = jax.eval_shape(lambda: set_keys(0, range(sets)))
     drawn = jax.eval_shape(runner.draws_fn, keys, i32, lp, tparams)
@@ -105,10 +101,8 @@ def op_counts(ir: str) -> dict:
 def kernel_ops(sets: int = 100, chunk: int = 1000, options: CompileOptions = DEFAULT) -> dict:
     """:func:`op_counts` of the kernel with ``options`` in each draws layout, with the trace
     and lowering seconds: ``{layout: {...}}``."""
-    out = {}
-    for layout in DRAWS_LAYOUTS:
-        lowered = kernel_ttir(sets, chunk, dataclasses.replace(options, draws_layout=layout))
-        out[layout] = {"sets": sets, "chunk": chunk, "block": options.block,
-                       "trace_s": lowered["trace_s"], "lower_s": lowered["lower_s"],
-                       **op_counts(lowered["ttir"])}  # fmt: skip
-    return out
+    got = {lay: kernel_ttir(sets, chunk, dataclasses.replace(options, draws_layout=lay))
+           for lay in DRAWS_LAYOUTS}  # fmt: skip
+    return {lay: {"sets": sets, "chunk": chunk, "block": options.block, "trace_s": k["trace_s"],
+                  "lower_s": k["lower_s"], **op_counts(k["ttir"])}
+            for lay, k in got.items()}  # fmt: skip

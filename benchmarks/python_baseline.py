@@ -1,4 +1,4 @@
-"""Baseline (b): one run of the capture task (SPEC §1-2) as a plain Python loop.
+"""Baseline (b): one run of the capture task as a plain Python loop.
 
 Python floats and lists, the standard library's ``random``; no NumPy in the loop. The semantics
 are those of :mod:`benchmarks.numpy_baseline` and the JAX trainer: ``Q = lam1*Q1 + lam2*Q2 + b``,
@@ -24,14 +24,8 @@ def _bin(x: float, low: float, high: float, cells: int) -> int:
     return min(max(int(math.floor((x - low) / ((high - low) / cells))), 0), cells - 1)
 
 
-def run_one(
-    name: str,
-    trials: int,
-    *,
-    cfg: CaptureExperiment | None = None,
-    seed: int = 0,
-    tables: list | None = None,
-) -> list[bool]:
+def run_one(name: str, trials: int, *, cfg: CaptureExperiment | None = None, seed: int = 0,
+            tables: list | None = None) -> list[bool]:  # fmt: skip
     """Success of each trial of one run of ``name`` (a learner or a reference). If ``tables``
     is a list, the final flat tables ``Q1``, ``Q2`` (index ``3 * cell + action``) go into it."""
     cfg = cfg or CaptureExperiment()
@@ -43,11 +37,9 @@ def run_one(
     nx, ny, nz = t.dx_cells, t.dy_cells, t.ydot_cells
     sigma = math.sqrt(t.sigma2)
     learner = name in _MASKS
-    if learner:
-        m1, m2 = _MASKS[name]
-        a1, a2 = lc.alpha[0] * m1, lc.alpha[1] * m2
-        l1, l2 = lc.lam[0] * m1, lc.lam[1] * m2
-    eps, gamma, bias = lc.epsilon, lc.gamma, lc.bias
+    m1, m2 = _MASKS.get(name, (0.0, 0.0))
+    a1, a2 = lc.alpha[0] * m1, lc.alpha[1] * m2
+    par = (lc.lam[0] * m1, lc.lam[1] * m2, a1, a2, lc.epsilon, lc.gamma, lc.bias)
     q1 = [0.0] * (nx * ny * 3)
     q2 = [0.0] * (nx * ny * nz * 3)
     out = []
@@ -61,23 +53,7 @@ def run_one(
                     t.start_gap - k * step_gap, dy_low, dy_high, ny
                 )
                 c2 = c1 * nz + _bin(ydot, *t.ydot_range, nz)
-                q = [l1 * q1[3 * c1 + b] + l2 * q2[3 * c2 + b] + bias for b in range(3)]
-                if rng.random() < eps:
-                    a = rng.randrange(3)
-                else:
-                    best = max(q)
-                    a = rng.choice([b for b in range(3) if q[b] == best])
-                q_sa = q[a]
-                if prev is not None:
-                    i1, i2, pq = prev
-                    delta = gamma * q_sa - pq  # reward 0 before the last step
-                    q1[i1] += a1 * delta
-                    q2[i2] += a2 * delta
-                    if i1 == 3 * c1 + a:  # read Q(s, a) again where the update touched it
-                        q_sa += l1 * a1 * delta
-                    if i2 == 3 * c2 + a:
-                        q_sa += l2 * a2 * delta
-                prev = (3 * c1 + a, 3 * c2 + a, q_sa)
+                a, prev = _learner_step(rng, q1, q2, c1, c2, prev, par)
             else:
                 err = (p if name == "reference1" else p + u) - x_r
                 a = 2 if err > 0.5 * t.move else (0 if err < -0.5 * t.move else 1)
@@ -99,26 +75,37 @@ def run_one(
     return out
 
 
-def run(
-    sets: int,
-    trials: int,
-    *,
-    names: tuple[str, ...] = LEARNERS + REFERENCES,
-    cfg: CaptureExperiment | None = None,
-    seed: int = 0,
-) -> tuple[list[list[list[bool]]], tuple[str, ...], float]:
-    """``sets`` independent runs of every name, one after the other.
+def _learner_step(rng, q1, q2, c1: int, c2: int, prev, par) -> tuple[int, tuple]:
+    """A learner's step at cells ``c1``, ``c2``: its epsilon-greedy action, with the SARSA
+    update of the previous transition ``prev`` (reward 0) in place; returns the action and
+    this transition ``(index into q1, index into q2, Q(s, a))``."""
+    l1, l2, a1, a2, eps, gamma, bias = par
+    q = [l1 * q1[3 * c1 + b] + l2 * q2[3 * c2 + b] + bias for b in range(3)]
+    if rng.random() < eps:
+        a = rng.randrange(3)
+    else:
+        best = max(q)
+        a = rng.choice([b for b in range(3) if q[b] == best])
+    q_sa = q[a]
+    if prev is not None:
+        i1, i2, pq = prev
+        delta = gamma * q_sa - pq
+        q1[i1] += a1 * delta
+        q2[i2] += a2 * delta
+        if i1 == 3 * c1 + a:  # read Q(s, a) again where the update touched it
+            q_sa += l1 * a1 * delta
+        if i2 == 3 * c2 + a:
+            q_sa += l2 * a2 * delta
+    return a, (3 * c1 + a, 3 * c2 + a, q_sa)
 
-    Returns ``(success [sets][names][trials], names, seconds)``.
-    """
+
+def run(sets: int, trials: int, *, names: tuple[str, ...] = LEARNERS + REFERENCES,
+        cfg: CaptureExperiment | None = None, seed: int = 0) -> tuple:  # fmt: skip
+    """``sets`` independent runs of every name, one after the other: ``(success
+    [sets][names][trials], names, seconds)``."""
     t0 = time.perf_counter()
-    out = [
-        [
-            run_one(n, trials, cfg=cfg, seed=(seed * 1_000_003 + s) * 16 + i)
-            for i, n in enumerate(names)
-        ]
-        for s in range(sets)
-    ]
+    out = [[run_one(n, trials, cfg=cfg, seed=(seed * 1_000_003 + s) * 16 + i)
+            for i, n in enumerate(names)] for s in range(sets)]  # fmt: skip
     return out, tuple(names), time.perf_counter() - t0
 
 
@@ -133,13 +120,6 @@ def throughput(trials: int, seed: int = 0, repeats: int = 1) -> dict:
             run_one(n, trials, seed=seed + 10 * r + i)
         times.append(time.perf_counter() - t0)
     steps = len(LEARNERS) * trials * n_steps
-    times.sort()
-    sec = times[len(times) // 2]
-    return {
-        "runs": 1,
-        "trials": trials * len(LEARNERS),
-        "learner_steps": steps,
-        "run_s": sec,
-        "run_s_all": times,
-        "steps_per_s": steps / sec,
-    }
+    sec = sorted(times)[len(times) // 2]
+    return {"runs": 1, "trials": trials * len(LEARNERS), "learner_steps": steps, "run_s": sec,
+            "run_s_all": times, "steps_per_s": steps / sec}  # fmt: skip

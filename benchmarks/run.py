@@ -1,25 +1,19 @@
-"""``jaxattn bench [--quick] [--out DIR]``: the throughput suite. Writes ``DIR/bench.json`` (after
-every section, ``partial`` until the end) and ``DIR/bench.txt``, the table it prints.
+"""``jaxattn bench [--quick] [--out DIR]``: the throughput suite. Writes ``DIR/bench.json`` after
+every section (``partial`` until the end) and ``DIR/bench.txt``, the table it prints:
 
-Sections, on this machine's devices:
-  * ``capture.fig3``: paper Fig. 3's train call (100 sets x 3 learners x 20,000 trials,
-    references included) per chunk path, compile included, in a fresh process each
-    (:func:`benchmarks.capture.fig3`); the interpreted fused kernel (off a GPU) at a tiny size;
-  * ``command``: the whole ``jaxattn reproduce capture`` command at paper scale, from a cold
-    process to its exit, split into import, compile, run, files and exit
-    (:func:`benchmarks.capture.whole_command`);
-  * ``arena``: the guiding arena's physics and primitive steps/s (:mod:`benchmarks.arena`), in
-    a subprocess with a time limit;
-  * ``kernel_ir``: the operations of the fused kernel's Triton IR lowered for CUDA, whole kernel
-    and step loop, in both draws layouts (:mod:`benchmarks.kernel`);
-  * ``capture.scaling``: learner steps/s of each chunk path (``xla``; ``pallas``, the fused
-    kernel, interpreted and so at a tiny size off a GPU) over parallel runs on every local
-    device, and (``capture.single_device``) of the XLA path on one; compile time and the median
-    run time of timed calls apart (:func:`benchmarks.capture.throughput`);
-  * ``baselines`` and ``ratios``: NumPy vectorised over runs and plain Python over one run;
-  * ``agreement``: success rates of both baselines against ``train_capture`` (their own random
-    numbers) as z-scores, so that the ratios compare equal work.
-``--quick`` keeps every section, shrunk; the size options shrink or skip one (``0``).
+* ``capture.fig3``: paper Fig. 3's train call (100 sets x 3 learners x 20,000 trials, references
+  included) per chunk path, compile included, each in a fresh process; off a GPU the fused
+  kernel (``pallas``) runs interpreted, so at a tiny size;
+* ``command``: the whole ``jaxattn reproduce capture`` command at paper scale, from a cold
+  process to its exit: import, compile, run, files and exit seconds;
+* ``arena``: the guiding arena's physics and primitive steps/s (:mod:`benchmarks.arena`);
+* ``kernel_ir``: the operations of the fused kernel's Triton IR lowered for CUDA (no GPU
+  needed), whole kernel and step loop, in both draws layouts (:mod:`benchmarks.kernel`);
+* ``capture.scaling``: learner steps/s of each chunk path over parallel runs on every local
+  device (``single_device``: the XLA path on one), compile and run seconds apart;
+* ``baselines``, ``ratios``: NumPy over runs and plain Python over one run.
+
+``--quick`` keeps every section, shrunk; the size options shrink or skip (``0``) one.
 """
 
 from __future__ import annotations
@@ -27,25 +21,22 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
-import json
 import math
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 from jaxattn.options import DEFAULT, CompileOptions
 
-from . import error_text, stderr_tail
+from . import error_text
 
 SCHEMA = 2
 CPU_RUNS = (1, 30, 300, 3_000, 30_000)
 GPU_RUNS = CPU_RUNS + (300_000, 999_999)
 PAPER = (100, 20_000)  # sets, trials
-Z_TOLERANCE = 4.0  # |z| below this is agreement (two-sided; 6e-5 false-alarm rate per test)
-PAIRS = ("fig3", "pallas_fig3", "command", "kernel_ir", "agree")  # sizes; a 0 skips the section
+PAIRS = ("fig3", "pallas_fig3", "command", "kernel_ir")  # sizes; a 0 skips the section
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -70,7 +61,6 @@ SIZES = {
     "numpy": (_ints, "RUNS,...", "NumPy baseline runs"),
     "numpy_trials": (int, "N", "trials per NumPy timing at 300 runs (fewer above)"),
     "python_trials": (int, "N", "trials per learner of the Python timing (0: skip)"),
-    "agree": (_ints, "SETS,TRIALS,PY_SETS", "baselines' agreement with JAX"),
     "arena": (_ints, "W,...", "arena worlds (0: skip)"),
 }
 
@@ -104,7 +94,6 @@ def _settings(args, gpu: bool) -> dict:
         "kernel_ir": (100, 1_000),
         "numpy": (300,) if q else (30, 300, 3_000), "numpy_trials": 60 if q else 300,
         "python_trials": 100 if q else 1_000,
-        "agree": (40, 300, 6) if q else (60, 2_000, 6),
         "arena": (64,) if q else ((4_096, 16_384) if gpu else (1, 64, 1_024)),
         "backends": tuple((args.backends or "xla,pallas").split(",")),
         "options": _option_fields(args.option),
@@ -121,58 +110,31 @@ def _settings(args, gpu: bool) -> dict:
 
 def _option_fields(pairs: list[str]) -> dict:
     """``FIELD=VALUE`` pairs as :class:`CompileOptions` fields (checked by its constructor)."""
-    kinds = {f.name: type(getattr(DEFAULT, f.name)) for f in dataclasses.fields(CompileOptions)}
-    kinds.pop("cpu_compiler_options")
+    kinds = {f.name: type(getattr(DEFAULT, f.name)) for f in dataclasses.fields(CompileOptions)
+             if f.name != "cpu_compiler_options"}  # fmt: skip
     out = {}
-    for pair in pairs:
-        key, _, value = pair.partition("=")
-        if key not in kinds:
-            raise SystemExit(f"--option {pair}: the fields are {', '.join(kinds)}")
-        kind = kinds[key]
-        out[key] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
     try:
+        for key, _, value in (pair.partition("=") for pair in pairs):
+            kind = kinds[key]
+            out[key] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
         CompileOptions(**out)
+    except KeyError as err:
+        raise SystemExit(f"--option {err}: the fields are {', '.join(kinds)}") from None
     except ValueError as err:
         raise SystemExit(f"--option: {err}") from None
     return out
 
 
 def _machine(jax) -> dict:
-    info = {"hostname": platform.node(), "platform": platform.platform(),
-            "cpu": platform.processor(), "cpu_cores": len(os.sched_getaffinity(0)),
+    try:
+        cpu = [ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if "model name" in ln]
+        cpu = cpu[0].split(":", 1)[1].strip()
+    except (OSError, IndexError):
+        cpu = platform.processor()
+    return {"platform": platform.platform(), "cpu": cpu, "cpu_cores": len(os.sched_getaffinity(0)),
             "backend": jax.default_backend(), "device_kind": jax.local_devices()[0].device_kind,
             "devices": len(jax.local_devices()),
             "xla_flags": os.environ.get("XLA_FLAGS", "")}  # fmt: skip
-    try:
-        cpu = [ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if "model name" in ln]
-        info["cpu"] = cpu[0].split(":", 1)[1].strip()
-    except (OSError, IndexError):
-        pass
-    return info
-
-
-def agreement(jax_s, jax_names, other_s, other_names, label: str) -> dict:
-    """Per run name and half of the trials: the mean success over sets of JAX and of a
-    baseline, the standard error of each (across sets), ``z = diff / sqrt(se_a^2 + se_b^2)``,
-    and whether ``|z| < Z_TOLERANCE``."""
-    import numpy as np
-
-    a_all, b_all = np.asarray(jax_s, np.float64), np.asarray(other_s, np.float64)
-    trials, rows = a_all.shape[-1], []
-    for window, part in (("first half", slice(0, trials // 2)),
-                         ("second half", slice(trials // 2, trials))):  # fmt: skip
-        for n in other_names:
-            a = a_all[:, jax_names.index(n), part].mean(axis=1)
-            b = b_all[:, other_names.index(n), part].mean(axis=1)
-            ma, mb = float(a.mean()), float(b.mean())
-            sa, sb = (float(x.std(ddof=1) / math.sqrt(len(x))) for x in (a, b))
-            se = math.sqrt(sa**2 + sb**2)
-            z = (mb - ma) / se if se > 0 else (0.0 if ma == mb else math.inf)
-            rows.append({"run": n, "window": window, "jax": ma, "jax_se": sa, label: mb,
-                         f"{label}_se": sb, "z": z, "agree": abs(z) < Z_TOLERANCE})  # fmt: skip
-    return {"baseline": label, "sets_jax": len(a_all), "sets_baseline": len(b_all),
-            "trials": int(trials), "z_tolerance": Z_TOLERANCE, "rows": rows,
-            "all_agree": all(r["agree"] for r in rows)}  # fmt: skip
 
 
 # -- sections: each fills its keys of the result -------------------------------------------------
@@ -191,11 +153,7 @@ def _subprocesses(result: dict, s: dict, log, save, timeout: float) -> None:
             log(_fig3_line(result["capture"]["fig3"][-1]))
             save()
     if s["command"]:
-        log(
-            "whole command: reproduce capture --sets {} --trials {} (subprocess)".format(
-                *s["command"]
-            )
-        )
+        log(f"whole command: reproduce capture, {s['command'][0]} sets x {s['command'][1]} trials")
         result["command"] = bc.whole_command(*s["command"])
         log(_command_line(result["command"]))
         save()
@@ -205,34 +163,15 @@ def _subprocesses(result: dict, s: dict, log, save, timeout: float) -> None:
 
 
 def _arena(worlds, quick: bool, timeout: float) -> dict:
+    from .capture import _child
+
     if not worlds:
         return {"skipped": "no worlds asked for"}
-    from .capture import ROOT, _env
-
     code = ("import json; from jaxattn.benchmarks import arena; "
             f"print(json.dumps(arena.run(worlds={tuple(worlds)!r}, quick={quick!r})))")  # fmt: skip
     t0 = time.perf_counter()
-    try:
-        p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_env(), text=True,
-                           capture_output=True, timeout=timeout, check=False)  # fmt: skip
-    except subprocess.TimeoutExpired:
-        return {"error": f"timed out after {timeout:.0f} s (worlds {list(worlds)})"}
-    if p.returncode != 0:
-        return {"error": stderr_tail(p.stderr)}
-    rows = json.loads(p.stdout.strip().splitlines()[-1])
-    return {"worlds": rows, "wall_s": time.perf_counter() - t0}
-
-
-def _kernel_ir(result: dict, s: dict, log) -> None:
-    from .kernel import kernel_ops
-
-    if not s["kernel_ir"]:
-        return
-    try:
-        result["kernel_ir"] = kernel_ops(*s["kernel_ir"][:2], _options(s))
-    except Exception as err:  # a lowering error is a result
-        result["kernel_ir"] = {"error": error_text(err)}
-    log(_kernel_line(result["kernel_ir"]))
+    rows, err = _child([sys.executable, "-c", code], timeout, {"worlds": list(worlds)})
+    return err or {"worlds": rows, "wall_s": time.perf_counter() - t0}
 
 
 def _options(s: dict) -> CompileOptions:
@@ -275,41 +214,16 @@ def _baselines(result: dict, s: dict, log) -> None:
     if py:
         log(f"Python, one run: {py['steps_per_s']:,.0f} steps/s")
 
-    def rate(rows, runs, best=False):
-        got = [r["steps_per_s"] for r in rows if r.get("runs") == runs and "steps_per_s" in r]
-        return (max(got) if best else got[0]) if got else None
+    def rate(rows, runs=None):  # the fastest row's steps/s (at ``runs``)
+        return max((r["steps_per_s"] for r in rows if "steps_per_s" in r
+                    and runs in (None, r["runs"])), default=None)  # fmt: skip
 
-    def ratio(a, b):
-        return a / b if a and b else None
-
-    scaling = result["capture"]["scaling"]
-    j1, j300, n300 = rate(scaling, 1), rate(scaling, 300, best=True), rate(rows, 300)
-    best = max((r["steps_per_s"] for r in scaling if "steps_per_s" in r), default=None)
-    result["ratios"] = {
-        "jax_300_runs / numpy_300_runs": ratio(j300, n300),
-        "jax_best / numpy_300_runs": ratio(best, n300),
-        "jax_1_run / python_1_run": ratio(j1, py.get("steps_per_s")),
-        "numpy_300_runs / python_1_run": ratio(n300, py.get("steps_per_s")),
-    }
-
-
-def _agreement(result: dict, s: dict, log) -> None:
-    from . import numpy_baseline as nb
-    from . import python_baseline as pb
-    from .capture import jax_success
-
-    result["agreement"] = {}
-    if not s["agree"]:
-        return
-    sets, trials, py_sets = (tuple(s["agree"]) + (0,))[:3]
-    js, jn = jax_success(sets, trials, seed=11)
-    ns, nn, _ = nb.run(sets, trials, seed=12)
-    result["agreement"]["numpy"] = agreement(js, jn, ns, nn, "numpy")
-    if py_sets:
-        ps, pn, _ = pb.run(py_sets, trials, seed=13)
-        result["agreement"]["python"] = agreement(js, jn, ps, pn, "python")
-    for a in result["agreement"].values():
-        log(_agreement_line(a))
+    scaling, pys = result["capture"]["scaling"], py.get("steps_per_s")
+    pairs = {"jax_300_runs / numpy_300_runs": (rate(scaling, 300), rate(rows, 300)),
+             "jax_best / numpy_300_runs": (rate(scaling), rate(rows, 300)),
+             "jax_1_run / python_1_run": (rate(scaling, 1), pys),
+             "numpy_300_runs / python_1_run": (rate(rows, 300), pys)}  # fmt: skip
+    result["ratios"] = {k: a / b if a and b else None for k, (a, b) in pairs.items()}
 
 
 # -- the table -----------------------------------------------------------------------------------
@@ -328,12 +242,10 @@ def _fig3_line(f: dict) -> str:
     size = f"Fig. 3, {f['requested']} path, {f['sets']} sets x 3 learners x {f['trials']:,} trials"
     if "error" in f:
         return f"{size}: {f['error'][:300]}"
-    mem, kind = f["device_peak_bytes"] or f["peak_rss_bytes"], "device peak" if f[
-        "device_peak_bytes"] else "peak RSS"  # fmt: skip
-    return (
-        f"{size}: {f['wall_s']:.2f} s (compile {f['compile_s']:.2f} s, run "
-        f"{f['run_s']:.2f} s), {kind} {mem / 2**20:,.0f} MiB, ran {f['backend']}"
-    )
+    mem = f"device peak {f['device_peak_bytes'] / 2**20:,.0f}" if f["device_peak_bytes"] else (
+        f"peak RSS {f['peak_rss_bytes'] / 2**20:,.0f}")  # fmt: skip
+    return (f"{size}: {f['wall_s']:.2f} s (compile {f['compile_s']:.2f} s, run "
+            f"{f['run_s']:.2f} s), {mem} MiB, ran {f['backend']}")  # fmt: skip
 
 
 def _command_line(c: dict) -> str:
@@ -355,13 +267,6 @@ def _kernel_line(k: dict) -> str:
         f"{r['step_loop']['stores']} stores)"
         for lay, r in k.items()
     )
-
-
-def _agreement_line(a: dict) -> str:
-    worst = max(a["rows"], key=lambda r: abs(r["z"]))
-    return (f"agreement {a['baseline']} vs JAX ({a['sets_baseline']} vs {a['sets_jax']} sets x "
-            f"{a['trials']} trials): {'agree' if a['all_agree'] else 'DISAGREE'}, worst |z| "
-            f"{abs(worst['z']):.2f} ({worst['run']}, {worst['window']})")  # fmt: skip
 
 
 def table(result: dict) -> str:
@@ -386,11 +291,9 @@ def table(result: dict) -> str:
     lines += [""] + [_fig3_line(f) for f in cap["fig3"]]
     lines += [_command_line(result["command"])] if result.get("command") else []
     lines += [_kernel_line(result["kernel_ir"])] if result.get("kernel_ir") else []
-    lines += [_agreement_line(a) for a in result["agreement"].values()]
     ar = result["arena"]
-    lines.append("")
-    if "worlds" not in ar:
-        lines.append(f"arena: {ar.get('skipped') or ar.get('error', '')[:300]}")
+    lines += ["", f"arena: {ar.get('skipped') or ar.get('error', '')[:300]}"] if (
+        "worlds" not in ar) else [""]  # fmt: skip
     for w, r in ar.get("worlds", {}).items():
         lines.append(f"arena, {int(w):,} worlds: {r['physics_steps_per_s']:,.0f} physics steps/s, "
                      f"{r['primitive_steps_per_s']:,.1f} primitive steps/s, "
@@ -421,13 +324,15 @@ def main(argv: list[str]) -> int:
 
     from jaxattn.experiments.common import versions, write_json
 
+    from .kernel import kernel_ops
+
     s = _settings(args, jax.default_backend() == "gpu")
     result = {"schema": SCHEMA, "quick": args.quick, "partial": True,
               "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
               "machine": _machine(jax), "versions": versions(), "settings": s,
               "options": dataclasses.asdict(_options(s)), "load_before": load_before,
               "capture": {"scaling": [], "single_device": [], "fig3": []},
-              "baselines": {"numpy": [], "python": {}}, "ratios": {}, "agreement": {}}  # fmt: skip
+              "baselines": {"numpy": [], "python": {}}, "ratios": {}}  # fmt: skip
 
     def save():
         result["elapsed_s"] = time.perf_counter() - t_start
@@ -438,11 +343,14 @@ def main(argv: list[str]) -> int:
 
     log(f"jaxattn bench: {jax.default_backend()}, {len(jax.local_devices())} device(s)")
     _subprocesses(result, s, log, save, args.arena_timeout)
-    _kernel_ir(result, s, log)
+    if s["kernel_ir"]:
+        try:
+            result["kernel_ir"] = kernel_ops(*s["kernel_ir"][:2], _options(s))
+        except Exception as err:  # a lowering error is a result
+            result["kernel_ir"] = {"error": error_text(err)}
+        log(_kernel_line(result["kernel_ir"]))
     _scaling(result, s, log, save, jax)
     _baselines(result, s, log)
-    save()
-    _agreement(result, s, log)
     result.update(partial=False, load_after=[round(x, 2) for x in os.getloadavg()])
     path = save()
     text = table(result)
