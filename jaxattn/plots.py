@@ -49,25 +49,50 @@ def learner_labels(n_layers: int) -> dict[str, str]:
 
 def _save(fig, path, tight: bool = True) -> Path:
     """Write ``fig`` (atomically) and close it. ``tight`` crops to the drawn content, which
-    draws the figure twice; a figure laid out on a fixed grid with its own margins skips it."""
+    draws the figure twice; a figure laid out on a fixed grid with its own margins skips it. A
+    write that fails (a full disk) leaves no partial file."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
     fmt = path.suffix.lstrip(".") or "png"
-    fig.savefig(tmp, dpi=120, bbox_inches="tight" if tight else None, format=fmt)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        fig.savefig(tmp, dpi=120, bbox_inches="tight" if tight else None, format=fmt)
+        tmp.replace(path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        if err.filename is None and err.errno is not None:  # (the PNG encoder names no file)
+            raise OSError(err.errno, err.strerror, str(path)) from None
+        raise
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    finally:
+        plt.close(fig)
     return path
 
 
 def _curve_title(w: int, n: int, xlabel: str, spread: str) -> str:
-    """A panel's title; one of a run shorter than the window says so: its curve is the running
-    mean from the first trial (the moving average's expanding start)."""
+    """A panel's title: what its curves average. A run shorter than the window is averaged from
+    its first trial on (the moving average's expanding start), and the title says so."""
     if n < w:
         return (
-            f"{w}-{xlabel} moving average{spread}\nthe run ({n} {xlabel}s) is shorter than the "
-            "window: running mean"
+            f"running mean from {xlabel} 1{spread}\n(the run's {n:,} {xlabel}s are fewer than "
+            f"the {w:,}-{xlabel} window)"
         )
-    return f"{w}-{xlabel} moving average{spread}"
+    return f"{w:,}-{xlabel} moving average{spread}"
+
+
+def _curve_ylabel(w: int, n: int, xlabel: str) -> str:
+    """A panel's y label: the success rate and what it is the mean of."""
+    if n < w:
+        return f"success rate\n(running mean from {xlabel} 1)"
+    return f"success rate\n(mean over the last {w:,} {xlabel}s)"
+
+
+def _curve_skip(w: int, n: int) -> int:
+    """How many first points of a ``w``-window curve of ``n`` points the y range ignores: the
+    expanding start averages few trials (the first is one trial's 0 or 1), so its spike would
+    set the range. The first window, at most a tenth of the run."""
+    return min(w, n // 10)
 
 
 def _curve_legend(fig, axes) -> None:
@@ -79,16 +104,21 @@ def _curve_legend(fig, axes) -> None:
     )  # fmt: skip
 
 
-def _curve_panels(curves, n, windows, path, title, xlabel, dotted, labels,
-                  spread=", mean ± std over sets", hide_in_last=()) -> Path:  # fmt: skip
-    """Shared drawing of Fig. 3 / Fig. 8: ``curves(w) -> [(name, mean, band or None)]`` per
-    moving-average window ``w``; the last panel leaves out ``hide_in_last`` (a zoom)."""
+def _curve_figure(curves, n, windows, title, xlabel, dotted, labels,
+                 spread=", mean ± std over sets", hide_in_last=()):  # fmt: skip
+    """The figure of Fig. 3 / Fig. 8 (not saved): ``curves(w) -> [(name, mean, band or None)]``
+    per moving-average window ``w``; the last panel leaves out ``hide_in_last`` (a zoom).
+
+    A panel's y range is 0 to the highest point of its curves and bands after their first
+    :func:`_curve_skip` points, plus a tenth: the first trials' averages of few trials may run off
+    its top."""
     fig, axes = plt.subplots(
         1, len(windows), figsize=(6 * len(windows), 4.2), squeeze=False, layout="constrained"
     )
     x = np.arange(1, n + 1)
     for p, (ax, w) in enumerate(zip(axes[0], windows, strict=True)):
         top, banded = 0.0, False
+        skip = _curve_skip(w, n)
         hidden = hide_in_last if p == len(windows) - 1 else ()
         for name, m, s in curves(w):
             if name in hidden:
@@ -96,22 +126,28 @@ def _curve_panels(curves, n, windows, path, title, xlabel, dotted, labels,
             style = ":" if name in dotted else "-"
             color = COLORS.get(name)
             ax.plot(x, m, style, color=color, lw=1.6, label=(labels or LABELS).get(name, name))
-            top = max(top, float(np.max(m)))
+            top = max(top, float(np.max(m[skip:])))
             if s is not None and name not in dotted:
                 ax.fill_between(x, m - s, m + s, color=color, alpha=0.15, lw=0)
-                top = max(top, float(np.max(m + s)))
+                top = max(top, float(np.max((m + s)[skip:])))
                 banded = True
         ax.set_xlabel(xlabel)
-        ax.set_ylabel(f"success rate ({w}-{xlabel} moving average)")
+        ax.set_ylabel(_curve_ylabel(w, n, xlabel))
         ax.set_xlim(1, n)
-        ax.set_ylim(0, min(1.0, max(0.02, 1.08 * top)))
+        ax.set_ylim(0, min(1.0, max(0.02, 1.1 * top)))
         ax.grid(alpha=0.3)
         zoom = f"\n(zoomed in: {', '.join(hidden)} not shown)" if hidden else ""
         label = spread if banded else ", mean over sets"
         ax.set_title(_curve_title(w, n, xlabel, label) + zoom, fontsize=11)
-    if title:
-        fig.suptitle(title)
+    fig.suptitle(f"success rate per {xlabel}" + (f": {title}" if title else ""))
     _curve_legend(fig, axes)
+    return fig
+
+
+def _curve_panels(curves, n, windows, path, title, xlabel, dotted, labels,
+                  spread=", mean ± std over sets", hide_in_last=()) -> Path:  # fmt: skip
+    """:func:`_curve_figure`, written to ``path``."""
+    fig = _curve_figure(curves, n, windows, title, xlabel, dotted, labels, spread, hide_in_last)
     return _save(fig, path, tight=False)  # constrained layout keeps the legend in the figure
 
 
@@ -130,9 +166,11 @@ def success_curves(
     """The paper's Fig. 3 (and Fig. 8): one panel per moving-average window, the mean across
     sets with a band of ± ``band`` ("std": the standard deviation across sets, the paper's;
     "se": the standard error of the mean across sets); references dotted; the legend below the
-    panels. The y range fits the curves and their bands; ``hide_in_last`` names runs left out of
-    the last panel, which then zooms in on the others. A run shorter than a window draws the
-    run-long average and its panel's title says so. ``success``: [sets, runs, trials] (0/1)."""
+    panels. The y range fits the curves and their bands after the first window (the spike of
+    the first trials' averages of few trials is left out of it); ``hide_in_last`` names runs
+    left out of the last panel, which then zooms in on the others. A run shorter than a window
+    draws the running mean from its first trial, and its panel's title and y label say so.
+    ``success``: [sets, runs, trials] (0/1)."""
     success = np.asarray(success)
     if success.dtype != np.bool_:
         success = success.astype(np.float64)
@@ -264,6 +302,29 @@ def _image(ax, img, mesh, cmap, vmin, vmax):
     )
 
 
+PANEL_CHARS = 52  # characters of 10-point text that fit across one 4.6-inch map panel
+
+
+def _fill(text: str, panels: int) -> str:
+    """``text`` wrapped to the width of ``panels`` map panels (each line kept as given where
+    it fits)."""
+    import textwrap
+
+    width = PANEL_CHARS * panels
+    return "\n".join(textwrap.fill(line, width) for line in text.split("\n"))
+
+
+def _dominance_bar(fig, im, axes, panels: int, label: str, deep: str, shallow: str) -> None:
+    """The colour bar of a dominance figure, on top as in the paper: ticks 0, 0.5 and 1, and
+    what they mean in its label, wrapped to the figure's width between phrases (short tick
+    labels that cannot run into each other, with one panel or several)."""
+    bar = fig.colorbar(im, ax=axes, location="top", shrink=0.8, aspect=12 + 20 * min(panels, 2))
+    bar.set_ticks([0.0, 0.5, 1.0], labels=["0", "0.5", "1"])
+    phrases = [f"0 (red): {deep},", f"1 (blue): {shallow};", "dark grey: untouched"]
+    meaning = " ".join(p.replace(" ", "\u00a0") for p in phrases)  # (no break inside one)
+    bar.set_label(_fill(f"{label}\n{meaning}", panels), fontsize=9)
+
+
 def dominance_maps(
     panels,
     mesh,
@@ -293,12 +354,12 @@ def dominance_maps(
         _axis_labels(ax, mesh)
     for ax in axes[0][1:]:
         ax.set_ylabel("")
-    bar = fig.colorbar(im, ax=list(axes[0]), location="top", shrink=0.8, aspect=40)
-    bar.set_ticks([0.0, 0.5, 1.0])
-    bar.set_ticklabels(["0: layer 2 dominates (deep)", "0.5", "1: layer 1 dominates (shallow)"])
-    bar.set_label(f"{label}; dark grey: untouched")
+    _dominance_bar(
+        fig, im, list(axes[0]), n, label,
+        "layer 2 dominates (deep)", "layer 1 dominates (shallow)",
+    )  # fmt: skip
     if title:
-        fig.suptitle(title)
+        fig.suptitle(_fill(title, n))
     return _save(fig, path)
 
 
@@ -325,12 +386,12 @@ def dominance_rows(rows, mesh, path, robot_radius: float | None = None, title: s
                 ax.set_ylabel("")
             else:
                 ax.set_ylabel(f"{label}\n{ax.get_ylabel()}", fontsize=9)
-    bar = fig.colorbar(im, ax=axes.ravel().tolist(), location="top", shrink=0.8, aspect=40)
-    bar.set_ticks([0.0, 0.5, 1.0])
-    bar.set_ticklabels(["0: the deeper layer dominates", "0.5", "1: the shallower layers dominate"])
-    bar.set_label("D_k, eq. 7 per layer; dark grey: untouched")
+    _dominance_bar(
+        fig, im, axes.ravel().tolist(), nc, "D_k, eq. 7 per layer",
+        "the deeper layer dominates", "the shallower layers dominate",
+    )  # fmt: skip
     if title:
-        fig.suptitle(title)
+        fig.suptitle(_fill(title, nc))
     return _save(fig, path)
 
 
