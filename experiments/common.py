@@ -21,7 +21,8 @@ def write_json(path: Path, data, indent: int | None = 1) -> Path:
     The file gets the permissions of any other new file (``0o666`` less the umask, as the
     figures get), not ``tempfile``'s private ``0o600``. ``indent=None`` writes it compact, with
     Python's C encoder: for files of long arrays (``metrics.json``: a paper-scale capture run's
-    3.4 MB took 0.19 s indented and 0.09 s compact on the 2-core CPU).
+    3.4 MB took 0.19 s indented and 0.09 s compact on the 2-core CPU). A write that fails (a
+    full disk) removes the temporary file and raises an :class:`OSError` naming ``path``.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -33,6 +34,11 @@ def write_json(path: Path, data, indent: int | None = 1) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as err:
+        Path(tmp).unlink(missing_ok=True)
+        if err.errno is not None and (err.filename is None or os.fspath(err.filename) == str(tmp)):
+            raise OSError(err.errno, err.strerror, str(path)) from None
+        raise
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -400,15 +406,18 @@ class BackgroundWrites:
     caller goes on training or drawing figures (the writes are mostly orbax and file I/O).
 
     What is handed over must be the caller's to give away: host arrays it no longer changes. A
-    write that failed is raised by the next :meth:`submit` or by :meth:`wait`. Leaving the
-    ``with`` block waits for every write, also when the block raised (then a write's own error
-    is dropped for the block's), so that nothing computed is lost to an early return.
+    write that failed is raised by the next :meth:`submit` or by :meth:`wait`, and the writes
+    given after it are not made: the files on disk stay those of the writes before it (a train
+    state saved after a snapshot that was lost would resume into a run without that snapshot).
+    Leaving the ``with`` block waits for every write, also when the block raised (then a write's
+    own error is dropped for the block's), so that nothing computed is lost to an early return.
     ``busy_s`` is the writer's time.
     """
 
     def __init__(self):
         self._pool = None
         self._pending: list = []
+        self._failed: BaseException | None = None
         self.busy_s = 0.0
 
     def __enter__(self):
@@ -423,9 +432,14 @@ class BackgroundWrites:
             f.result()
 
         def timed():
+            if self._failed is not None:  # an earlier write failed: this one is not made
+                raise self._failed
             t0 = time.perf_counter()
             try:
                 fn(*args)
+            except BaseException as err:
+                self._failed = err
+                raise
             finally:
                 self.busy_s += time.perf_counter() - t0
 

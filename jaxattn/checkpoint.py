@@ -17,7 +17,11 @@ state is the tables and the trial counter.
 
 from __future__ import annotations
 
+import glob
 import hashlib
+import logging
+import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,10 +63,69 @@ def _checkpointer():
     return ocp.Checkpointer(handler, multiprocessing_options=options)
 
 
+class _OrbaxThreadErrors(logging.Filter):
+    """Drops orbax's log records of an exception in one of its writer threads: the same
+    exception is raised by the save that started the thread (and :func:`save` turns it into one
+    :class:`OSError`), so the record only repeats it, traceback and all."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (
+            record.levelno >= logging.ERROR
+            and "orbax" in record.pathname
+            and "raised an exception" in str(record.msg)
+        )
+
+
+_ORBAX_FILTER = _OrbaxThreadErrors()
+_OS_ERROR_CODE = re.compile(r"os_error_code='?(\d+)")
+
+
+def _os_error(err: BaseException, path: Path) -> OSError | None:
+    """The :class:`OSError` behind a failed orbax write (a full disk, a folder that cannot be
+    written), naming ``path``; ``None`` for any other failure. Orbax raises the writer's
+    ``OSError`` or tensorstore's ``ValueError`` that quotes the error code."""
+    seen = err
+    while seen is not None:
+        if isinstance(seen, OSError) and seen.errno is not None:
+            return OSError(seen.errno, seen.strerror or os.strerror(seen.errno), str(path))
+        found = _OS_ERROR_CODE.search(str(seen))
+        if found:
+            code = int(found.group(1))
+            return OSError(code, os.strerror(code), str(path))
+        seen = seen.__cause__ or seen.__context__
+    return None
+
+
+def _await_orbax_writers(timeout: float = 60.0) -> None:
+    """Wait for orbax's writer threads of a failed save: one thread's error ends the save while
+    the others may still be writing into its temporary folder."""
+    import threading
+    import time
+
+    end = time.monotonic() + timeout
+    for t in threading.enumerate():
+        if type(t).__name__ == "_SignalingThread" and t is not threading.current_thread():
+            threading.Thread.join(t, max(0.0, end - time.monotonic()))
+
+
+def _remove_partial(tmp: Path) -> None:
+    """Remove what a save into ``tmp`` left behind (orbax writes into ``<tmp>.orbax-checkpoint-
+    tmp*`` first), freeing the space a failed save took."""
+    import shutil
+
+    for p in [tmp, *tmp.parent.glob(glob.escape(tmp.name) + ".orbax-checkpoint-tmp*")]:
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        elif p.exists():
+            p.unlink(missing_ok=True)
+
+
 def save(path, arrays: dict, meta: dict) -> Path:
     """Write ``arrays`` (a nested dict of arrays) and ``meta`` to the checkpoint folder ``path``.
 
-    An existing checkpoint at ``path`` is replaced only once the new one is complete.
+    An existing checkpoint at ``path`` is replaced only once the new one is complete. A write
+    that fails for want of space or permission raises one :class:`OSError` naming ``path``; it
+    leaves the existing checkpoint as it was and removes what it had written.
     """
     import orbax.checkpoint as ocp
 
@@ -70,14 +133,24 @@ def save(path, arrays: dict, meta: dict) -> Path:
     flat = _flatten(arrays)
     meta = dict(meta, format=FORMAT, digests={k: _digest(v) for k, v in flat.items()})
     tmp = path.with_name(path.name + ".new")
-    if tmp.exists():
-        import shutil
-
-        shutil.rmtree(tmp)
-    _checkpointer().save(
-        tmp,
-        args=ocp.args.Composite(state=ocp.args.StandardSave(arrays), meta=ocp.args.JsonSave(meta)),
-    )
+    absl = logging.getLogger("absl")
+    if _ORBAX_FILTER not in absl.filters:
+        absl.addFilter(_ORBAX_FILTER)
+    try:
+        _remove_partial(tmp)
+        _checkpointer().save(
+            tmp,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(arrays), meta=ocp.args.JsonSave(meta)
+            ),
+        )
+    except Exception as err:
+        _await_orbax_writers()
+        _remove_partial(tmp)
+        cause = _os_error(err, path)
+        if cause is None:
+            raise
+        raise cause from None
     if path.exists():
         import shutil
 
@@ -144,7 +217,7 @@ def load(path, expect_config: dict | None = None) -> Checkpoint:
         if _digest(v) != digests[k]:
             raise CheckpointError(f"{path}: array {k} is corrupt (digest mismatch)")
     if expect_config is not None and meta.get("config") != expect_config:
-        diff = first_difference(meta.get("config"), expect_config)
+        diff = first_difference(meta.get("config"), expect_config, other="expected")
         raise CheckpointError(f"{path}: written by another config ({diff})")
     return Checkpoint(arrays=arrays, meta=meta)
 
@@ -171,13 +244,15 @@ def _to_numpy(tree):
     return np.asarray(tree)
 
 
-def first_difference(a, b, prefix="") -> str:
-    """``"path.to.field: saved X, expected Y"`` for the first differing leaf of two JSON trees."""
+def first_difference(a, b, prefix="", other: str = "given") -> str:
+    """``"path.to.field: saved X, given Y"`` for the first differing leaf of two JSON trees: the
+    saved one ``a`` and ``b``, named ``other`` (``"given"``: the config of the command line;
+    ``"expected"``: the config a reader asks for)."""
     if isinstance(a, dict) and isinstance(b, dict):
         for k in sorted(set(a) | set(b)):
             if a.get(k) != b.get(k):
-                return first_difference(a.get(k), b.get(k), f"{prefix}{k}.")
-    return f"{prefix.rstrip('.')}: saved {a!r}, expected {b!r}"
+                return first_difference(a.get(k), b.get(k), f"{prefix}{k}.", other)
+    return f"{prefix.rstrip('.')}: saved {a!r}, {other} {b!r}"
 
 
 def snapshot_arrays(tables: tuple, names, sweep_index: int = 0) -> dict:

@@ -18,6 +18,7 @@ Every reproduce command ends by printing its final success table (``summary.json
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import os
 import sys
@@ -39,6 +40,21 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message):  # one line, exit 2, no traceback
         raise UsageError(f"{self.prog}: {message}")
+
+    def _check_value(self, action, value):
+        """A value outside a positional's choices (a command's name): one line naming the
+        choices, and the nearest one where it looks like a typo (``reprodce``: reproduce)."""
+        choices = action.choices
+        if choices is None or value in choices:
+            return
+        import difflib
+
+        names = [str(c) for c in choices]
+        message = f"invalid choice: {value!r} (choose from {', '.join(names)})"
+        near = difflib.get_close_matches(str(value), names, n=1)
+        if near:
+            message += f"; did you mean {near[0]}?"
+        raise argparse.ArgumentError(action, message)
 
 
 SET_HELP = (
@@ -137,6 +153,11 @@ def _wrap(text: str) -> str:  # descriptions are raw (for the examples epilog): 
     return textwrap.fill(text, 88)
 
 
+def _plain(text: str) -> str:
+    """Docstring text for the terminal: without reStructuredText's literal markup (````x````)."""
+    return text.replace("``", "")
+
+
 PROGRESS_HELP = "no progress bar on stderr (default: shown)"
 FORCE_HELP = "overwrite an existing non-empty --out folder (default: refuse it)"
 
@@ -176,7 +197,7 @@ def _parser() -> argparse.ArgumentParser:
 
     cap_run, gd_run, gen_run = RunConfig(), GuidingRunConfig(), GeneralizeRunConfig()
     depth_sets, depth_trials = 20, 20000  # experiments.depth.SETS, TRIALS (no jax import here)
-    p = _Parser(prog="jaxattn", description=__doc__.split("\n")[0])
+    p = _Parser(prog="jaxattn", description=_plain(__doc__.split("\n")[0]))
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     rep = sub.add_parser("reproduce", help="train and write a figure's files")
@@ -246,7 +267,7 @@ def _parser() -> argparse.ArgumentParser:
         help="every figure, paper scale",
         description=_wrap(
             "The capture sweep over σ² = 0.15, 0.0225, then the guiding experiment, at paper "
-            "scale (what `make reproduce` runs). Given again, it continues an interrupted "
+            "scale (what make reproduce runs). Given again, it continues an interrupted "
             "experiment and leaves a finished one as it is."
         ),
     )
@@ -551,6 +572,7 @@ def _run(argv: list[str], worker=None) -> int:
     from jaxattn.train import NonFiniteError
 
     usage = (UsageError, ConfigError, OutputError, distributed.DistributedError)
+    args = None
     try:
         args = _parse(argv)
         if worker is not None:
@@ -581,6 +603,9 @@ def _run(argv: list[str], worker=None) -> int:
     except (CheckpointError, NonFiniteError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    except OSError as err:  # a full disk, a folder that cannot be written: one line
+        print(f"error: {_io_message(err, args)}", file=sys.stderr)
+        return 1
     except distributed.PeerError as err:  # process 0 failed: the same line and code here
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE if err.kind in {e.__name__ for e in usage} else 1
@@ -594,6 +619,36 @@ def _run(argv: list[str], worker=None) -> int:
         reason = str(err).splitlines()[0][:200] if str(err) else type(err).__name__
         print(f"error: {who}: lost a peer process or the coordinator ({reason})", file=sys.stderr)
         return EXIT_USAGE
+
+
+# What a full disk or a folder that cannot be written gives; the run can be continued once
+# the folder is writable again.
+WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EACCES, errno.EPERM, errno.EROFS}
+
+
+def _io_message(err: OSError, args) -> str:
+    """One line for an I/O error of a command: the file or folder, the reason, and for a write
+    that failed for want of space or permission how to go on once it is fixed."""
+    reason = err.strerror or str(err) or type(err).__name__
+    name = Path(os.fsdecode(err.filename)) if err.filename else None
+    if err.errno not in WRITE_ERRNOS:
+        return f"{name}: {reason}" if name else reason
+    out = (getattr(args, "resume", None) or getattr(args, "out", None)) if args else None
+    if out is None or name is None:
+        what = str(name or out or "a file")
+    elif name.absolute() == Path(out).absolute():
+        what = "the folder"
+    elif name.absolute().is_relative_to(Path(out).absolute()):
+        what = str(name.absolute().relative_to(Path(out).absolute()))
+    else:
+        what = str(name)
+    where = f"{out}: " if out is not None else ""
+    again = "then run the command again"
+    if out is not None and "resume" in vars(args):  # capture, guiding
+        again = f"then continue the run: jaxattn reproduce {args.experiment} --resume {out}"
+    elif getattr(args, "experiment", None) == "all":
+        again = f"then continue: jaxattn reproduce all --out {out}"
+    return f"{where}cannot write {what} ({reason}); free space or make the folder writable, {again}"
 
 
 def end_process(code: int) -> None:
