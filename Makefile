@@ -1,6 +1,7 @@
 # Two commands do everything on a fresh machine with Python 3.11+:
 #   make reproduce   - every figure of the paper, into results/
-#   make test        - lint, then the test suite
+#   make test        - lint, then the test suite (the documentation's -W build among its tests)
+#   make docs        - the documentation site, into build/docs/
 #
 # On a machine with an NVIDIA GPU, add GPU=cuda12 (or cuda13, after the CUDA major version of
 # the driver): the same commands then install CUDA-enabled jax at the version pyproject pins,
@@ -10,10 +11,10 @@ PYTHON ?= python3
 GPU    ?=
 VENV   := .venv
 BIN    := $(VENV)/bin
-EXTRAS := dev$(comma)gymnax$(if $(GPU),$(comma)$(GPU))
+EXTRAS := dev$(comma)gymnax$(comma)docs$(if $(GPU),$(comma)$(GPU))
 STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
-.PHONY: venv reproduce test lint bench clean
+.PHONY: venv reproduce test lint docs bench clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -39,6 +40,11 @@ TEST_WORKERS ?= auto
 test: lint
 	@$(BIN)/python -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile); \
 	rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; fi; exit $$rc
+
+# Warnings are errors: a broken cross-reference, a docstring that does not render or a page
+# left out of the table of contents fails the build (tests/test_docs.py builds the same way).
+docs: $(STAMP)
+	$(BIN)/sphinx-build -W --keep-going -b html docs build/docs
 
 bench: $(STAMP)
 	$(BIN)/jaxattn bench --out results/bench
