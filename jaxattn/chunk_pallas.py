@@ -41,16 +41,16 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import itertools
 import math
 import sys
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from jaxattn import learners as L
-from jaxattn.chunk_xla import Pending
+from jaxattn import algorithm
 from jaxattn.draws import choice_uniforms, chunk_draws
 from jaxattn.learners import Layers, LearnerParams
 from jaxattn.mesh import prefix_cells
@@ -108,10 +108,6 @@ def unsupported(task) -> str | None:
     if not callable(getattr(task, "features", None)):
         return "it has no elementwise features(state, params) (the observation as scalars)"
     return None
-
-
-def _lanes(x, block: int):
-    return jnp.broadcast_to(jnp.asarray(x), (block,))
 
 
 def _as_kernel_dtype(x):
@@ -454,10 +450,10 @@ def _pallas_call(kernel, n_prog, out_shape, aliases, interpret, block):
 def _rounded(x, all_ones):
     """``x``, rounded to float32 before anything adds it to a table value.
 
-    The XLA path adds each TD increment ``alpha * delta`` to its table in a scatter, after the
-    product is rounded; a compiler that sees ``v + alpha * delta`` in one loop body contracts it
-    into one FMA (XLA's CPU backend always allows that), which rounds once instead of twice and
-    lets the two paths drift apart by an ulp, then by a flipped near-tie. Passing the product's
+    The XLA path adds each TD increment (a learning rate times the TD error) to its table in a
+    scatter, after the product is rounded; a compiler that sees ``v + rate * error`` in one loop
+    body contracts it into one FMA (XLA's CPU backend always allows that), which rounds once
+    instead of twice and lets the two paths drift apart by an ulp, then by a flipped near-tie. Passing the product's
     bits through an AND with ``all_ones``, a run-time value the compiler cannot see is all ones,
     keeps the product rounded on its own.
     """
@@ -472,81 +468,132 @@ def _store(ref, index, value, mask):
     pl_triton.store(ref.at[index], value, mask=mask)
 
 
-def _kernel(*refs, spec: _Spec):
+class _Refs(NamedTuple):
+    """The kernel's inputs and outputs, by role (the order of ``PallasChunk.kernel_fn``'s call)."""
+
+    n_valid: Any
+    lp: Any
+    tp: list
+    reset: list
+    step: list
+    u: Any
+    tables: list
+    succ: Any
+    finite: Any
+    ret: Any
+
+
+def _split_refs(refs, spec: _Spec) -> _Refs:
+    refs, k = list(refs), spec.layers.n_layers
+    ends = list(itertools.accumulate([1, 1, spec.n_tp, spec.n_reset, spec.n_step, 1, k, k, 1, 1]))
+    parts = [refs[a:b] for a, b in itertools.pairwise([0, *ends])]
+    n_valid, lp, tp, reset, step, u, _, tables, succ, finite = parts
+    ret = refs[ends[-1]] if spec.record_returns else None
+    return _Refs(n_valid[0], lp[0], tp, reset, step, u[0], tables, succ[0], finite[0], ret)
+
+
+def _typed(values, dtypes):
+    """Kernel values (bools travel as int32) back in their own dtypes."""
+    return [
+        v != 0 if dt == jnp.bool_ else v.astype(dt) for v, dt in zip(values, dtypes, strict=True)
+    ]
+
+
+class _Lanes(NamedTuple):
+    """What the kernel's lanes of one GPU program run (see :func:`_lane_roles`)."""
+
+    lane: Any  # int32 [block], this program's lanes
+    run: Any  # the run each lane computes (padding lanes: the last run's, storing nothing)
+    noise: Any  # the row of its (set, sweep value)'s task noise
+    choice: Any  # the row of its (set, learner)'s choice uniforms
+    policy: Any  # 0: learn, p + 1: reference p
+    row: Any  # its table row
+    learns: Any  # bool [block]: it owns a table row and stores to it
+
+
+def _lanes_of(spec: _Spec) -> _Lanes:
     from jax.experimental import pallas as pl
 
-    task, layers, block = spec.task, spec.layers, spec.block
-    k_layers, n_actions, n_steps = layers.n_layers, layers.n_actions, task.max_steps
-    refs = list(refs)
-    n_valid_ref, lp_ref = refs[:2]
-    pos = 2
-    tp_refs = refs[pos : pos + spec.n_tp]
-    pos += spec.n_tp
-    reset_refs = refs[pos : pos + spec.n_reset]
-    pos += spec.n_reset
-    step_refs = refs[pos : pos + spec.n_step]
-    pos += spec.n_step
-    u_ref = refs[pos]
-    pos += 1
-    pos += k_layers  # the tables' inputs, aliased with the outputs below
-    table_refs = refs[pos : pos + k_layers]
-    pos += k_layers
-    succ_ref, finite_ref = refs[pos], refs[pos + 1]
-    ret_ref = refs[pos + 2] if spec.record_returns else None
-
-    lane = pl.program_id(0) * block + jnp.arange(block, dtype=jnp.int32)
-    live = lane < spec.n
-    run = jnp.minimum(lane, spec.n - 1)  # padding lanes read the last run and write nothing
+    lane = pl.program_id(0) * spec.block + jnp.arange(spec.block, dtype=jnp.int32)
+    run = jnp.minimum(lane, spec.n - 1)
     roles = spec.roles(run)
-    noise_i, choice_i, policy, row = (roles[k] for k in ("set_sweep", "choice", "policy", "row"))
-    n_valid = n_valid_ref[0]
-    # all ones, from a run-time value the compiler cannot see is never negative (_rounded)
-    all_ones = jnp.where(n_valid >= 0, jnp.int32(-1), jnp.int32(0))
-    learns = live & (policy == 0)  # the lanes that own a table row and store to it
-    lp = LearnerParams(
-        alpha=tuple(lp_ref[k, run] for k in range(k_layers)),
-        lam=tuple(lp_ref[k_layers + k, run] for k in range(k_layers)),
-        epsilon=lp_ref[2 * k_layers, run],
-        gamma=lp_ref[2 * k_layers + 1, run],
-        bias=lp_ref[2 * k_layers + 2, run],
-    )
+    policy = roles["policy"]
+    learns = (lane < spec.n) & (policy == 0)
+    return _Lanes(lane, run, roles["set_sweep"], roles["choice"], policy, roles["row"], learns)
 
-    def typed(values, dtypes):
-        return [
-            v != 0 if dt == jnp.bool_ else v.astype(dt)
-            for v, dt in zip(values, dtypes, strict=True)
-        ]
 
-    tp_values = [r[0] if spec.tp_scalar else r[run] for r in tp_refs]
-    tp = spec.tp[0].unflatten(typed(tp_values, spec.tp[1]))
+def _lane_access(spec: _Spec, refs: _Refs, lanes: _Lanes, tp, all_ones) -> algorithm.Access:
+    """The :class:`jaxattn.algorithm.Access` of the kernel: every lane one run, its table
+    row read by pointer loads and its update stored in place."""
+    task, layers, block = spec.task, spec.layers, spec.block
+    n_actions = layers.n_actions
     refs_fns = tuple(task.references.values())
 
-    def layer_values(cells):  # values[k][a] of every layer at its cell
+    def on_lanes(x):
+        return jnp.broadcast_to(jnp.asarray(x), (block,))
+
+    def read(tables, cells):
+        del tables
         return [
-            [table_refs[k][row, cells[k] * n_actions + a] for a in range(n_actions)]
-            for k in range(k_layers)
+            [t[lanes.row, c * n_actions + a] for a in range(n_actions)]
+            for t, c in zip(refs.tables, cells, strict=True)
         ]
 
-    def store_update(pend: Pending, inc, mask):  # Q_k[s_k, a] += inc_k (eqs. 4-5), in place
-        for k in range(k_layers):
-            col = pend.cells[k] * n_actions + pend.action
-            _store(table_refs[k], (row, col), pend.vals[k] + inc[k], mask)
+    def write(tables, pend, inc, mask):  # stores the carried value plus its increment
+        for t, c, v, x in zip(refs.tables, pend.cells, pend.vals, inc, strict=True):
+            _store(t, (lanes.row, c * n_actions + pend.action), v + x, lanes.learns & mask)
+        return tables
 
-    def all_finite(inc):
-        ok = jnp.isfinite(inc[0])
-        for x in inc[1:]:
-            ok = ok & jnp.isfinite(x)
-        return ok
+    def actions(a, state, running, dec):
+        for p, fn in enumerate(refs_fns):
+            a = jnp.where(lanes.policy == p + 1, on_lanes(fn(state, tp)), a)
+        return a, running
 
-    def at(ref, lanes, i):  # the draws of trial or step i of the lanes' own rows of ref
-        return ref[lanes, i] if spec.lanes_major else ref[i, lanes]
+    def task_step(state, a, z):
+        state, r, done, success = task.step_from_noise(state, a, z, tp)
+        state = jax.tree.map(on_lanes, state)
+        return state, on_lanes(r).astype(jnp.float32), on_lanes(done), on_lanes(success)
 
-    def step_draws(i):  # step i of the chunk (trial i // max_steps): the choice uniform, the
-        # task's step noise; the draws of steps are [trials * max_steps, lanes] (or transposed)
-        return at(u_ref, choice_i, i), tuple(at(r, noise_i, i) for r in step_refs)
+    return algorithm.Access(
+        cells=lambda state: prefix_cells(layers.mesh, task.features(state, tp), layers.dims),
+        read=read,
+        write=write,
+        rounded=lambda x: _rounded(x, all_ones),
+        learners=lambda x: x,
+        actions=actions,
+        task_step=task_step,
+    )
+
+
+def _kernel(*refs, spec: _Spec):
+    task, layers, block = spec.task, spec.layers, spec.block
+    k_layers, n_steps = layers.n_layers, task.max_steps
+    refs = _split_refs(refs, spec)
+    lanes = _lanes_of(spec)
+    run = lanes.run
+    n_valid = refs.n_valid[0]
+    # all ones, from a run-time value the compiler cannot see is never negative (_rounded)
+    all_ones = jnp.where(n_valid >= 0, jnp.int32(-1), jnp.int32(0))
+    lp = LearnerParams(
+        alpha=tuple(refs.lp[k, run] for k in range(k_layers)),
+        lam=tuple(refs.lp[k_layers + k, run] for k in range(k_layers)),
+        epsilon=refs.lp[2 * k_layers, run],
+        gamma=refs.lp[2 * k_layers + 1, run],
+        bias=refs.lp[2 * k_layers + 2, run],
+    )
+    tp_values = [r[0] if spec.tp_scalar else r[run] for r in refs.tp]
+    tp = spec.tp[0].unflatten(_typed(tp_values, spec.tp[1]))
+    access = _lane_access(spec, refs, lanes, tp, all_ones)
+
+    def at(ref, rows, i):  # the draws of trial or step i of the lanes' own rows of ref
+        return ref[rows, i] if spec.lanes_major else ref[i, rows]
+
+    def step_draws(i):  # step i of the chunk (trial i // max_steps): the choice uniform and
+        # the task's step noise; the draws of steps are [trials * max_steps, lanes] (or .T)
+        return at(refs.u, lanes.choice, i), tuple(at(r, lanes.noise, i) for r in refs.step)
 
     def reset_draws(t):  # trial t's reset noise
-        return tuple(at(r, noise_i, t) for r in reset_refs)
+        return tuple(at(r, lanes.noise, t) for r in refs.reset)
 
     last_step = spec.trials * n_steps - 1
 
@@ -561,89 +608,28 @@ def _kernel(*refs, spec: _Spec):
             drawn = (reset_draws(t), step_draws(t * n_steps))
         reset_raw, first = drawn
         valid = t < n_valid
-        reset = spec.reset[0].unflatten(typed(list(reset_raw), spec.reset[1]))
-        state = jax.tree.map(lambda x: _lanes(x, block), task.reset_from_noise(reset, tp))
-        zeros_i = jnp.zeros((block,), jnp.int32)
-        zeros_f = jnp.zeros((block,), jnp.float32)
-        false = jnp.zeros((block,), jnp.bool_)
-        pend = Pending(
-            has=false,
-            term=false,
-            cells=(zeros_i,) * k_layers,
-            action=zeros_i,
-            reward=zeros_f,
-            vals=(zeros_f,) * k_layers,
+        reset = spec.reset[0].unflatten(_typed(list(reset_raw), spec.reset[1]))
+        state = jax.tree.map(
+            lambda x: jnp.broadcast_to(x, (block,)), task.reset_from_noise(reset, tp)
         )
+        carry = algorithm.start(None, state, block, block, k_layers)
 
-        def step_body(k, carry):
-            state, alive, succ, finite, ret, pend, drawn = carry
+        def step_body(k, carry_drawn):
+            carry, drawn = carry_drawn
             if spec.prefetch:
                 next_draws = step_draws(jnp.minimum(t * n_steps + k + 1, last_step))
             else:
                 drawn = next_draws = step_draws(t * n_steps + k)
             u, z_raw = drawn
-            z = spec.step[0].unflatten(typed(list(z_raw), spec.step[1]))
-            cells = prefix_cells(layers.mesh, task.features(state, tp), layers.dims)
-            rows = layer_values(cells)
-            q = [L.total_value([rows[j][a] for j in range(k_layers)], lp) for a in range(n_actions)]
-            a = L.act_columns(u, q, lp.epsilon)
-            for p, fn in enumerate(refs_fns):
-                a = jnp.where(policy == p + 1, _lanes(fn(state, tp), block), a)
-            vals = []
-            for j in range(k_layers):
-                v = rows[j][0]
-                for b in range(1, n_actions):
-                    v = jnp.where(a == b, rows[j][b], v)
-                vals.append(v)
-            q_sa = L.total_value(pend.vals, lp)
-            delta = L.td_error(q_sa, pend.reward, L.total_value(vals, lp), pend.term, lp.gamma)
-            update = pend.has & valid
-            inc = [
-                _rounded(lp.alpha[j] * jnp.where(update, delta, 0.0), all_ones)
-                for j in range(k_layers)
-            ]
-            store_update(pend, inc, learns & update)
-            # x * 0 is 0 for a finite x and NaN otherwise: a NaN in the trial's sum says that
-            # an increment was not finite (one FMA a layer, against isfinite's bit tests)
-            for x in inc:
-                finite = finite + x * 0.0
-            vals = [
-                jnp.where((cells[j] == pend.cells[j]) & (a == pend.action) & pend.has,
-                          vals[j] + inc[j], vals[j])
-                for j in range(k_layers)
-            ]  # fmt: skip
-            new_state, r, done, success = task.step_from_noise(state, a, z, tp)
-            state = jax.tree.map(
-                lambda x, y: jnp.where(alive, _lanes(x, block), y), new_state, state
-            )
-            r = _lanes(r, block).astype(jnp.float32)
-            fresh = Pending(
-                has=alive,
-                term=_lanes(done, block),
-                cells=tuple(cells),
-                action=a,
-                reward=r,
-                vals=tuple(vals),
-            )
-            ret = ret + jnp.where(alive, r, 0.0)
-            succ = succ | (alive & success)
-            return state, alive & ~done, succ, finite, ret, fresh, next_draws
+            z = spec.step[0].unflatten(_typed(list(z_raw), spec.step[1]))
+            return algorithm.step(access, lp, valid, carry, u, z), next_draws
 
-        init = (state, ~false, false, zeros_f, zeros_f, pend, first)  # finite: sum of inc * 0
-        _, _, succ, finite, ret, pend, first = jax.lax.fori_loop(0, n_steps, step_body, init)
-        # The last transition is terminal (done or time limit): target = r.
-        q_sa = L.total_value(pend.vals, lp)
-        update = pend.has & valid
-        inc = [
-            _rounded(lp.alpha[j] * jnp.where(update, pend.reward - q_sa, 0.0), all_ones)
-            for j in range(k_layers)
-        ]
-        store_update(pend, inc, learns & update)
-        finite = (finite == 0.0) & all_finite(inc)
-        succ_ref[t, lane] = succ.astype(jnp.int32)
-        finite_ref[t, lane] = (finite | (policy != 0)).astype(jnp.int32)
-        if ret_ref is not None:
-            ret_ref[t, lane] = ret
+        carry, first = jax.lax.fori_loop(0, n_steps, step_body, (carry, first))
+        _, finite = algorithm.finish(access, lp, valid, carry)
+        refs.succ[t, lanes.lane] = carry.succ.astype(jnp.int32)
+        refs.finite[t, lanes.lane] = (finite | (lanes.policy != 0)).astype(jnp.int32)
+        if refs.ret is not None:
+            refs.ret[t, lanes.lane] = carry.ret
         return (ahead, first) if spec.prefetch else drawn
 
     jax.lax.fori_loop(0, spec.trials, trial_body, (reset_draws(0), step_draws(0)))

@@ -24,48 +24,136 @@ uniform is drawn for every step and used only where the run decides.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 
+from jaxattn import algorithm
 from jaxattn import learners as L
 from jaxattn.draws import trial_draws
 from jaxattn.learners import Layers, LearnerParams
 
 
-class Pending(NamedTuple):
-    """The transition waiting for its TD update (one learner, one run).
+class _Runs:
+    """How the XLA path lays out a batch: ``S`` sets x ``W`` sweep values x (``L`` learners then
+    ``P`` references), flattened set-major into ``N`` runs, of which the ``NL = S*W*L``
+    learners have table rows; and the :class:`jaxattn.algorithm.Access` over that layout."""
 
-    has:   bool []     a transition is pending
-    term:  bool []     it ended the episode (target = r)
-    cells: int32 [K]   its layer cells
-    action: int32 []
-    reward: float32 []
-    vals:  float32 [K] each layer's current table value at (cell, action)
-    """
+    def __init__(self, task, layers: Layers, n_sets: int, n_sweep: int, n_learners: int):
+        self.task, self.layers = task, layers
+        self.n_sets, self.n_sweep, self.n_learners = n_sets, n_sweep, n_learners
+        self.refs = tuple(task.references.values())
+        self.n_refs = len(self.refs)
+        self.n_runs = n_learners + self.n_refs
+        self.swr = (n_sets, n_sweep, self.n_runs)
+        self.n = n_sets * n_sweep * self.n_runs
+        self.n_l = n_sets * n_sweep * n_learners
+        # One int32 index per row (faster than a (run, column) pair: measured) while the
+        # values fit; the pair beyond 2**31 values a layer.
+        self.widths = [size * layers.n_actions for size in layers.sizes]
+        self.flat1d = all(self.n_l * w < 2**31 for w in self.widths)
+        self.run_ids = jnp.arange(self.n_l, dtype=jnp.int32)
 
-    has: jnp.ndarray
-    term: jnp.ndarray
-    cells: jnp.ndarray
-    action: jnp.ndarray
-    reward: jnp.ndarray
-    vals: jnp.ndarray
+    def per_run(self, x, axes, runs=None):
+        """``x``, whose axes at ``axes`` of (S, W, runs) it has, broadcast to every run and
+        flattened (``runs``: the runs per (set, sweep value), default all)."""
+        runs = self.n_runs if runs is None else runs
+        x = jnp.expand_dims(x, [i for i in range(3) if i not in axes])
+        shape = (self.n_sets, self.n_sweep, runs) + x.shape[3:]
+        flat = (self.n_sets * self.n_sweep * runs,) + x.shape[3:]
+        return jnp.broadcast_to(x, shape).reshape(flat)
 
+    def part(self, x, lo, hi):
+        """The runs ``lo .. hi - 1`` of each (set, sweep value) of ``x`` [N, ...], flattened."""
+        x = x.reshape(self.swr + x.shape[1:])[:, :, lo:hi]
+        return x.reshape((self.n_sets * self.n_sweep * (hi - lo),) + x.shape[3:])
 
-def _no_pending(n_layers: int) -> Pending:
-    return Pending(
-        has=jnp.bool_(False),
-        term=jnp.bool_(False),
-        cells=jnp.zeros(n_layers, jnp.int32),
-        action=jnp.int32(0),
-        reward=jnp.float32(0.0),
-        vals=jnp.zeros(n_layers, jnp.float32),
-    )
+    def learners(self, x):
+        return self.part(x, 0, self.n_learners)
 
+    def references(self, x):
+        return self.part(x, self.n_learners, self.n_runs)
 
-def _where(c, a, b):
-    return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
+    def joined(self, x_l, x_p):
+        """Learner runs and reference runs -> every run, set-major."""
+        s, w = self.n_sets, self.n_sweep
+        x_l = x_l.reshape((s, w, self.n_learners) + x_l.shape[1:])
+        x_p = x_p.reshape((s, w, self.n_refs) + x_p.shape[1:])
+        x = jnp.concatenate([x_l, x_p], 2)
+        return x.reshape((self.n,) + x.shape[3:])
+
+    def read(self, tables, cells):
+        """``rows[k][a]``: a gather of NL rows per layer."""
+        n_actions, sizes = self.layers.n_actions, self.layers.sizes
+        if self.flat1d:  # one index per run and layer, its A values a contiguous row
+            rows = [
+                t.reshape(-1, n_actions)[self.run_ids * size + c]
+                for t, size, c in zip(tables, sizes, cells, strict=True)
+            ]
+        else:
+            a = jnp.arange(n_actions, dtype=jnp.int32)
+            rows = [
+                t[self.run_ids[:, None], c[:, None] * n_actions + a]
+                for t, c in zip(tables, cells, strict=True)
+            ]
+        return [[r[:, a] for a in range(n_actions)] for r in rows]
+
+    def write(self, tables, pend: algorithm.Pending, inc, mask):
+        """``Q_k[s_k, a] += inc_k``: a scatter-add of NL values per layer (``inc`` is 0 where
+        ``mask`` is False)."""
+        del mask
+        n_actions, out = self.layers.n_actions, []
+        for t, w, c, x in zip(tables, self.widths, pend.cells, inc, strict=True):
+            col = c * n_actions + pend.action
+            if self.flat1d:
+                out.append(t.reshape(-1).at[self.run_ids * w + col].add(x).reshape(t.shape))
+            else:
+                out.append(t.at[self.run_ids, col].add(x))
+        return tuple(out)
+
+    def access(self, tp_runs) -> algorithm.Access:
+        """The :class:`jaxattn.algorithm.Access` of this layout, with the task params
+        ``tp_runs`` (leaves [N, ...]) of every run."""
+        task, layers, refs = self.task, self.layers, self.refs
+        tp_learners = jax.tree.map(self.learners, tp_runs)
+        tp_refs = jax.tree.map(self.references, tp_runs)
+        policy = self.per_run(jnp.arange(self.n_refs, dtype=jnp.int32), (2,), self.n_refs)
+        decides = getattr(task, "decides", None)
+        cells_of = jax.vmap(lambda s, tp: L.layer_cells(layers, task.observe(s, tp)))
+
+        def cells(state):
+            c = cells_of(jax.tree.map(self.learners, state), tp_learners)
+            return tuple(c[:, k] for k in range(layers.n_layers))
+
+        def reference(state, tp, pol, running, dec):  # one reference run
+            a = refs[0](state, tp)
+            for p, fn in enumerate(refs[1:], 1):
+                a = jnp.where(pol == p, fn(state, tp), a)
+            return a if dec is None else jnp.where(dec, a, running)
+
+        def actions(a_l, state, running, dec):
+            if not self.n_refs:
+                return a_l, running
+            state_p = jax.tree.map(self.references, state)
+            dec_p = None if dec is None else self.references(dec)
+            running = jax.vmap(reference)(state_p, tp_refs, policy, running, dec_p)
+            return self.joined(a_l, running), running
+
+        def task_step(state, a, z):
+            state, r, done, success = jax.vmap(task.step_from_noise)(state, a, z, tp_runs)
+            return state, r.astype(jnp.float32), done, success
+
+        return algorithm.Access(
+            cells=cells,
+            read=self.read,
+            write=self.write,
+            rounded=lambda x: x,
+            learners=self.learners,
+            actions=actions,
+            task_step=task_step,
+            decides=None if decides is None else (lambda s: jax.vmap(decides)(s, tp_runs)),
+        )
 
 
 @dataclass(frozen=True)
@@ -90,170 +178,42 @@ class XlaChunk:
         return tuple(self.task.references)
 
     def _trial(self, tables, set_keys, trial, valid, lparams: LearnerParams, tparams):
-        """One trial of every run. Shapes: set_keys [S]; lparams leaves [S, W, L, ...] (the
-        learners); tparams leaves [W]; tables layer k [S*W*L, cells_k*A].
+        """One trial of every run (:func:`jaxattn.algorithm.step` over its steps, then
+        :func:`jaxattn.algorithm.finish`). Shapes: set_keys [S]; lparams leaves [S, W, L, ...]
+        (the learners); tparams leaves [W]; tables layer k [S*W*L, cells_k*A].
 
         A reference is a run that never learns: its action comes from its fixed policy, it has
         no tables and no TD update. It steps in the same batch as the learners (one task step
         over all S*W*(L+P) runs keeps the sequential loop as short as one learner's), while the
         gathers, the action choice, the TD error and the scatters cover the learners alone.
         """
-        task, layers = self.task, self.layers
-        n_actions = layers.n_actions
-        refs = tuple(task.references.values())
-        n_sets, n_sweep, n_learners = lparams.epsilon.shape
-        n_refs = len(refs)
-        n_runs = n_learners + n_refs
-        swr = (n_sets, n_sweep, n_runs)
-
-        def per_run(x, axes, runs=n_runs):  # x's axes at `axes` of (S, W, runs), flattened
-            x = jnp.expand_dims(x, [i for i in range(3) if i not in axes])
-            shape = (n_sets, n_sweep, runs) + x.shape[3:]
-            return jnp.broadcast_to(x, shape).reshape((n_sets * n_sweep * runs,) + x.shape[3:])
-
-        def part(x, lo, hi):  # the runs lo..hi-1 of each (set, sweep value), flattened
-            x = x.reshape(swr + x.shape[1:])[:, :, lo:hi]
-            return x.reshape((n_sets * n_sweep * (hi - lo),) + x.shape[3:])
-
-        learners_of = lambda x: part(x, 0, n_learners)  # noqa: E731
-        refs_of = lambda x: part(x, n_learners, n_runs)  # noqa: E731
-
-        def joined(x_l, x_p):  # learner runs and reference runs -> every run, set-major
-            x_l = x_l.reshape((n_sets, n_sweep, n_learners) + x_l.shape[1:])
-            x_p = x_p.reshape((n_sets, n_sweep, n_refs) + x_p.shape[1:])
-            x = jnp.concatenate([x_l, x_p], 2)
-            return x.reshape((n_sets * n_sweep * n_runs,) + x.shape[3:])
-
+        runs = _Runs(self.task, self.layers, *lparams.epsilon.shape)
         # Randomness, drawn in bulk once per trial.
-        reset_noise, step_noise, uniforms = trial_draws(task, set_keys, trial, tparams, n_learners)
-        uniforms = per_run(uniforms, (0, 2), n_learners)  # [NL, T]
-        step_noise = jax.tree.map(lambda x: per_run(x, (0, 1)), step_noise)  # [N, T, ...]
-        reset_noise = jax.tree.map(lambda x: per_run(x, (0, 1)), reset_noise)
-        tp_runs = jax.tree.map(lambda x: per_run(x, (1,)), tparams)
-        tp_learners = jax.tree.map(learners_of, tp_runs)
-        tp_refs = jax.tree.map(refs_of, tp_runs)
-        lp_runs = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), lparams)
-        policy = per_run(jnp.arange(n_refs, dtype=jnp.int32), (2,), n_refs)  # [NP]
-        state0 = jax.vmap(task.reset_from_noise)(reset_noise, tp_runs)
-        n = n_sets * n_sweep * n_runs
-        n_l = n_sets * n_sweep * n_learners
-        run_ids = jnp.arange(n_l, dtype=jnp.int32)
-
-        # One int32 index per row (faster than a (run, column) pair: measured) while the
-        # values fit; the pair beyond 2**31 values a layer.
-        widths = [size * n_actions for size in layers.sizes]
-        flat1d = all(n_l * w < 2**31 for w in widths)
-
-        def gather(tables, cells):  # -> [NL, K, A]
-            if flat1d:  # one index per run and layer, its A values a contiguous row
-                return jnp.stack(
-                    [
-                        t.reshape(-1, n_actions)[run_ids * size + cells[:, k]]
-                        for k, (t, size) in enumerate(zip(tables, layers.sizes, strict=True))
-                    ],
-                    1,
-                )
-            cols = cells[:, :, None] * n_actions + jnp.arange(n_actions, dtype=jnp.int32)
-            return jnp.stack([t[run_ids[:, None], cols[:, k]] for k, t in enumerate(tables)], 1)
-
-        def scatter(tables, pend: Pending, inc):  # Q_k[s_k, a] += inc_k (eqs. 4-5)
-            cols = pend.cells * n_actions + pend.action[:, None]
-            if flat1d:
-                return tuple(
-                    t.reshape(-1).at[run_ids * w + cols[:, k]].add(inc[:, k]).reshape(t.shape)
-                    for k, (t, w) in enumerate(zip(tables, widths, strict=True))
-                )
-            return tuple(t.at[run_ids, cols[:, k]].add(inc[:, k]) for k, t in enumerate(tables))
-
-        # A task with ``decides`` (actions that last several steps) acts only where it decides;
-        # elsewhere the running action goes on and the pending transition collects the rewards.
-        # Tasks without it decide at every step, and compile to the same program as before.
-        decides = getattr(task, "decides", None)
-
-        def choose(rows, u, lp, pend, dec):  # one learner run
-            a = L.act(u, L.total_value(rows, lp), lp.epsilon)
-            if decides is not None:
-                a = jnp.where(dec, a, pend.action)
-            vals = rows[:, a]
-            q_sa = L.total_value(pend.vals, lp)
-            delta = L.td_error(q_sa, pend.reward, L.total_value(vals, lp), pend.term, lp.gamma)
-            update = pend.has & valid if decides is None else pend.has & valid & dec
-            inc = lp.alpha * jnp.where(update, delta, 0.0)
-            return a, vals, inc
-
-        def reference(state, tp, pol, running, dec):  # one reference run
-            a = refs[0](state, tp)
-            for p, fn in enumerate(refs[1:], 1):
-                a = jnp.where(pol == p, fn(state, tp), a)
-            return a if decides is None else jnp.where(dec, a, running)
-
-        def learn(alive, done, r, a, cells, vals, inc, pend, dec):  # one learner run
-            same = (cells == pend.cells) & (a == pend.action) & pend.has
-            vals = jnp.where(same, vals + inc, vals)  # = re-reading the updated tables
-            fresh = Pending(has=alive, term=done, cells=cells, action=a, reward=r, vals=vals)
-            if decides is not None:  # go on: the same transition, its rewards summed
-                going = pend._replace(
-                    term=jnp.where(alive, done, pend.term),
-                    reward=pend.reward + jnp.where(alive, r, 0.0),
-                )
-                fresh = _where(dec, fresh, going)
-            return fresh
-
-        cells_of = jax.vmap(lambda s, tp: L.layer_cells(layers, task.observe(s, tp)))
+        reset_noise, step_noise, uniforms = trial_draws(
+            self.task, set_keys, trial, tparams, runs.n_learners
+        )
+        uniforms = runs.per_run(uniforms, (0, 2), runs.n_learners)  # [NL, T]
+        step_noise = jax.tree.map(lambda x: runs.per_run(x, (0, 1)), step_noise)  # [N, T, ...]
+        reset_noise = jax.tree.map(lambda x: runs.per_run(x, (0, 1)), reset_noise)
+        tp_runs = jax.tree.map(lambda x: runs.per_run(x, (1,)), tparams)
+        lp = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), lparams)
+        lp = lp._replace(alpha=tuple(lp.alpha.T), lam=tuple(lp.lam.T))  # K vectors of runs
+        access = runs.access(tp_runs)
+        state0 = jax.vmap(self.task.reset_from_noise)(reset_noise, tp_runs)
+        running = jnp.zeros(runs.n - runs.n_l, jnp.int32)  # the references' running actions
+        carry = algorithm.start(tables, state0, runs.n, runs.n_l, self.layers.n_layers, running)
 
         def body(carry, xs):
-            tables, state, alive, succ, finite, ret, pend, running = carry
-            u, z = xs
-            state_l = jax.tree.map(learners_of, state)
-            cells = cells_of(state_l, tp_learners)
-            rows = gather(tables, cells)
-            # An ended episode decides at once: its terminal update is due.
-            dec = None if decides is None else jax.vmap(decides)(state, tp_runs) | ~alive
-            dec_l = None if dec is None else learners_of(dec)
-            dec_p = None if dec is None else refs_of(dec)
-            a_l, vals, inc = jax.vmap(choose)(rows, u, lp_runs, pend, dec_l)
-            if n_refs:
-                state_p = jax.tree.map(refs_of, state)
-                running = jax.vmap(reference)(state_p, tp_refs, policy, running, dec_p)
-                a = joined(a_l, running)
-            else:
-                a = a_l
-            tables = scatter(tables, pend, inc)
-            finite = finite & jnp.all(jnp.isfinite(inc), axis=1)
-            new_state, r, done, success = jax.vmap(task.step_from_noise)(state, a, z, tp_runs)
-            state = jax.vmap(_where)(alive, new_state, state)
-            pend = jax.vmap(learn)(
-                learners_of(alive), learners_of(done), learners_of(r), a_l, cells, vals, inc,
-                pend, dec_l,
-            )  # fmt: skip
-            ret = ret + jnp.where(alive, r, 0.0)
-            succ = succ | (alive & success)
-            alive = alive & ~done
-            return (tables, state, alive, succ, finite, ret, pend, running), None
+            return algorithm.step(access, lp, valid, carry, *xs), None
 
-        carry = (
-            tables,
-            state0,
-            jnp.ones(n, bool),
-            jnp.zeros(n, bool),
-            jnp.ones(n_l, bool),
-            jnp.zeros(n, jnp.float32),
-            jax.tree.map(
-                lambda x: jnp.broadcast_to(x, (n_l,) + x.shape), _no_pending(layers.n_layers)
-            ),
-            jnp.zeros(n - n_l, jnp.int32),  # the references' running actions
-        )
         xs = (uniforms.T, jax.tree.map(lambda x: jnp.moveaxis(x, 1, 0), step_noise))
-        (tables, _, _, succ, finite, ret, pend, _), _ = jax.lax.scan(body, carry, xs)
-        # The last transition is terminal (done or time limit): target = r.
-        q_sa = jax.vmap(L.total_value)(pend.vals, lp_runs)
-        inc = lp_runs.alpha * jnp.where(pend.has & valid, pend.reward - q_sa, 0.0)[:, None]
-        tables = scatter(tables, pend, inc)
-        finite = finite & jnp.all(jnp.isfinite(inc), axis=1)
-        finite = joined(finite, jnp.ones(n - n_l, bool)) if n_refs else finite
-        out = {"success": succ.reshape(swr), "finite": finite.reshape(swr)}
+        carry, _ = jax.lax.scan(body, carry, xs)
+        tables, finite = algorithm.finish(access, lp, valid, carry)
+        if runs.n_refs:
+            finite = runs.joined(finite, jnp.ones(runs.n - runs.n_l, bool))
+        out = {"success": carry.succ.reshape(runs.swr), "finite": finite.reshape(runs.swr)}
         if self.record_returns:
-            out["returns"] = ret.reshape(swr)
+            out["returns"] = carry.ret.reshape(runs.swr)
         return tables, out
 
     def chunk_fn(self, tables, set_keys, trial0, n_valid, lparams, tparams):

@@ -17,6 +17,8 @@ import re
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+from jaxattn import defaults as D
+
 BACKENDS = ("auto", "xla", "pallas")  # run.backend (jaxattn.train.chunk_runner)
 
 
@@ -53,11 +55,11 @@ class LearnerConfig:
     """The learners (SPEC §1, §2.1). ``alpha`` and ``lam`` are per layer (``layers`` entries);
     one value sets every layer, and equal values follow ``layers`` when it changes."""
 
-    alpha: tuple[float, ...] = (0.08, 0.08)  # (paper)
-    lam: tuple[float, ...] = (1.0, 1.0)  # (paper)
-    bias: float = 0.007  # b, optimistic action selection (paper)
-    epsilon: float = 0.1  # (chosen)
-    gamma: float = 1.0  # (chosen)
+    alpha: tuple[float, ...] = (D.ALPHA, D.ALPHA)  # (paper)
+    lam: tuple[float, ...] = (D.LAM, D.LAM)  # (paper)
+    bias: float = D.BIAS  # b, optimistic action selection (paper)
+    epsilon: float = D.EPSILON  # (chosen)
+    gamma: float = D.GAMMA  # (chosen)
     layers: int = 2  # K nested layers (static): 2 is the paper's system; 1 or 3 (SPEC §2.1)
 
 

@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxattn.defaults import ALPHA, BIAS, EPSILON, GAMMA, LAM
 from jaxattn.mesh import Mesh, cell_index
 
 Tables = tuple  # tuple of K float32 arrays, layer k shaped [layers.sizes[k], n_actions]
@@ -115,27 +116,46 @@ def layer_mask(name: str, n_layers: int) -> tuple[float, ...]:
     return tuple(1.0 if i == k else 0.0 for i in range(n_layers))
 
 
+def _per_layer(name: str, value, n_layers: int) -> np.ndarray:
+    v = np.asarray(value, np.float32)
+    if v.ndim == 0:
+        return np.full(n_layers, v, np.float32)
+    if v.shape != (n_layers,):
+        raise ValueError(
+            f"presets: {name} must be one value for every layer or {n_layers} values (one per "
+            f"layer), got shape {v.shape}"
+        )
+    return v
+
+
 def presets(
-    n_layers: int,
-    alpha,
-    lam,
-    epsilon: float,
-    gamma: float,
-    bias: float,
+    n_layers: int = 2,
+    alpha=ALPHA,
+    lam=LAM,
+    epsilon: float = EPSILON,
+    gamma: float = GAMMA,
+    bias: float = BIAS,
     *,
     numpy: bool = False,
 ) -> dict[str, LearnerParams]:
-    """The paper's systems as parameter sets of the one K-layer learner: JAX arrays, or with
-    ``numpy=True`` NumPy float32 arrays.
+    """The paper's systems as parameter sets of the one K-layer learner, name ->
+    :class:`LearnerParams`: JAX arrays, or with ``numpy=True`` NumPy float32 arrays.
 
-    ``alpha`` and ``lam`` are per-layer sequences (length K). ``sarsaK`` keeps only layer K's
-    ``alpha`` and ``lam`` (the others are 0, so their tables stay zero and contribute nothing);
-    ``proposed`` keeps all; ``proposed2`` (K = 3) keeps layers 1 and 2. Jitted code takes
-    either; the trainer builds from the NumPy ones, since even ``jnp.asarray`` compiles a small
-    program for each dtype and shape before the trainer compiles anything.
+    ``presets()`` gives the paper's two-layer system with its values (docs/spec.md §1).
+    ``alpha`` and ``lam`` are one value for every layer, or a sequence of K values.
+    ``sarsaK`` keeps only layer K's ``alpha`` and ``lam`` (the others are 0, so their tables
+    stay zero and contribute nothing); ``proposed`` keeps all; ``proposed2`` (K = 3) keeps
+    layers 1 and 2. :func:`jaxattn.train.train` takes the mapping as it is. Jitted code takes
+    either kind of array; the trainer builds from the NumPy ones, since even ``jnp.asarray``
+    compiles a small program for each dtype and shape before the trainer compiles anything.
     """
-    alpha = np.asarray(alpha, np.float32).reshape(n_layers)
-    lam = np.asarray(lam, np.float32).reshape(n_layers)
+    if isinstance(n_layers, bool) or not isinstance(n_layers, int | np.integer) or n_layers < 1:
+        raise ValueError(f"presets: n_layers must be an integer >= 1, got {n_layers!r}")
+    for name, v in (("epsilon", epsilon), ("gamma", gamma), ("bias", bias)):
+        if np.ndim(v) != 0:
+            raise ValueError(f"presets: {name} must be one number, got shape {np.shape(v)}")
+    alpha = _per_layer("alpha", alpha, n_layers)
+    lam = _per_layer("lam", lam, n_layers)
     out = {}
     for name in learner_names(n_layers):
         mask = np.asarray(layer_mask(name, n_layers), np.float32)

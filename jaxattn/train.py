@@ -10,15 +10,17 @@ run inside the last chunk update nothing (their learning rates are masked to zer
 A run's result depends only on its set id, learner, config and seed, never on how many runs
 share the batch.
 
-This module is the driver (chunks, snapshots, sharding over devices, the non-finite check). A
-chunk runs one of two ways, chosen by ``backend``:
+:func:`train` is the recipe: check the inputs (:func:`check_inputs`), plan the chunks
+(:func:`schedule`), place the sets on the devices (:class:`Placement`), compile the chunk
+(:func:`compile_chunk`), run the chunks, checking every increment was finite
+(:func:`check_finite`). A chunk runs one of two ways, chosen by ``backend``:
   * ``xla`` (:mod:`jaxattn.chunk_xla`): the single-run task and learner, vmapped; any task;
   * ``pallas`` (:mod:`jaxattn.chunk_pallas`): the whole chunk in one fused GPU kernel (on a CPU,
     interpreted: slow, for tests); tasks whose protocol is elementwise (the capture task);
   * ``auto``: ``pallas`` on a GPU when the task supports it, else ``xla``.
-Both compute the same numbers (successes trial by trial; tables to float32 rounding).
+Both run the one algorithm of :mod:`jaxattn.algorithm` and compute the same numbers.
 
-The task protocol is described in :mod:`jaxattn.chunk_xla`.
+The task protocol is :class:`jaxattn.protocol.Task`.
 """
 
 from __future__ import annotations
@@ -28,20 +30,24 @@ import contextlib
 import functools
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec, SingleDeviceSharding
 
-from jaxattn import chunk_pallas, distributed
+from jaxattn import chunk_pallas, distributed, protocol
 from jaxattn.chunk_xla import XlaChunk
 from jaxattn.config import BACKENDS
 from jaxattn.draws import set_keys
-from jaxattn.learners import Layers, LearnerParams, stack_learners  # noqa: F401 (re-export)
+from jaxattn.learners import Layers, LearnerParams, stack_learners
 from jaxattn.options import DEFAULT, FAST_CPU_COMPILE, CompileOptions  # noqa: F401 (re-export)
+
+SETS = PartitionSpec("sets")  # an array whose leading axis is the sets, spread over devices
+WHOLE = PartitionSpec()  # an array every device holds whole
 
 
 class NonFiniteError(FloatingPointError):
@@ -71,6 +77,9 @@ class TrainResult:
     tables: final tables, tuple over layers of float32 [W, S, L, cells_k, n_actions].
     snapshots: trial -> tables, taken after that many trials.
     returns: each trial's return (the sum of its rewards), with ``record_returns``.
+
+    By name, without index arithmetic: :meth:`success_of`, :meth:`tables_of` and
+    :meth:`final_success`.
     """
 
     success: np.ndarray
@@ -84,12 +93,32 @@ class TrainResult:
     chunk_backend: str = "xla"  # the way chunks ran: xla or pallas
     returns: np.ndarray | None = None  # float32 like success, with record_returns
 
+    def _index(self, name: str) -> int:
+        if name not in self.run_names:
+            raise KeyError(f"{name!r}: not a run of this result ({', '.join(self.run_names)})")
+        return self.run_names.index(name)
 
-P = jax.sharding.PartitionSpec
+    def success_of(self, name: str) -> np.ndarray:
+        """Learner's or reference's ``name`` per-trial success: bool [W, S, trials]."""
+        return self.success[:, :, self._index(name)]
+
+    def tables_of(self, name: str) -> tuple:
+        """Learner ``name``'s final tables: tuple over layers of float32 [W, S, cells_k, A]."""
+        i = self._index(name)
+        if i >= self.tables[0].shape[2]:
+            raise KeyError(f"{name!r} is a reference policy: it learns no tables")
+        return tuple(t[:, :, i] for t in self.tables)
+
+    def final_success(self, name: str) -> np.ndarray:
+        """``name``'s final success rate per sweep value, float64 [W]: the mean over sets and
+        over the last ceil(trials / 10) trials (the figures' ``final_success``)."""
+        s = self.success_of(name)
+        last = max(1, math.ceil(s.shape[-1] / 10))
+        return s[..., -last:].mean(axis=(1, 2), dtype=np.float64)
 
 
-def _mesh(devices: Sequence[Any]):
-    """The devices as one mesh axis named ``sets``."""
+def _device_mesh(devices: Sequence[Any]):
+    """The devices as one device-mesh axis named ``sets``."""
     return jax.sharding.Mesh(np.array(devices), ("sets",))
 
 
@@ -99,24 +128,23 @@ def _over_sets(fn, devices: Sequence[Any], in_specs, out_specs):
     if len(devices) == 1:
         return fn
     return jax.shard_map(
-        fn, mesh=_mesh(devices), in_specs=in_specs, out_specs=out_specs, check_vma=False
+        fn, mesh=_device_mesh(devices), in_specs=in_specs, out_specs=out_specs, check_vma=False
     )
 
 
-def _sharding(devices: Sequence[Any], spec=None):
-    """The sharding of an array whose axis named ``sets`` in ``spec`` (default: the first) is
-    spread over ``devices``."""
-    spec = P("sets") if spec is None else spec
+def _sharding(devices: Sequence[Any], spec=SETS):
+    """The sharding of an array whose axis named ``sets`` in ``spec`` is spread over
+    ``devices``."""
     if len(devices) == 1:
-        return jax.sharding.SingleDeviceSharding(devices[0])
-    return jax.sharding.NamedSharding(_mesh(devices), spec)
+        return SingleDeviceSharding(devices[0])
+    return NamedSharding(_device_mesh(devices), spec)
 
 
 def sharded_chunk_fn(trainer, devices: Sequence[Any]):
     """``trainer.chunk_fn`` spread over ``devices`` by sets, and the sharding of its set-major
     arrays (tables and every per-trial output are set-major)."""
-    specs = (P("sets"), P("sets"), P(), P(), P("sets"), P())
-    return _over_sets(trainer.chunk_fn, devices, specs, P("sets")), _sharding(devices)
+    specs = (SETS, SETS, WHOLE, WHOLE, SETS, WHOLE)
+    return _over_sets(trainer.chunk_fn, devices, specs, SETS), _sharding(devices)
 
 
 def sharded_programs(trainer, devices: Sequence[Any]):
@@ -124,10 +152,10 @@ def sharded_programs(trainer, devices: Sequence[Any]):
     (set keys, trial0, learner params, task params) and ``trainer.kernel_fn`` (tables, draws,
     n_valid, learner params, task params), and the sharding of the draws (their sets on
     ``trainer.draws_axis``)."""
-    drawn = P("sets") if trainer.draws_axis == 0 else P(None, "sets")
-    draws = _over_sets(trainer.draws_fn, devices, (P("sets"), P(), P("sets"), P()), drawn)
-    specs = (P("sets"), drawn, P(), P("sets"), P())
-    kernel = _over_sets(trainer.kernel_fn, devices, specs, P("sets"))
+    drawn = SETS if trainer.draws_axis == 0 else PartitionSpec(None, "sets")
+    draws = _over_sets(trainer.draws_fn, devices, (SETS, WHOLE, SETS, WHOLE), drawn)
+    specs = (SETS, drawn, WHOLE, SETS, WHOLE)
+    kernel = _over_sets(trainer.kernel_fn, devices, specs, SETS)
     return draws, kernel, _sharding(devices, drawn)
 
 
@@ -140,7 +168,7 @@ class _TwoPrograms:
     on the set keys, the first trial and the parameters only, so they are the same bits whenever
     they are computed; a call takes the draws dispatched for its own ``trial0`` (and drops any
     for earlier trials), else draws its own. Draws dispatched ahead stay on the device until
-    their chunk runs (a paper-scale chunk's are about 40 MB).
+    their chunk runs.
     """
 
     def __init__(self, draws, kernel):
@@ -203,17 +231,274 @@ def lowering(trainer, runs: int | None = None, trials: int | None = None):
 
 def replicated(shard):
     """The sharding that holds a whole array on every device of ``shard``."""
-    if isinstance(shard, jax.sharding.NamedSharding):
-        return jax.sharding.NamedSharding(shard.mesh, jax.sharding.PartitionSpec())
+    if isinstance(shard, NamedSharding):
+        return NamedSharding(shard.mesh, WHOLE)
     return shard
+
+
+# -- the boundary: what train() is given ---------------------------------------------------------
+
+
+def _leading(x) -> tuple:
+    return tuple(np.shape(x))
+
+
+def check_inputs(task, layers: Layers, tparams, lparams, learner_names):
+    """``(tparams, lparams, names)`` as :func:`train` runs them, or a one-line error naming
+    the argument, what it expects and what came.
+
+    Accepted as well as the batched forms: ``lparams`` as a mapping name -> ``LearnerParams``
+    (:func:`jaxattn.learners.presets`; ``learner_names`` then defaults to its keys), or stacked
+    without the sweep axis (leaves ``[L, ...]``), and ``tparams`` without it (scalar leaves):
+    the axis of one sweep value is added.
+    """
+    protocol.check_task(task)
+    if isinstance(lparams, Mapping):
+        if not all(isinstance(v, LearnerParams) for v in lparams.values()):
+            raise TypeError("train: lparams as a mapping must map names to LearnerParams")
+        names = tuple(lparams) if learner_names is None else tuple(learner_names)
+        lparams = stack_learners(dict(lparams))
+    elif isinstance(lparams, LearnerParams):
+        names = None if learner_names is None else tuple(learner_names)
+    else:
+        raise TypeError(
+            f"train: lparams must be LearnerParams (leaves [W, L, ...]) or a mapping name -> "
+            f"LearnerParams (presets()), got {type(lparams).__name__}"
+        )
+    eps = _leading(lparams.epsilon)
+    if len(eps) == 1:  # [L]: one sweep value
+        lparams = jax.tree.map(lambda x: np.asarray(x)[None], lparams)
+        eps = _leading(lparams.epsilon)
+    if len(eps) != 2:
+        raise ValueError(
+            f"train: lparams.epsilon must be [W, L] (sweep values x learners) or [L], got shape "
+            f"{eps}; stack named learners with stack_learners()"
+        )
+    k = layers.n_layers
+    for field in ("alpha", "lam"):
+        shape = _leading(getattr(lparams, field))
+        if shape != eps + (k,):
+            raise ValueError(
+                f"train: lparams.{field} must be [W, L, K] = {eps + (k,)} (K = {k} layers), "
+                f"got shape {shape}"
+            )
+    if names is None:
+        raise TypeError("train: learner_names is required with stacked LearnerParams")
+    if len(names) != eps[1]:
+        raise ValueError(
+            f"train: learner_names has {len(names)} names ({', '.join(names)}) for "
+            f"{eps[1]} learners in lparams"
+        )
+    tparams = _with_sweep_axis(tparams, eps[0])
+    _check_observation(task, layers, tparams)
+    return tparams, lparams, names
+
+
+def _with_sweep_axis(tparams, n_sweep: int):
+    leaves = jax.tree.leaves(tparams)
+    if not leaves:
+        raise ValueError("train: tparams has no array leaves (task params with a sweep axis W)")
+    if all(np.ndim(x) == 0 for x in leaves):  # unbatched: one sweep value
+        tparams = jax.tree.map(lambda x: np.asarray(x)[None], tparams)
+        leaves = jax.tree.leaves(tparams)
+    sizes = {np.shape(x)[0] if np.ndim(x) else None for x in leaves}
+    if sizes != {n_sweep}:
+        raise ValueError(
+            f"train: every tparams leaf must have the sweep axis W = {n_sweep} of lparams "
+            f"first, got leading sizes {sorted(sizes, key=str)}"
+        )
+    return tparams
+
+
+def _check_observation(task, layers: Layers, tparams) -> None:
+    """The task's observation has one value per mesh dimension (traced on shapes only)."""
+    one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x)[1:], np.asarray(x).dtype),
+                       tparams)  # fmt: skip
+    key = jax.eval_shape(lambda: jax.random.key(0))
+
+    def first_obs(key, tp):
+        reset, _ = task.draw_trial(key, tp)
+        return task.observe(task.reset_from_noise(reset, tp), tp)
+
+    obs = jax.eval_shape(first_obs, key, one)
+    if tuple(obs.shape) != (layers.mesh.ndim,):
+        raise ValueError(
+            f"train: task {type(task).__name__}.observe gives shape {tuple(obs.shape)}, but "
+            f"the layers' mesh has {layers.mesh.ndim} dimensions: expected ({layers.mesh.ndim},)"
+        )
+
+
+def schedule(start_trial: int, trials: int, chunk: int, snapshot_trials=()) -> list:
+    """The chunks of a run, ``(first trial, trials)``: at most ``chunk`` trials each, split so
+    that every snapshot trial ends a chunk."""
+    stops = sorted({t for t in snapshot_trials if start_trial < t < trials} | {trials})
+    out, done = [], start_trial
+    for stop in stops:
+        while done < stop:
+            out.append((done, min(chunk, stop - done)))
+            done += out[-1][1]
+    return out
+
+
+class Placement:
+    """Where the sets of a run live: ``n_dev`` devices, each holding a contiguous block of whole
+    sets (padded to a multiple of ``n_dev``; the padding is computed and dropped). Device layout
+    of layer k's tables: ``[S*W*L, cells_k * A]``, sets outermost (the learners: references
+    have no tables)."""
+
+    def __init__(self, devices, set_ids, n_sweep: int, n_learners: int, layers: Layers):
+        n_sets = len(set_ids)
+        # Every device of every process (jax.distributed): each process computes its own
+        # sets. A multi-process mesh keeps every device (padding sets), so every process
+        # takes part.
+        n_dev = len(devices) if jax.process_count() > 1 else max(1, min(len(devices), n_sets))
+        self.devices = list(devices)[:n_dev]
+        self.n_dev, self.n_sets, self.n_sweep, self.n_learners = n_dev, n_sets, n_sweep, n_learners
+        self.layers = layers
+        self.padded = -(-n_sets // n_dev) * n_dev
+        self.pad_ids = list(set_ids) + [max(set_ids) + 1 + i for i in range(self.padded - n_sets)]
+        self.rows = self.padded * n_sweep * n_learners
+        self.shard = _sharding(self.devices)
+
+    def put(self, x, sharding=None):
+        """A host array onto the devices, by slices (each process builds its own shards)."""
+        return jax.make_array_from_callback(x.shape, sharding or self.shard, lambda i: x[i])
+
+    def to_device(self, t):
+        """Host tables [W, S, L, cells, A] -> the device layout [S*W*L, cells * A]."""
+        t = np.asarray(t, np.float32)
+        pad = np.zeros((self.n_sweep, self.padded - self.n_sets) + t.shape[2:], np.float32)
+        t = np.concatenate([t, pad], 1).transpose(1, 0, 2, 3, 4)
+        return self.put(np.ascontiguousarray(t).reshape(self.rows, -1))
+
+    def to_host(self, tabs) -> tuple:
+        """Device tables -> [W, S, L, cells, A] on the host; a collective (multi-process)."""
+        shape = (self.padded, self.n_sweep, self.n_learners)
+        return tuple(
+            distributed.gather(x)
+            .reshape(shape + (size, self.layers.n_actions))[: self.n_sets]
+            .transpose(1, 0, 2, 3, 4)
+            for x, size in zip(tabs, self.layers.sizes, strict=True)
+        )
+
+    def lparams(self, lparams):
+        """Learner params [W, L, ...] -> [S_padded, W, L, ...] on the devices."""
+        lp = jax.tree.map(np.asarray, lparams)
+        return jax.tree.map(
+            lambda x: self.put(np.broadcast_to(x[None], (self.padded,) + x.shape)), lp
+        )
+
+    def spec(self, shape, dtype):
+        return jax.ShapeDtypeStruct(shape, dtype, sharding=self.shard)
+
+
+class _Compiled:
+    """A compiled chunk (``run``), its inputs made on the devices (set ``keys``, the zero
+    ``tables`` of a fresh run) and the time it took."""
+
+    def __init__(self, run, keys, tables, compile_s: float, two: bool):
+        self.run, self.keys, self.tables, self.compile_s, self.two = (
+            run,
+            keys,
+            tables,
+            compile_s,
+            two,
+        )
+
+
+def compile_chunk(trainer, place: Placement, lp, tparams, *, seed: int, given, chunks,
+                  trials: int, options: CompileOptions, on_compile=None) -> _Compiled:  # fmt: skip
+    """Trace, lower and compile the chunk for ``place``, with the set keys and (a fresh run,
+    ``given`` None) zero tables made on the devices by a small program on a thread meanwhile
+    (XLA's compile releases the interpreter). The fused chunk with ``options.two_programs``
+    compiles as two programs on two threads at once, its draws and its kernel, and dispatches
+    the first ``chunks``' draws while the kernel still compiles."""
+    two = options.two_programs and hasattr(trainer, "kernel_fn")
+    widths = (
+        () if given is not None else tuple(s * place.layers.n_actions for s in place.layers.sizes)
+    )
+    make = jax.jit(
+        lambda: (set_keys(seed, place.pad_ids),
+                 *(jnp.zeros((place.rows, w), jnp.float32) for w in widths)),
+        out_shardings=place.shard,
+    )  # fmt: skip
+    key_spec = place.spec((place.padded,), jax.eval_shape(lambda: set_keys(seed, [0])).dtype)
+    table_specs = given or tuple(place.spec((place.rows, w), jnp.float32) for w in widths)
+    compiler_options = options.compiler_options(place.devices[0].platform)
+    n_runs = trainer_runs(trainer, lp)
+    with concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="jaxattn-compile") as pool:
+        made = pool.submit(make)
+        t0 = time.perf_counter()
+        with lowering(trainer, place.padded // place.n_dev * place.n_sweep * n_runs, trials):
+            if two:
+                # the kernel, whose compile is the longer, is lowered first and compiles on a
+                # thread while the draws are traced, lowered and compiled here
+                draws_fn, kernel_fn, drawn = _two_programs(trainer, place, lp, tparams)
+                kernel = jax.jit(kernel_fn, donate_argnums=0).lower(
+                    table_specs, drawn, np.int32(0), lp, tparams
+                )
+                kernel_compiled = pool.submit(kernel.compile, compiler_options=compiler_options)
+                lowered = jax.jit(draws_fn).lower(key_spec, np.int32(0), lp, tparams)
+            else:
+                fn, _ = sharded_chunk_fn(trainer, place.devices)
+                args = (np.int32(0), np.int32(0), lp, tparams)
+                lowered = jax.jit(fn, donate_argnums=0).lower(table_specs, key_spec, *args)
+        if on_compile is not None:
+            on_compile()
+        run = lowered.compile(compiler_options=compiler_options)
+        keys, *zeros = made.result()
+        if two:
+            run = _TwoPrograms(run, None)
+            per_chunk = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(drawn))
+            n_ahead = options.draws_ahead_bytes * place.n_dev // max(1, per_chunk)
+            run.dispatch(keys, [t for t, _ in chunks[:n_ahead]], lp, tparams)
+            run.kernel = kernel_compiled.result()
+        return _Compiled(run, keys, given or tuple(zeros), time.perf_counter() - t0, two)
+
+
+def trainer_runs(trainer, lp) -> int:
+    """Runs per (set, sweep value): the learners and the references."""
+    return int(lp.epsilon.shape[-1]) + len(trainer.reference_names)
+
+
+def _two_programs(trainer, place: Placement, lp, tparams):
+    """The fused chunk's two programs for ``place`` (:func:`sharded_programs`) and the shapes of
+    the draws the kernel takes, from one trial's draw of the task (no trace of the chunk's
+    draws)."""
+    draws_fn, kernel_fn, draws_shard = sharded_programs(trainer, place.devices)
+    drawn = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=draws_shard),
+        trainer.draws_shapes(lp, tparams),
+    )
+    return draws_fn, kernel_fn, drawn
+
+
+def check_finite(finite: np.ndarray, run_names, set_ids, first_trial: int) -> None:
+    """Raise :class:`NonFiniteError` at the first trial of a chunk whose increments were not all
+    finite (``finite`` bool [S, W, R, trials] of the chunk starting at ``first_trial``)."""
+    if finite.all():
+        return
+    bad = np.argwhere(~finite)
+    s, w, r, t = bad[np.argmin(bad[:, 3])]
+    raise NonFiniteError(
+        f"non-finite Q-value update in learner {run_names[r]} (set {set_ids[s]}, "
+        f"sweep value {w}) at trial {first_trial + t + 1}"
+    )
+
+
+def _joined(parts, n_sweep: int, n_sets: int, n_runs: int, dtype):
+    """Chunks' outputs [S, W, R, n] -> [W, S, R, trials]."""
+    if not parts:
+        return np.zeros((n_sweep, n_sets, n_runs, 0), dtype)
+    return np.concatenate(parts, axis=-1).transpose(1, 0, 2, 3)
 
 
 def train(
     task,
     layers: Layers,
     tparams,
-    lparams: LearnerParams,
-    learner_names: Sequence[str],
+    lparams,
+    learner_names: Sequence[str] | None = None,
     *,
     sets: int,
     trials: int,
@@ -233,10 +518,13 @@ def train(
     """Train every set x learner x sweep value for ``trials`` trials with one compiled function.
 
     Args:
-      task: a task object (see the module docstring), e.g. ``CaptureTask()``.
-      layers: the learner's nested meshes.
-      tparams: task params; every leaf has a leading sweep axis W.
-      lparams: learner params; leaves [W, L, ...] (one row per learner, named ``learner_names``).
+      task: a task (:class:`jaxattn.protocol.Task`), e.g. ``CaptureTask()``.
+      layers: the learner's nested meshes; the task's observation has ``layers.mesh.ndim``
+        values.
+      tparams: task params; every leaf has a leading sweep axis W (or none: one sweep value).
+      lparams: learner params, leaves [W, L, ...] (one row per learner, named
+        ``learner_names``); or [L, ...] (one sweep value); or the mapping name ->
+        ``LearnerParams`` of :func:`jaxattn.learners.presets` (names default to its keys).
       sets: number of independent sets (seeds); ``set_ids`` (default ``range(sets)``) names them:
         set i gives bit-identical numbers alone or in any batch.
       trials: trials (episodes) per run.
@@ -258,179 +546,64 @@ def train(
         compile releases the interpreter, so work a caller starts on a thread here (its own
         imports, say) runs beside it instead of slowing the tracing.
 
+    Rewards of any numeric dtype are cast to float32. Inputs the trainer cannot run are refused
+    in one line naming the argument (:func:`check_inputs`).
+
     Returns a :class:`TrainResult`; ``success`` covers trials ``start_trial .. trials - 1``.
     """
+    tparams, lparams, names = check_inputs(task, layers, tparams, lparams, learner_names)
     set_ids = list(range(sets)) if set_ids is None else list(set_ids)
-    n_sets = len(set_ids)
-    n_sweep = int(jax.tree.leaves(tparams)[0].shape[0])
-    n_learners = int(lparams.epsilon.shape[-1])
+    n_sweep, n_learners = (int(n) for n in lparams.epsilon.shape)
     chunk = max(1, min(chunk or 1000, trials - start_trial or 1))
-    # Every device of every process (jax.distributed): each process computes its own sets. A
-    # multi-process mesh keeps every device (padding sets), so that every process takes part.
     devices = list(devices) if devices is not None else jax.devices()
-    trainer = chunk_runner(
-        task,
-        layers,
-        chunk,
-        backend,
-        record_returns=record_returns,
-        platform=devices[0].platform,
-        options=options,
-    )
-    n_refs = len(trainer.reference_names)
-    n_runs = n_learners + n_refs
-    n_actions = layers.n_actions
-    n_dev = len(devices) if jax.process_count() > 1 else max(1, min(len(devices), n_sets))
-    devices = devices[:n_dev]
-    padded = -(-n_sets // n_dev) * n_dev
-    pad_ids = set_ids + [max(set_ids) + 1 + i for i in range(padded - n_sets)]
-
-    # Device layout: layer k is [S*W*L, cells_k * A] (the learners: references have no
-    # tables), sets outermost so that each device holds a contiguous block of whole sets.
-    def to_device(t):
-        t = np.asarray(t, np.float32)
-        t = np.concatenate([t, np.zeros((n_sweep, padded - n_sets) + t.shape[2:], np.float32)], 1)
-        return np.ascontiguousarray(t.transpose(1, 0, 2, 3, 4)).reshape(
-            padded * n_sweep * n_learners, -1
-        )
-
-    def to_host(tabs):  # -> learners' tables [W, S, L, cells, A]; a collective (multi-process)
-        return tuple(
-            distributed.gather(x)
-            .reshape(padded, n_sweep, n_learners, size, n_actions)[:n_sets]
-            .transpose(1, 0, 2, 3, 4)
-            for x, size in zip(tabs, layers.sizes, strict=True)
-        )
-
-    lp = jax.tree.map(
-        lambda x: np.broadcast_to(x[None], (padded,) + x.shape),
-        jax.tree.map(np.asarray, lparams),
-    )
-    run_names = tuple(learner_names) + trainer.reference_names
-    shard = _sharding(devices)
-    two = options.two_programs and hasattr(trainer, "kernel_fn")
-    # Host arrays go to the device(s) by slices, each process building its own shards.
-    put = lambda x, s=shard: jax.make_array_from_callback(x.shape, s, lambda i: x[i])  # noqa: E731
-    # The set keys and, for a fresh run, the zero tables, made on the device(s) by one small
-    # program (a million runs' tables need not fit the host). It compiles and runs on a thread
-    # while the chunk is traced from their shapes (XLA's compile releases the interpreter).
-    rows = padded * n_sweep * n_learners
-    widths = () if tables is not None else tuple(size * n_actions for size in layers.sizes)
-
-    def make_inputs():
-        return jax.jit(
-            lambda: (set_keys(seed, pad_ids), *(jnp.zeros((rows, w), jnp.float32) for w in widths)),
-            out_shardings=shard,
-        )()
-
-    spec = lambda shape, dtype: jax.ShapeDtypeStruct(shape, dtype, sharding=shard)  # noqa: E731
-    # The chunks, (first trial, trials): snapshots fall between chunks, so the run is split
-    # into segments ending at each snapshot.
-    stops = sorted({t for t in snapshot_trials if start_trial < t < trials} | {trials})
-    schedule, done = [], start_trial
-    for stop in stops:
-        while done < stop:
-            schedule.append((done, min(chunk, stop - done)))
-            done += schedule[-1][1]
-    with concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="jaxattn-compile") as pool:
-        made = pool.submit(make_inputs)
-        given = None if tables is None else tuple(put(to_device(t)) for t in tables)
-        tparams = jax.tree.map(lambda x: put(np.asarray(x), replicated(shard)), tparams)
-        lp = jax.tree.map(put, lp)
-
-        t0 = time.perf_counter()
-        key_spec = spec((padded,), jax.eval_shape(lambda: set_keys(seed, [0])).dtype)
-        table_specs = given or tuple(spec((rows, w), jnp.float32) for w in widths)
-        compile_options = options.compiler_options(devices[0].platform)
-        per_device = padded // n_dev * n_sweep * n_runs
-        with lowering(trainer, per_device, trials - start_trial):
-            if two:
-                # The kernel, whose compile is the longer, is lowered first and compiled on a
-                # thread while the draws are traced, lowered and compiled here: the kernel is
-                # traced with the draws' shapes from one trial's draw of the task.
-                draws_fn, kernel_fn, draws_shard = sharded_programs(trainer, devices)
-                draws = jax.jit(draws_fn)
-                draw_args = (key_spec, np.int32(0), lp, tparams)
-                drawn = jax.tree.map(
-                    lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=draws_shard),
-                    trainer.draws_shapes(lp, tparams),
-                )
-                kernel = jax.jit(kernel_fn, donate_argnums=0).lower(
-                    table_specs, drawn, np.int32(0), lp, tparams
-                )
-                kernel_compiled = pool.submit(kernel.compile, compiler_options=compile_options)
-                lowered = draws.lower(*draw_args)
-            else:
-                fn, _ = sharded_chunk_fn(trainer, devices)
-                args = (np.int32(0), np.int32(0), lp, tparams)
-                lowered = jax.jit(fn, donate_argnums=0).lower(table_specs, key_spec, *args)
-        if on_compile is not None:
-            on_compile()
-        run_chunk = lowered.compile(compiler_options=compile_options)
-        keys, *zeros = made.result()
-        if two:
-            # the first chunks' draws, computed on the device while the kernel compiles
-            run_chunk = _TwoPrograms(run_chunk, None)
-            per_chunk = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(drawn))
-            n_ahead = options.draws_ahead_bytes * n_dev // max(1, per_chunk)
-            run_chunk.dispatch(keys, [t for t, _ in schedule[:n_ahead]], lp, tparams)
-            run_chunk.kernel = kernel_compiled.result()
-        compile_s = time.perf_counter() - t0
-    dev_tables = given or tuple(zeros)
-
+    place = Placement(devices, set_ids, n_sweep, n_learners, layers)
+    trainer = chunk_runner(task, layers, chunk, backend, record_returns=record_returns,
+                           platform=place.devices[0].platform, options=options)  # fmt: skip
+    run_names = tuple(names) + trainer.reference_names
+    chunks = schedule(start_trial, trials, chunk, snapshot_trials)
+    given = None if tables is None else tuple(place.to_device(t) for t in tables)
+    tparams = jax.tree.map(lambda x: place.put(np.asarray(x), replicated(place.shard)), tparams)
+    lp = place.lparams(lparams)
+    compiled = compile_chunk(trainer, place, lp, tparams, seed=seed, given=given, chunks=chunks,
+                             trials=trials - start_trial, options=options,
+                             on_compile=on_compile)  # fmt: skip
+    dev_tables = compiled.tables
     snapshots: dict[int, tuple] = {}
     if start_trial in snapshot_trials:
-        snapshots[start_trial] = to_host(dev_tables)
+        snapshots[start_trial] = place.to_host(dev_tables)
     outs, rets = [], []
-    host_tables = functools.cache(lambda t=dev_tables: to_host(t))
+    host_tables = functools.cache(lambda t=dev_tables: place.to_host(t))
     t0 = time.perf_counter()
-    for done, n in schedule:
+    for done, n in chunks:
         # the two programs' next draws, dispatched before this chunk's outputs are read
-        ahead = {"next_trial0": done + n} if two and done + n < trials else {}
-        dev_tables, per_trial = run_chunk(
-            dev_tables, keys, np.int32(done), np.int32(n), lp, tparams, **ahead
+        ahead = {"next_trial0": done + n} if compiled.two and done + n < trials else {}
+        dev_tables, per_trial = compiled.run(
+            dev_tables, compiled.keys, np.int32(done), np.int32(n), lp, tparams, **ahead
         )
-        finite = distributed.gather(per_trial["finite"])[:n_sets, ..., :n]
-        if not finite.all():
-            s, w, r, t = np.argwhere(~finite)[np.argmin(np.argwhere(~finite)[:, 3])]
-            raise NonFiniteError(
-                f"non-finite Q-value update in learner {run_names[r]} (set {set_ids[s]}, "
-                f"sweep value {w}) at trial {done + t + 1}"
-            )
-        outs.append(distributed.gather(per_trial["success"])[:n_sets, ..., :n])
+        ours = {k: distributed.gather(v)[: len(set_ids), ..., :n] for k, v in per_trial.items()}
+        check_finite(ours["finite"], run_names, set_ids, done)
+        outs.append(ours["success"])
         if record_returns:
-            rets.append(distributed.gather(per_trial["returns"])[:n_sets, ..., :n])
-        host_tables = functools.cache(lambda t=dev_tables: to_host(t))  # copied once
+            rets.append(ours["returns"])
+        host_tables = functools.cache(lambda t=dev_tables: place.to_host(t))  # copied once
         if on_chunk is not None:
-            on_chunk(
-                Progress(
-                    trial=done + n,
-                    tables=host_tables,
-                    success=lambda o=tuple(outs): np.concatenate(o, -1).transpose(1, 0, 2, 3),
-                )
-            )
+            success = lambda o=tuple(outs): np.concatenate(o, -1).transpose(1, 0, 2, 3)  # noqa: E731
+            on_chunk(Progress(trial=done + n, tables=host_tables, success=success))
         if done + n in snapshot_trials:  # every snapshot trial in the run ends a chunk
             snapshots[done + n] = host_tables()
     jax.block_until_ready(dev_tables)
     run_s = time.perf_counter() - t0
-    final = host_tables()
-
-    def joined(parts, dtype):  # chunks [S, W, R, n] -> [W, S, R, trials]
-        if not parts:
-            return np.zeros((n_sweep, n_sets, n_runs, 0), dtype)
-        return np.concatenate(parts, axis=-1).transpose(1, 0, 2, 3)
-
-    success = joined(outs, bool)
+    shape = (n_sweep, len(set_ids), len(run_names))
     return TrainResult(
-        success=success,
-        tables=final,
+        success=_joined(outs, *shape, bool),
+        tables=host_tables(),
         snapshots=snapshots,
         run_names=run_names,
-        compile_s=compile_s,
+        compile_s=compiled.compile_s,
         run_s=run_s,
-        backend=devices[0].platform,
-        device=f"{n_dev} x {devices[0].device_kind}"
+        backend=place.devices[0].platform,
+        device=f"{place.n_dev} x {place.devices[0].device_kind}"
         + (f" ({jax.process_count()} processes)" if jax.process_count() > 1 else ""),
         chunk_backend="pallas" if isinstance(trainer, chunk_pallas.PallasChunk) else "xla",
-        returns=joined(rets, np.float32) if record_returns else None,
+        returns=_joined(rets, *shape, np.float32) if record_returns else None,
     )
