@@ -453,9 +453,9 @@ def _rounded(x, all_ones):
     The XLA path adds each TD increment (a learning rate times the TD error) to its table in a
     scatter, after the product is rounded; a compiler that sees ``v + rate * error`` in one loop
     body contracts it into one FMA (XLA's CPU backend always allows that), which rounds once
-    instead of twice and lets the two paths drift apart by an ulp, then by a flipped near-tie. Passing the product's
-    bits through an AND with ``all_ones``, a run-time value the compiler cannot see is all ones,
-    keeps the product rounded on its own.
+    instead of twice and lets the two paths drift apart by an ulp, then by a flipped near-tie.
+    Passing the product's bits through an AND with ``all_ones``, a run-time value the compiler
+    cannot see is all ones, keeps the product rounded on its own.
     """
     bits = jax.lax.bitcast_convert_type(x, jnp.int32) & all_ones
     return jax.lax.bitcast_convert_type(bits, jnp.float32)

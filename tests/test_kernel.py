@@ -308,7 +308,7 @@ def test_precise_sqrt_lowering_swaps_libdevice_for_sqrt_rn_and_back():
     Pallas' own rule is back. (The GPU bench measures which one equals XLA's square root.)"""
     from jax.experimental import pallas as pl
 
-    from jaxattn.benchmarks.triton_ir import captured_ttir
+    from jaxattn.benchmarks.kernel import captured_ttir
 
     n, block = 256, 128
     x = jax.ShapeDtypeStruct((n,), jnp.float32)
