@@ -154,8 +154,8 @@ def test_readme_quick_start_trains_its_own_task():
     exec(compile(code, "README.md", "exec"), ns)
     result = ns["result"]
     assert result.run_names == ("sarsa1", "sarsa2", "proposed", "right")
-    s = np.asarray(result.success[0], np.float64)  # [sets, runs, trials]
-    assert s.shape == (8, 4, 1000)
+    s = np.stack([result.success_of(n)[0] for n in result.run_names], 1).astype(np.float64)
+    assert s.shape == (8, 4, 1000)  # [sets, runs, trials]
     first, last = s[:, :, :100].mean(axis=(0, 2)), s[:, :, -100:].mean(axis=(0, 2))
     assert (last[:3] > first[:3] + 0.05).all(), (first, last)  # every learner learns
     # the reference does not learn: its success is the walk's, within 4 standard errors
