@@ -122,9 +122,9 @@ def _on_cells(table: np.ndarray, n: int) -> np.ndarray:
 def total_values(tables, config, depth: int | None = None) -> np.ndarray:
     """``Q_{<=d} = sum_{k<=d} lam_k * Q_k + b`` on the layer-d cells: float32 [..., cells_d, A].
 
-    ``depth`` d defaults to K, which gives the learner's total value ``Q`` of SPEC §1 (the sum in
-    the learner's order, in float32, so that it equals what the learner computes). Each shallower
-    layer's row is the one of the layer-d cell's ancestor.
+    ``depth`` d defaults to K, which gives the learner's total value ``Q`` of docs/spec.md §1
+    (the sum in the learner's order, in float32, so that it equals what the learner computes).
+    Each shallower layer's row is the one of the layer-d cell's ancestor.
     """
     tables = _check_tables(tables)
     lam, bias = learner_weights(config)
@@ -149,8 +149,9 @@ def greedy_sets(q: np.ndarray) -> np.ndarray:
 def greedy_policy(tables, config, depth: int | None = None) -> np.ndarray:
     """The learner's greedy choice as action probabilities: float64 [..., cells_d, A].
 
-    Ties are broken uniformly at random, as the learner does (SPEC §1), so each tied action has
-    probability 1 / (number of tied actions); an untouched cell (all values equal) is uniform.
+    Ties are broken uniformly at random, as the learner does (docs/spec.md §1), so each tied
+    action has probability 1 / (number of tied actions); an untouched cell (all values equal)
+    is uniform.
     """
     g = greedy_sets(total_values(tables, config, depth)).astype(np.float64)
     return g / np.maximum(g.sum(axis=-1, keepdims=True), 1.0)
@@ -171,7 +172,7 @@ def touched_cells(tables, config, depth: int | None = None) -> np.ndarray:
 
 
 def dominance(tables, config) -> Dominance:
-    """Dominance of each layer over the next (paper eq. 7, SPEC §1 "Dominance").
+    """Dominance of each layer over the next (paper eq. 7, docs/spec.md §1 "Dominance").
 
     For K = 2, D1 of layer-1 cell s1 with its J layer-2 refinements (s1, j), cell ``s1 * J + j``::
 

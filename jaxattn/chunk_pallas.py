@@ -207,10 +207,9 @@ class PallasChunk:
 
     def draws_shapes(self, lparams: LearnerParams, tparams):
         """The shapes and dtypes of :meth:`draws_fn`'s output (``jax.ShapeDtypeStruct``s), from
-        one trial's draw of the task, laid out by the same code as the chunk's draws, instead
-        of a trace of the whole chunk's draws (0.02 s against 0.06 s at paper scale on the
-        2-core CPU): :func:`jaxattn.train.train` traces the kernel with them first, and the
-        draws program beside the kernel's compile.
+        one trial's draw of the task, laid out by the same code as the chunk's draws, without a
+        trace of the whole chunk's draws: :func:`jaxattn.train.train` traces the kernel with
+        them first, and the draws program beside the kernel's compile.
         ``lparams`` and ``tparams`` may be arrays or shapes ([S, W, L] and [W] leaves)."""
         n_sets, n_sweep, n_learners = lparams.epsilon.shape
         one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), tparams)
@@ -384,9 +383,8 @@ def _register_triton_lowering():
 
     Pallas' GPU lowering looks for a rule registered for the kernel's compiler params, and
     finding none (the Triton rule registers itself only when its module is imported), imports
-    the Mosaic GPU backend first to ask whether it is the one to use: 0.25 s of imports on the
-    2-core CPU for a backend this kernel never uses. The module is private, so a JAX without it
-    simply takes the slow way.
+    the Mosaic GPU backend first to ask whether it is the one to use, imports of a backend this
+    kernel never uses. The module is private, so a JAX without it simply takes the slow way.
     """
     with contextlib.suppress(ImportError):
         import jax._src.pallas.triton.pallas_call_registration  # noqa: F401
@@ -399,9 +397,9 @@ def _name_triton_dialect_module():
 
     Each time the lowering casts a value of a Triton type, the bindings try to import the
     dialect's module under ``jaxlib.mlir.dialects`` and two Mosaic prefixes, and remember only
-    a success: lowering the paper-scale kernel made 1,584 failed imports (six modules, 264
-    times), 0.035-0.05 s of its 0.11-0.13 s on the 2-core CPU. With the name held, the first
-    try succeeds and the bindings keep the module; the lowered IR is the same.
+    a success, so every cast repeats the failed imports. With the name held, the first try
+    succeeds and the bindings keep the module; the lowered IR is the same (a test checks that
+    lowering a kernel tries no missing module).
     """
     with contextlib.suppress(ImportError):
         from jax._src.lib.triton import dialect
@@ -410,9 +408,9 @@ def _name_triton_dialect_module():
 
 
 def preload() -> None:
-    """Import Pallas and its Triton lowering now instead of in the first kernel's trace (about
-    0.1 s of imports on the 2-core CPU): the CLI calls it on its backend thread once the
-    backend is a GPU, while the command's own imports go on."""
+    """Import Pallas and its Triton lowering now instead of in the first kernel's trace: the CLI
+    calls it on its backend thread once the backend is a GPU, while the command's own imports
+    go on."""
     from jax.experimental import pallas  # noqa: F401
     from jax.experimental.pallas import triton  # noqa: F401
 

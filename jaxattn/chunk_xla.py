@@ -161,11 +161,11 @@ class XlaChunk:
     """A chunk of trials of every run as XLA code: the single-run task and learner, vmapped
     over the flat run axis, in a ``lax.scan`` over steps inside a ``lax.scan`` over trials.
 
-    Memory layout (measured, see PERFORMANCE.md): the tables of all learner runs of a layer live
-    in one 2-D array ``[runs, cells_k * n_actions]``, and each step does one gather of R rows and
-    one scatter of R values per layer. Everything else is the single-run code of the task and the
-    learner, vmapped over the flat run axis. A vmapped per-run ``.at[].add`` compiles to a 5-index
-    scatter that ran at half the speed on the 2-core CPU.
+    Memory layout: the tables of all learner runs of a layer live in one 2-D array
+    ``[runs, cells_k * n_actions]``, and each step does one gather of R rows and one scatter of
+    R values per layer (a vmapped per-run ``.at[].add`` would compile to a slower 5-index
+    scatter). The step itself is :func:`jaxattn.algorithm.step` over the layout of
+    :class:`_Runs`.
     """
 
     task: Any

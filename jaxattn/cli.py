@@ -655,8 +655,8 @@ def end_process(code: int) -> None:
     """Leave with ``code`` once a command is done, skipping the interpreter's teardown.
 
     When :func:`main` returns, a command has written and closed every file it makes; what is
-    left of the process is teardown (freeing the XLA client, its thread pools and every module:
-    0.4-0.6 s of a paper-scale command on the 2-core CPU), which changes nothing on disk. So the
+    left of the process is teardown (freeing the XLA client, its thread pools and every module),
+    which changes nothing on disk. So the
     streams and logs are flushed and the process ends with ``os._exit``. A process of a
     multi-process run ends normally instead: ``jax.distributed``'s shutdown talks to its peers.
     """

@@ -1,6 +1,6 @@
 """Typed experiment configs, validation, and ``--set`` / ``--sweep`` parsing.
 
-Every number the paper or SPEC fixes is a default here, never a constant buried in code.
+Every number the paper or docs/spec.md fixes is a default here, never a constant buried in code.
 ``(paper)`` marks the paper's values, ``(chosen)`` ours (the README lists them).
 
 Static fields (shapes: mesh cells and ranges, trial geometry, sets, trials) are hashable config;
@@ -32,7 +32,7 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class CaptureConfig:
-    """The capture task (SPEC §2)."""
+    """The capture task (docs/spec.md §2)."""
 
     robot_radius: float = 0.1  # R [m] (paper)
     move: float = 0.2  # Delta [m] (paper)
@@ -52,15 +52,15 @@ class CaptureConfig:
 
 @dataclass(frozen=True)
 class LearnerConfig:
-    """The learners (SPEC §1, §2.1). ``alpha`` and ``lam`` are per layer (``layers`` entries);
-    one value sets every layer, and equal values follow ``layers`` when it changes."""
+    """The learners (docs/spec.md §1, §2.1). ``alpha`` and ``lam`` are per layer (``layers``
+    entries); one value sets every layer, and equal values follow ``layers`` when it changes."""
 
     alpha: tuple[float, ...] = (D.ALPHA, D.ALPHA)  # (paper)
     lam: tuple[float, ...] = (D.LAM, D.LAM)  # (paper)
     bias: float = D.BIAS  # b, optimistic action selection (paper)
     epsilon: float = D.EPSILON  # (chosen)
     gamma: float = D.GAMMA  # (chosen)
-    layers: int = 2  # K nested layers (static): 2 is the paper's system; 1 or 3 (SPEC §2.1)
+    layers: int = 2  # K nested layers (static): 2 is the paper's system; 1 or 3 (docs/spec.md §2.1)
 
 
 @dataclass(frozen=True)
@@ -92,13 +92,13 @@ class CaptureExperiment:
 
 @dataclass(frozen=True)
 class GuidingConfig:
-    """The guiding learning task (SPEC §3; meshes chosen, see jaxattn.tasks.guiding_task)."""
+    """The guiding learning task (docs/spec.md §3; its meshes are chosen in the guiding task)."""
 
-    # s of simulated time per episode (chosen by the issue-13 study; was 150, see the README)
+    # s of simulated time per episode (chosen by the guiding study: docs/results/guiding.md)
     time_limit: float = 30.0
     # bins over [0, 1] of the 7 Table II features (neck yaw; guided robot's image centre, cos,
     # sin; cage's image centre, left edge, right edge); each detectable one also gets a bin
-    # of its own for "not detected" (chosen by the issue-13 study; was (2, 3, 2, 2, 3, 1, 1))
+    # of its own for "not detected" (chosen by the guiding study: docs/results/guiding.md)
     feature_bins: tuple[int, ...] = (1, 3, 1, 1, 3, 1, 1)
     ydot_bins: int = 3  # bins of the estimator's prediction over [0, 1] (chosen)
     reward_overlap: float = 0.1  # guided robot and cage overlap in the image (paper)
@@ -117,7 +117,7 @@ class EstimatorConfig:
 @dataclass(frozen=True)
 class GuidingRunConfig:
     sets: int = 100  # (paper)
-    episodes: int = 300  # (chosen: fits 30 min on the 2-core CPU and 10 on one H100, README)
+    episodes: int = 300  # (chosen; docs/results/guiding.md)
     seed: int = 0
     chunk: int = 2  # episodes per compiled call (never changes a number)
 
@@ -142,7 +142,7 @@ class GeneralizeRunConfig:
     jaxattn.tasks.classic_control)."""
 
     sets: int = 100  # (paper: 100 sets a figure)
-    episodes: int = 2000  # per environment (chosen: fits 10 min on the 2-core CPU, README)
+    episodes: int = 2000  # per environment (chosen; docs/results/generalize.md)
     seed: int = 0
     chunk: int = 100  # episodes per compiled call (never changes a number)
 

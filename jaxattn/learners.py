@@ -11,7 +11,7 @@ terminal transition) updates every layer, ``Q_k[s_k, a] += alpha_k * delta`` (eq
 
 The paper's three systems are presets of that one learner (:func:`presets`): ``sarsak`` has
 ``alpha = lam = 0`` on every layer but layer k, and ``proposed`` uses all layers (with K = 3,
-``proposed2`` uses layers 1 and 2, SPEC §2.1). Because an inactive table stays exactly zero,
+``proposed2`` uses layers 1 and 2, docs/spec.md §2.1). Because an inactive table stays exactly zero,
 ``proposed`` with ``alpha_2 = 0`` computes bit for bit what ``sarsa1`` computes.
 
 Everything here is a single-run pure function; the trainer (:mod:`jaxattn.train`) vmaps them.
@@ -99,7 +99,7 @@ class LearnerParams(NamedTuple):
 
 def learner_names(n_layers: int) -> tuple[str, ...]:
     """``sarsa1`` .. ``sarsaK`` (one layer each), ``proposed`` (all layers) and, for K = 3,
-    ``proposed2`` (layers 1 and 2; SPEC §2.1)."""
+    ``proposed2`` (layers 1 and 2; docs/spec.md §2.1)."""
     extra = ("proposed2",) if n_layers == 3 else ()
     return tuple(f"sarsa{k + 1}" for k in range(n_layers)) + ("proposed",) + extra
 

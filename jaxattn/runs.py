@@ -78,9 +78,8 @@ def build_configs(cfg: C.CaptureExperiment, cfgs: Sequence[C.CaptureExperiment])
     task = capture_task(cfg.task, cfg.learner.layers)
     layers = L.Layers(task.mesh, task.layer_dims, task.n_actions)
     tps = [capture_params(c.task) for c in cfgs]
-    # NumPy throughout: the trainer puts them on its devices. Eager jnp stacking compiled a
-    # small program per leaf (0.3 s of a paper-scale command), and even jnp.asarray compiles
-    # one per dtype and shape.
+    # NumPy throughout: the trainer puts them on its devices. Eager jnp stacking compiles a
+    # small program per leaf, and even jnp.asarray compiles one per dtype and shape.
     tparams = jax.tree.map(lambda *xs: np.stack(xs), *tps)
     lps = [learner_params(c.learner, layers.n_layers) for c in cfgs]
     names = tuple(lps[0])

@@ -1,4 +1,4 @@
-"""A small NumPy reference of SPEC §1-2, written independently of the JAX code.
+"""A small NumPy reference of docs/spec.md §1-2, written independently of the JAX code.
 
 It is stepped beside the JAX task and trainer in the tests, fed the same random draws, and also
 runs on its own random numbers for statistical checks. Plain float32 NumPy, one run at a time.
@@ -12,7 +12,7 @@ F = np.float32
 
 
 class Capture:
-    """SPEC §2 with the default (paper / chosen) values."""
+    """docs/spec.md §2 with the default (paper / chosen) values."""
 
     def __init__(
         self,

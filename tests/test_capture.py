@@ -1,4 +1,4 @@
-"""The JAX capture task against the NumPy reference (SPEC §2)."""
+"""The JAX capture task against the NumPy reference (docs/spec.md §2)."""
 
 import jax
 import jax.numpy as jnp
@@ -72,4 +72,4 @@ def test_reference_rates_agree_with_numpy(sigma2):
         se = np.sqrt(w * (1 - w) * (1 / n_jax + 1 / n_np))
         assert abs(g - w) <= 3 * se, (g, w, se)
     if sigma2 == 0.0225:
-        assert want[1] > want[0] + 0.1  # knowing u pays when the noise is small (SPEC §2)
+        assert want[1] > want[0] + 0.1  # knowing u pays when the noise is small (docs/spec.md §2)

@@ -1,4 +1,4 @@
-"""A new user's first hour (issue 14): help on every option, hints for the common slips,
+"""A new user's first hour: help on every option, hints for the common slips,
 the summary table and summary.json, file permissions, and the resume edge cases."""
 
 import argparse

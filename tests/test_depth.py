@@ -1,4 +1,4 @@
-"""The depth extension (SPEC §2.1, issue 12): flip phase, layer 3, K learners, reproduce depth."""
+"""The depth extension (docs/spec.md §2.1): flip phase, layer 3, K learners, reproduce depth."""
 
 import json
 

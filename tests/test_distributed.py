@@ -182,7 +182,7 @@ def test_two_processes_equal_one_process_of_two_devices(runs):
     )
     (rc0, out0, err0, _), (rc1, out1, err1, _) = runs["pair"]
     assert rc0 == 0 and rc1 == 0, err0 + err1
-    # process 0 ends with the summary table (issue 14) and the folder; process 1 with one line
+    # process 0 ends with the summary table and the folder; process 1 with one line
     assert out0.strip().endswith(f"wrote {d / 'pair'}") and "final success (mean" in out0
     assert out1.strip() == f"process 1 of 2: done; process 0 wrote {d / 'pair_p1'}"
     assert not (d / "pair_p1").exists()  # process 1 writes nothing

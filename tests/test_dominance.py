@@ -1,4 +1,4 @@
-"""Dominance (paper eq. 7, SPEC §1) and the Fig. 4 maps, on hand-built tables with known answers."""
+"""Dominance (paper eq. 7, docs/spec.md §1) and the Fig. 4 maps, on hand-built tables."""
 
 import itertools
 import json

@@ -1,4 +1,4 @@
-"""The guided robot: Table IV avoidance rules with priority, and the force field of SPEC §3."""
+"""The guided robot: Table IV avoidance rules by priority, and the force field (docs/spec.md §3)."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""The guiding learning task (issue 5): meshes, layer-2 refinement, a tiny end-to-end run."""
+"""The guiding learning task: meshes, layer-2 refinement, a tiny end-to-end run."""
 
 import json
 import logging

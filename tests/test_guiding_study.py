@@ -1,4 +1,4 @@
-"""Issue 13: the scripted reference, the rollout diagnosis and the sweep of the guiding task.
+"""The scripted reference, the rollout diagnosis and the sweep of the guiding task.
 
 One module-scoped tiny training (2 sets, 2 episodes of 30 s, a traced sweep of two learner
 configs in one trainer call), one run of one of its values alone, and one rollout of frozen

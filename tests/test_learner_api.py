@@ -1,4 +1,4 @@
-"""The learner API for those who import it (issue 14): refusals of wrong arguments, list dims,
+"""The learner API for those who import it: refusals of wrong arguments, list dims,
 ``stack_learners`` in ``jaxattn.learners``, and the one-transition helper against a hand
 computation, and the README's quick start (an own task through the batched trainer)."""
 

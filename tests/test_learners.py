@@ -1,4 +1,4 @@
-"""Hand-computed learner updates (SPEC §1, eqs. 4-5), under jit and without."""
+"""Hand-computed learner updates (docs/spec.md §1, eqs. 4-5), under jit and without."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,4 @@
-"""Packaging (issue 14): the installed project holds one top-level package, ``jaxattn``;
+"""Packaging: the installed project holds one top-level package, ``jaxattn``;
 experiments/ and benchmarks/ install as jaxattn.experiments and jaxattn.benchmarks (symlinks in
 jaxattn/ to the repository's folders), and import by those names from a checkout."""
 

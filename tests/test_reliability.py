@@ -1,4 +1,4 @@
-"""Reliability (issue 7): validation, resume after SIGKILL, refusals, determinism, properties."""
+"""Reliability: validation, resume after SIGKILL, refusals, determinism, properties."""
 
 import hashlib
 import json

@@ -1,4 +1,4 @@
-"""`jaxattn show guiding` shows its progress (issue 14): the bar names the compiling stage, each
+"""`jaxattn show guiding` shows its progress: the bar names the compiling stage, each
 episode and each figure, and reaches its total; without progress nothing is printed. The arena
 is stubbed (the real command takes a minute or more: it is run by hand, README)."""
 

@@ -5,16 +5,16 @@ decision every ``dt``; it moves left / stays / moves right by ``delta``. The age
 horizontally, ``p += N(u, sigma2)`` (paper eq. 6), with the sign of ``u`` flipping every
 ``flip_every`` = n steps: the hidden rule a deep (velocity-aware) learner can exploit. The flips
 fall where ``(moves so far + phase) mod n == 0``, the phase uniform in {0, ..., n - 1} once per
-trial (SPEC §2.1; n = 1 is the paper's rule).
+trial (docs/spec.md §2.1; n = 1 is the paper's rule).
 
-Order inside step k = 0..T-1 (SPEC §2): observe s_k, choose a_k, move the robot, move the agent,
-flip u when due, shrink the gap. After step T-1 the gap is 0 and the trial ends with reward
+Order inside step k = 0..T-1 (docs/spec.md §2): observe s_k, choose a_k, move the robot, move the
+agent, flip u when due, shrink the gap. After step T-1 the gap is 0 and the trial ends with reward
 +1 if ``|p - x_r| <= R`` (capture) else -1; every other step gives 0.
 
-Observation: ``(dx, dy, ydot)`` = (p - x_r, remaining gap, the agent's last displacement / dt);
-a task built for three layers (``n_layers=3``, SPEC §2.1) adds ``ydot_prev``, the displacement
-before the last one / dt (0 until the agent has moved twice), and one built for one layer sees
-only ``(dx, dy)``.
+Observation: ``(dx, dy, ydot)`` = (p - x_r, remaining gap, the agent's last displacement / dt); a
+task built for three layers (``n_layers=3``, docs/spec.md §2.1) adds ``ydot_prev``, the displacement
+before the last one / dt (0 until the agent has moved twice), and one built for one layer sees only
+``(dx, dy)``.
 
 Two interfaces:
   * gymnax style, ``reset(key, params)`` / ``step(key, state, action, params)``;
@@ -40,9 +40,8 @@ N_ACTIONS = 3
 
 def _pytree_dataclass(cls):
     """A frozen dataclass whose fields are pytree leaves, with ``replace``: what
-    ``flax.struct.dataclass`` makes (the other tasks use it), from JAX alone. The capture task
-    is the GPU fast path, and importing flax (which imports flax.linen) took 0.15-0.2 s of
-    its 5 s command."""
+    ``flax.struct.dataclass`` makes (the other tasks use it), from JAX alone: the capture task
+    is the GPU fast path, whose command does not pay for importing flax (and flax.linen)."""
     cls = dataclass(frozen=True)(cls)
     cls.replace = dataclasses.replace  # a method: replace(self, **changes)
     return jax.tree_util.register_dataclass(cls)
@@ -50,13 +49,15 @@ def _pytree_dataclass(cls):
 
 @_pytree_dataclass
 class CaptureParams:
-    """Traced task parameters (vmappable; sweeps batch over them). Defaults: SPEC §2 (paper)."""
+    """Traced task parameters (vmappable; sweeps batch over them). Defaults: docs/spec.md §2."""
 
     robot_radius: jnp.ndarray = 0.1  # R [m]
     move: jnp.ndarray = 0.2  # Delta [m], the robot's horizontal move per action
     u0: jnp.ndarray = 0.2  # |u| [m], mean of the agent's move
     sigma2: jnp.ndarray = 0.15  # sigma^2 [m^2], variance of the agent's move
-    flip_every: jnp.ndarray = 1  # n: the sign of u flips every n steps (random phase, SPEC §2.1)
+    flip_every: jnp.ndarray = (
+        1  # n: the sign of u flips every n steps (random phase, docs/spec.md §2.1)
+    )
     random_start_sign: jnp.ndarray = True  # (chosen) sign of u at a trial's start is +-1 at random
 
     def as_numpy(self) -> CaptureParams:
@@ -93,10 +94,10 @@ class CaptureState:
 class CaptureTask:
     """Static (hashable) configuration of the capture task: geometry and meshes.
 
-    ``n_steps`` = start_gap / (speed * dt) = 25 decisions per trial (derived, SPEC §2).
-    The mesh is (chosen, SPEC §2): dx in [-1.05, 1.05] in 21 cells (the clipped edges are the
-    robot's limit of sight), dy in 25 cells one per step (centred on the 25 gap values), ydot in
-    [-3, 3] m/s in 6 cells; ydot_prev (three layers only) like ydot (SPEC §2.1).
+    ``n_steps`` = start_gap / (speed * dt) = 25 decisions per trial (derived, docs/spec.md §2).
+    The mesh is (chosen, docs/spec.md §2): dx in [-1.05, 1.05] in 21 cells (the clipped edges are
+    the robot's limit of sight), dy in 25 cells one per step (centred on the 25 gap values), ydot in
+    [-3, 3] m/s in 6 cells; ydot_prev (three layers only) like ydot (docs/spec.md §2.1).
 
     ``n_layers`` (1, 2 or 3) is the number of nested layers the task's observation serves:
     layer 1 = (dx, dy), layer 2 = (dx, dy, ydot) (paper), layer 3 = (dx, dy, ydot, ydot_prev).
@@ -158,7 +159,7 @@ class CaptureTask:
 
     def reset_from_noise(self, reset_noise, params: CaptureParams) -> CaptureState:
         """Start of a trial from ``reset_noise = (sign_noise, phase)``: one standard normal whose
-        sign is the sign of u, and the flip phase (int32 in {0, ..., n - 1}, SPEC §2.1)."""
+        sign is the sign of u, and the flip phase (int32 in {0, ..., n - 1}, docs/spec.md §2.1)."""
         sign_noise, phase = reset_noise
         sign = jnp.where(params.random_start_sign & (sign_noise < 0), -1.0, 1.0)
         z = jnp.float32(0.0)
@@ -223,7 +224,7 @@ class CaptureTask:
 
     @staticmethod
     def _phase(key, params: CaptureParams):
-        """The flip phase of a trial: int32 uniform in {0, ..., n - 1} (SPEC §2.1)."""
+        """The flip phase of a trial: int32 uniform in {0, ..., n - 1} (docs/spec.md §2.1)."""
         n = jnp.asarray(params.flip_every, jnp.int32)
         return jax.random.randint(jax.random.fold_in(key, 1), (), 0, n, jnp.int32)
 

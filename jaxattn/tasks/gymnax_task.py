@@ -13,8 +13,8 @@ run on it unchanged:
   keys, so a run stays the same alone or in any batch.
 * **Ends.** An episode ends on gymnax's ``terminated`` or at its time limit
   (``max_steps_in_episode``, gymnax's ``truncated``); the trainer treats both as terminal
-  (SPEC §1: ``delta = r - Q``). gymnax's auto-reset is not used: the trainer resets every run at
-  the start of each trial.
+  (docs/spec.md §1: ``delta = r - Q``). gymnax's auto-reset is not used: the trainer resets
+  every run at the start of each trial.
 * **Success** of an episode is ``terminated`` (a goal reached: MountainCar, Acrobot) or, with
   ``success_on="time_limit"``, reaching the time limit without terminating (CartPole survives).
 * **Layers.** ``order`` lists the observation entries in mesh order, so that layer 1's

@@ -1,4 +1,4 @@
-"""The simplified MJX guiding arena (SPEC §3, paper §IV) as pure jittable step functions."""
+"""The simplified MJX guiding arena (docs/spec.md §3, paper §IV) as pure jittable step functions."""
 
 from jaxattn.tasks.guiding.env import (
     AsyncState,

@@ -1,4 +1,4 @@
-"""The guiding task (SPEC §3) as pure, jittable, vmappable functions at primitive level.
+"""The guiding task (docs/spec.md §3) as pure, jittable, vmappable functions at primitive level.
 
 ``reset(key, params) -> state`` and ``step(key, state, action, params) ->
 (state, obs, reward, done, info)``; one call of ``step`` runs one primitive of Table III to its
@@ -18,7 +18,7 @@ when both front IR sensors fire (Table IV), one sign per primitive. ``draw_noise
 that draw and ``step_with_noise(noise, state, action, params)`` is ``step`` with the draw given,
 so a trainer can pre-draw randomness in bulk. ``reset`` draws the two robots' starting poses.
 
-Rewards (SPEC §3, paper values), one per primitive, the largest that applies:
+Rewards (docs/spec.md §3, paper values), one per primitive, the largest that applies:
 - 10 when, after the primitive, the guided robot is inside the cage and the guiding robot sees
   it (success; the episode ends);
 - 1 when the guided robot and the cage overlapped in the image before the primitive and the

@@ -9,9 +9,9 @@ the IR range) and checked in this order:
 4. left only         -> turn right  (FL or RL detected, neither FR nor RR);
 5. anything else     -> follow the force field (also for diagonal pairs such as FL + RR).
 
-Force field (ours to choose, SPEC §3; plotted by ``experiments/show_guiding.py``). With ``p`` the
-guided robot's centre, ``q`` the guiding robot's centre, ``c = (0, 0)`` the field centre and
-``d`` the distance from ``p`` to the guiding robot's hull:
+Force field (ours to choose, docs/spec.md §3; plotted by ``experiments/show_guiding.py``). With
+``p`` the guided robot's centre, ``q`` the guiding robot's centre, ``c = (0, 0)`` the field centre
+and ``d`` the distance from ``p`` to the guiding robot's hull:
 
 * far, ``d >= near_radius`` (0.15 m, paper): flow to the centre,
 

@@ -4,8 +4,8 @@ Everything that both the physics and the exact 2-D sensing (``sensing.py``) need
 :class:`ArenaGeometry`, so the walls that the robots bump into are the walls that the camera and
 the IR rays see. The MJCF is generated from it by :func:`arena_mjcf`.
 
-Why the model is built this way (each choice was measured on the 2-core CPU with MJX 3.17 /
-jax 0.10.2, mostly at 1,024 worlds; the README's guiding-arena section has the figures):
+Why the model is built this way (each choice measured with MJX 3.17 / jax 0.10.2, mostly at
+1,024 worlds; docs/results/guiding.md has the arena's figures):
 
 * **Planar robots, no floor.** Each robot is slide x + slide y + hinge yaw. Nothing touches a
   floor, so there are no floor contacts (contacts were 85-90 % of an MJX step in the project's
@@ -14,7 +14,7 @@ jax 0.10.2, mostly at 1,024 worlds; the README's guiding-arena section has the f
 * **Capsules only.** A robot's 250 x 120 mm body is a horizontal capsule of radius 60 mm and
   total length 250 mm; the four field walls and the three cage walls are capsules too, so every
   contact is capsule-capsule, one contact point per pair in MJX. Boxes were about half as fast
-  and ``mjx.ray`` misses cylinders (PERFORMANCE.md). Planes as field walls were tried: a
+  and ``mjx.ray`` misses cylinders. Planes as field walls were tried: a
   plane-capsule pair gives two contact points, and a hull lying along a wall then got two equal
   constraints.
 * **Explicit contact pairs only.** Every geom has ``contype = conaffinity = 0`` and the 15 pairs
@@ -260,7 +260,7 @@ def arena_mjcf(geometry: ArenaGeometry = GEOMETRY, physics: PhysicsConfig = Phys
     <pair condim="1" solref="{solref}" solimp="{p.solimp}"/>
   </default>
 {custom}  <asset>
-    <!-- mjx.ray fails on a model without any material (PERFORMANCE.md): keep one. -->
+    <!-- mjx.ray fails on a model without any material: keep one. -->
     <material name="wall" rgba="0.5 0.4 0.3 1"/>
   </asset>
   <worldbody>
