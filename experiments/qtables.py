@@ -34,9 +34,8 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from jaxattn import analysis as A
+from jaxattn.outputs import write_json
 from jaxattn.tasks.capture import LEFT, RIGHT, STAY
-
-from .common import write_json
 
 DOMINANT = "proposed"  # the learner whose D1 is mapped (the only one with two active layers)
 
@@ -350,3 +349,210 @@ def learning_curves(run: Explored, path) -> Path | None:
     return plots.success_curves_from_metrics(
         run.metrics, path, title=f"σ² = {run.cfg.task.sigma2:g}"
     )
+
+
+# -- the notebook's explorer: controls that redraw the maps of one selection in place ----------
+
+EXPLORER_NOTE = (
+    "Explorer (run folder, set, learner, snapshot, ẏ cell): its controls need a Jupyter front "
+    "end with ipywidgets; here the static sections below are the report."
+)
+
+
+def ydot_labels(run: Explored) -> list[str]:
+    """The labels of the layer-2 mesh's ẏ cells (``"ẏ ∈ [-3, -2) m/s"``), ``[""]`` for a
+    one-layer run."""
+    from jaxattn import plots
+
+    if run.layers.n_layers < 2:
+        return [""]
+    return plots.extra_labels(run.layers.meshes[1])
+
+
+def selection_figures(
+    run: Explored, out, set_index: int, learner: str, trial: int, ydot_cell: int
+) -> list[Path]:
+    """The maps of one selection, written into ``out``: ``explore_q.png`` (``learner``'s Q1 and
+    Q2 of set ``set_index`` after ``trial`` trials, Q2 at ẏ cell ``ydot_cell``),
+    ``explore_policy.png`` (every learner's greedy move in that set at that ẏ cell) and, with
+    two layers or more, ``explore_d1.png`` (D1 of ``proposed`` in that set beside its mean over
+    the sets). Raises ValueError for a selection outside the run."""
+    from jaxattn import plots
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if trial not in run.snapshots:
+        raise ValueError(
+            f"snapshot {trial}: the run has snapshots after trials {sorted(run.snapshots)}"
+        )
+    tables = run.snapshots[trial]
+    n_sets = int(tables[0].shape[0])
+    if not 0 <= set_index < n_sets:
+        raise ValueError(f"set {set_index}: the run has sets 0..{n_sets - 1}")
+    labels = ydot_labels(run)
+    if not 0 <= ydot_cell < len(labels):
+        raise ValueError(f"ẏ cell {ydot_cell}: the run has ẏ cells 0..{len(labels) - 1}")
+    meshes = run.layers.meshes
+    m1 = meshes[0]
+    here = f"set {set_index}, after {trial:,} trials, {_sigma(run.cfg)}"
+    at = f" at {labels[ydot_cell]}" if labels[ydot_cell] else ""
+    one = [t[set_index] for t in A.learner_tables(tables, run.names, learner)]
+    q = [one[0]]
+    if len(one) > 1:  # Q2 at one ẏ cell: a table over the layer-1 cells
+        q.append(A.mesh_grid(one[1], meshes[1].cells, axis=0)[:, :, ydot_cell].reshape(m1.size, -1))
+    paths = [
+        plots.q_slices(
+            tuple(q), (m1,) * len(q), out / "explore_q.png",
+            title=f"{learner}, {here}" + (f"; Q2{at}" if len(q) > 1 else ""),
+        )
+    ]  # fmt: skip
+    presets, moves = learner_presets(run.cfg, run.layers), capture_moves(run.layers.n_actions)
+    pool = 3 if run.layers.mesh.ndim > 3 else None  # (ẏ_prev pooled, as in policy.png)
+    panels = []
+    for name in run.names:
+        sel = tuple(t[set_index : set_index + 1] for t in A.learner_tables(tables, run.names, name))
+        image = A.policy_map(sel, presets[name], run.layers.mesh.cells, moves, pool_after=pool).mean
+        panels.append((name, np.asarray(image).reshape((-1,) + image.shape[-2:])[ydot_cell]))
+    paths.append(
+        plots.policy_row(
+            panels, m1, out / "explore_policy.png", title=f"greedy move{at}, {here}",
+            value_label=f"greedy move of set {set_index} (ties: mean of the tied moves)",
+        )
+    )  # fmt: skip
+    if run.layers.n_layers >= 2 and DOMINANT in run.names:
+        proposed = A.learner_tables(tables, run.names, DOMINANT)
+        d1 = [
+            (f"set {set_index}", A.dominance_map(
+                tuple(t[set_index : set_index + 1] for t in proposed), run.cfg, m1.cells).mean),
+            (f"mean over {n_sets} sets", A.dominance_map(proposed, run.cfg, m1.cells).mean),
+        ]  # fmt: skip
+        paths.append(
+            plots.dominance_maps(
+                d1, m1, out / "explore_d1.png", robot_radius=run.cfg.task.robot_radius,
+                title=f"D1 of {DOMINANT} after {trial:,} trials, {_sigma(run.cfg)}",
+            )
+        )  # fmt: skip
+    return paths
+
+
+class Explorer:
+    """Controls for a run folder, a set, a learner, a snapshot and a ẏ cell over the maps of
+    :func:`selection_figures`, which every change redraws in place (an ``ipywidgets.Output``).
+
+    ``run``: the run shown first, and again when the folder box is emptied; ``folder``: the
+    folder it was loaded from (shown in the box), if any; ``out``: the folder of the maps.
+    Displayed where no widget front end runs (a rendered page, a headless kernel), it shows
+    :data:`EXPLORER_NOTE` as its text. ``paths`` are the maps last drawn, ``error`` the one-line
+    reason the last change could not be shown (a folder without checkpoints, say), or ``""``.
+    """
+
+    def __init__(self, run: Explored, out, folder: str | None = None):
+        import ipywidgets as W
+
+        self.base, self.run, self.out = run, run, Path(out)
+        self.paths: list[Path] = []
+        self.error = ""
+        self._quiet = False
+        style = {"description_width": "initial"}
+        self.folder = W.Text(
+            value=str(folder or ""), description="run folder", continuous_update=False,
+            placeholder="an output folder of jaxattn reproduce capture; empty: the run above",
+            layout=W.Layout(width="60%"), style=style,
+        )  # fmt: skip
+        self.set = W.BoundedIntText(description="set", min=0, layout=W.Layout(width="9em"))
+        self.learner = W.Dropdown(description="learner", style=style)
+        self.snapshot = W.Dropdown(description="snapshot", style=style)
+        self.ydot = W.Dropdown(description="ẏ cell", style=style)
+        self.status = W.Label()
+        self.output = W.Output()
+        self._options(run)
+        for control in (self.set, self.learner, self.snapshot, self.ydot):
+            control.observe(self._changed, names="value")
+        self.folder.observe(self._load, names="value")
+        self.widget = W.VBox(
+            [self.folder, W.HBox([self.set, self.learner, self.snapshot, self.ydot]),
+             self.status, self.output]
+        )  # fmt: skip
+        self.draw()
+
+    def _options(self, run: Explored) -> None:
+        """Point the controls at ``run``, keeping each selection it also has."""
+        self._quiet = True
+        try:
+            trials = sorted(run.snapshots)
+            self.set.max = int(run.snapshots[trials[0]][0].shape[0]) - 1
+            self.set.value = min(self.set.value, self.set.max)
+            keep = self.learner.value
+            self.learner.options = list(run.names)
+            self.learner.value = keep if keep in run.names else run.names[-1]
+            if DOMINANT in run.names and keep not in run.names:
+                self.learner.value = DOMINANT
+            keep = self.snapshot.value
+            self.snapshot.options = [(f"trial {t:,}", t) for t in trials]
+            self.snapshot.value = keep if keep in trials else trials[-1]
+            labels = ydot_labels(run)
+            keep = self.ydot.value
+            self.ydot.options = [(label or "(no ẏ)", i) for i, label in enumerate(labels)]
+            self.ydot.value = keep if keep is not None and keep < len(labels) else len(labels) // 2
+        finally:
+            self._quiet = False
+
+    def _load(self, change=None) -> None:
+        from jaxattn.checkpoint import CheckpointError
+        from jaxattn.config import ConfigError
+
+        folder = self.folder.value.strip()
+        try:
+            run = load_outputs(folder) if folder else self.base
+        except (CheckpointError, ConfigError, OSError, ValueError) as err:
+            self._say(f"{folder}: {err}" if folder not in str(err) else str(err))
+            return
+        self.run = run
+        self._options(run)
+        self.draw()
+
+    def _changed(self, change) -> None:
+        if not self._quiet:
+            self.draw()
+
+    def _say(self, error: str) -> None:
+        self.error = error
+        self.status.value = error
+
+    def draw(self) -> list[Path]:
+        """Redraw the maps of the current selection in place; returns their paths."""
+        from IPython.display import Image, display
+
+        try:
+            paths = selection_figures(
+                self.run, self.out, int(self.set.value), self.learner.value,
+                int(self.snapshot.value), int(self.ydot.value),
+            )  # fmt: skip
+        except ValueError as err:
+            self._say(str(err))
+            return self.paths
+        where = self.folder.value.strip() or "the run above"
+        self._say("")
+        self.status.value = (
+            f"{where}: {len(self.run.names)} learners, snapshots {sorted(self.run.snapshots)}"
+        )
+        self.paths = paths
+        with self.output:
+            self.output.clear_output(wait=True)
+            for p in paths:
+                display(Image(filename=str(p)))
+        return paths
+
+    def _repr_mimebundle_(self, **kwargs):
+        bundle = self.widget._repr_mimebundle_(**kwargs)
+        bundle["text/plain"] = EXPLORER_NOTE
+        return bundle
+
+
+def explorer(run: Explored, out, folder: str | None = None) -> Explorer | None:
+    """An :class:`Explorer` of ``run`` drawing into ``out``, or ``None`` without ipywidgets."""
+    import importlib.util
+
+    if importlib.util.find_spec("ipywidgets") is None:
+        return None
+    return Explorer(run, out, folder)

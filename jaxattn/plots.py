@@ -193,7 +193,7 @@ def success_curves(
                          hide_in_last)  # fmt: skip
 
 
-# The quantity each sweepable field is, for axis labels (SPEC symbols and units).
+# The quantity each sweepable field is, for axis labels (the symbols and units of docs/spec.md).
 QUANTITIES = {
     "task.sigma2": "σ² [m²], variance of the agent's step",
     "task.u0": "u₀ [m], the agent's drift",
@@ -456,6 +456,40 @@ def policy_maps(
     if title:
         fig.suptitle(title, y=1 - 0.2 / height)
     return _save(fig, path, tight=False)  # the fixed grid has its margins
+
+
+def policy_row(
+    panels,
+    mesh,
+    path,
+    title: str = "",
+    value_label: str = "greedy move",
+    ticks: dict | None = None,
+    vmin: float = -1.0,
+    vmax: float = 1.0,
+) -> Path:
+    """Greedy choice maps side by side: one panel per ``(title, image [Δy, Δx])`` over the
+    (Δx, Δy) mesh ``mesh`` (e.g. each learner at one ẏ cell), one colour bar below them, colours
+    as :func:`policy_maps`'."""
+    ticks = {-1.0: "left", 0.0: "stay", 1.0: "right"} if ticks is None else ticks
+    n = len(panels)
+    fig, axes = plt.subplots(
+        1, n, figsize=(3.4 * n, 3.9), squeeze=False, sharey=True, layout="constrained"
+    )
+    im = None
+    for ax, (name, img) in zip(axes[0], panels, strict=True):
+        im = _image(ax, img, mesh, "PRGn", vmin, vmax)
+        ax.set_title(name, fontsize=10)
+        _axis_labels(ax, mesh)
+        ax.tick_params(labelsize=8)
+    for ax in axes[0][1:]:
+        ax.set_ylabel("")
+    bar = fig.colorbar(im, ax=list(axes[0]), location="bottom", shrink=0.6, aspect=30)
+    bar.set_ticks(list(ticks), labels=list(ticks.values()))
+    bar.set_label(_fill(f"{value_label}; dark grey: untouched", n), fontsize=9)
+    if title:
+        fig.suptitle(_fill(title, n), fontsize=11)
+    return _save(fig, path)
 
 
 def q_slices(tables, meshes, path, action_names=("left", "stay", "right"), title="") -> Path:

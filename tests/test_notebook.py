@@ -1,5 +1,10 @@
 """notebooks/explore_qtables.ipynb runs end to end on a tiny config, both ways (training here
-and loading a `reproduce capture` folder), and writes the same numbers the experiment writes."""
+and loading a `reproduce capture` folder), and writes the same numbers the experiment writes; its
+explorer's controls redraw the maps; the committed notebook holds the outputs of a run (the docs
+render them), without widget views that need a kernel.
+
+``python tests/test_notebook.py`` executes the notebook with its own parameters (from the
+repository's root) and stores its outputs into it, which is how they are made current."""
 
 import json
 import sys
@@ -30,16 +35,24 @@ def _kernel_manager(tmp_path):
     return KernelManager(kernel_name="python3", kernel_spec_manager=ksm)
 
 
+WIDGET_VIEW = "application/vnd.jupyter.widget-view+json"
+
+
 def _execute(tmp_path, cwd=ROOT, **params):
-    """Run the notebook in ``cwd`` with ``params`` injected after its parameters cell."""
+    """Run the notebook in ``cwd`` (its stored outputs cleared first) with ``params`` injected
+    after its parameters cell."""
     from nbclient import NotebookClient
 
     nb = nbformat.read(NOTEBOOK, as_version=4)
-    assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), "clear outputs"
+    for c in nb.cells:
+        if c.cell_type == "code":
+            c.outputs, c.execution_count = [], None
+    nb.metadata.pop("widgets", None)
     at = [i for i, c in enumerate(nb.cells) if "parameters" in c.metadata.get("tags", [])]
     assert len(at) == 1, "the notebook needs exactly one cell tagged 'parameters'"
-    source = "\n".join(f"{k} = {v!r}" for k, v in params.items())
-    nb.cells.insert(at[0] + 1, nbformat.v4.new_code_cell(source))
+    if params:
+        source = "\n".join(f"{k} = {v!r}" for k, v in params.items())
+        nb.cells.insert(at[0] + 1, nbformat.v4.new_code_cell(source))
     client = NotebookClient(
         nb,
         km=_kernel_manager(tmp_path),
@@ -48,6 +61,11 @@ def _execute(tmp_path, cwd=ROOT, **params):
     )
     client.execute()  # raises CellExecutionError if any cell errors
     return nb
+
+
+def _explorer_outputs(nb) -> list:
+    (cell,) = [c for c in nb.cells if c.cell_type == "code" and "qtables.explorer(" in c.source]
+    return cell.outputs
 
 
 def _images(nb) -> int:
@@ -62,7 +80,7 @@ def _images(nb) -> int:
 @pytest.mark.timeout(480)
 def test_notebook_trains_and_loads_with_the_experiments_numbers(tmp_path):
     from jaxattn import config as C
-    from jaxattn.experiments import capture
+    from jaxattn.experiments import capture, qtables
 
     cfg = C.CaptureExperiment(
         task=C.CaptureConfig(sigma2=TINY["SIGMA2"]),
@@ -98,6 +116,94 @@ def test_notebook_trains_and_loads_with_the_experiments_numbers(tmp_path):
         assert got3 == want3, mode
         for name in ("fig4.png", "policy.png", "curves.png", "q_slices.png", "fig4_sets.png"):
             assert (out / name).read_bytes()[:4] == b"\x89PNG", (mode, name)
+        # the explorer: a widget view, the note as its text, its first maps drawn
+        (shown,) = _explorer_outputs(nb)
+        assert WIDGET_VIEW in shown["data"], mode
+        assert shown["data"]["text/plain"] == qtables.EXPLORER_NOTE, mode
+        for name in ("explore_q.png", "explore_policy.png", "explore_d1.png"):
+            assert (out / "explore" / name).read_bytes()[:4] == b"\x89PNG", (mode, name)
         # the learning curves are fig3.png's, pixel for pixel, trained here or loaded
         assert (out / "curves.png").read_bytes() == (folder / "fig3.png").read_bytes(), mode
     assert set(Path(tempfile.gettempdir()).glob("explore_qtables_*")) == temp  # nothing in /tmp
+
+
+def test_explorer_controls_redraw_the_maps(tmp_path):
+    """Each control of the explorer redraws its maps for the new selection; a folder without
+    checkpoints is one line in its status, and the maps stay those of the last run shown."""
+    from jaxattn import config as C
+    from jaxattn.experiments import capture, qtables
+
+    run = qtables.train_small(2, 300, 0.0225, (100, 300), 0)
+    ex = qtables.explorer(run, tmp_path / "maps")
+    assert [p.name for p in ex.paths] == ["explore_q.png", "explore_policy.png", "explore_d1.png"]
+    assert (ex.learner.value, ex.snapshot.value, ex.set.value, ex.error) == ("proposed", 300, 0, "")
+    assert [v for _, v in ex.ydot.options] == list(range(6)) and ex.ydot.value == 3
+
+    def drawn():
+        return {p.name: p.read_bytes() for p in ex.paths}
+
+    seen = [drawn()]
+    for control, value in ((ex.learner, "sarsa1"), (ex.snapshot, 100), (ex.set, 1),
+                           (ex.ydot, 0)):  # fmt: skip
+        control.value = value
+        now = drawn()
+        assert now != seen[-1], control.description  # redrawn, for the new selection
+        seen.append(now)
+    assert ex.paths[0].parent == tmp_path / "maps"
+    # the maps are the notebook's functions on the selection
+    again = qtables.selection_figures(run, tmp_path / "again", 1, "sarsa1", 100, 0)
+    assert {p.name: p.read_bytes() for p in again} == seen[-1]
+    with pytest.raises(ValueError, match="set 2: the run has sets 0..1"):
+        qtables.selection_figures(run, tmp_path / "x", 2, "sarsa1", 100, 0)
+    # another folder: its snapshots and sets; a bad one: one line, nothing changed
+    ex.folder.value = str(tmp_path / "nothing")
+    assert ex.error == f"{tmp_path / 'nothing'}: no checkpoints/trial_* folder"
+    assert drawn() == seen[-1]
+    cfg = C.CaptureExperiment(
+        run=C.RunConfig(sets=3, trials=200), checkpoint=C.CheckpointConfig(trials=(200,))
+    )
+    capture.run(cfg, tmp_path / "other", progress=False)
+    ex.folder.value = str(tmp_path / "other")
+    assert ex.error == "" and [v for _, v in ex.snapshot.options] == [200]
+    assert ex.snapshot.value == 200 and ex.set.max == 2 and ex.learner.value == "sarsa1"
+    assert ex.status.value.startswith(f"{tmp_path / 'other'}: ")
+    ex.folder.value = ""  # back to the run it was given
+    assert [v for _, v in ex.snapshot.options] == [100, 300]
+
+
+def test_the_committed_notebook_holds_outputs_without_widget_views():
+    """The docs render the notebook as committed: every code cell has its outputs (no error),
+    and no output needs a kernel's widgets (the explorer shows its note)."""
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert all(c.outputs for c in code if "parameters" not in c.metadata.get("tags", [])), [
+        c.source[:40] for c in code if not c.outputs
+    ]
+    kinds = {o.output_type for c in code for o in c.outputs}
+    assert "error" not in kinds
+    assert not any(WIDGET_VIEW in o.get("data", {}) for c in code for o in c.outputs)
+    assert "widgets" not in nb.metadata
+    (note,) = _explorer_outputs(nb)
+    from jaxattn.experiments import qtables
+
+    assert note["data"]["text/plain"] == qtables.EXPLORER_NOTE
+    assert _images(nb) == 8
+
+
+def store_outputs() -> None:
+    """Execute the notebook with its own parameters from the repository's root and store its
+    outputs into it, the widget views (which need a kernel) left out."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="jaxattn-notebook-") as tmp:
+        nb = _execute(Path(tmp))
+    for c in nb.cells:
+        if c.cell_type == "code":
+            for o in c.outputs:
+                o.get("data", {}).pop(WIDGET_VIEW, None)
+    nb.metadata.pop("widgets", None)
+    nbformat.write(nb, NOTEBOOK)
+
+
+if __name__ == "__main__":
+    store_outputs()
