@@ -25,7 +25,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import jaxattn
 from jaxattn import config as C
 from jaxattn.draws import set_keys
 from jaxattn.options import FAST_CPU_COMPILE, CompileOptions
@@ -33,10 +32,9 @@ from jaxattn.runs import build_capture, capture_task, train_capture
 from jaxattn.tasks.capture import CaptureTask
 from jaxattn.train import chunk_runner, lowering, replicated, sharded_chunk_fn
 
-from . import stderr_tail
+from . import ROOT, stderr_tail
 
 LEARNERS = ("sarsa1", "sarsa2", "proposed")
-ROOT = Path(jaxattn.__file__).resolve().parents[1]  # holds jaxattn: a checkout or site-packages
 # the options jaxattn.runs.train_capture compiles with
 BASE_OPTIONS = CompileOptions(cpu_compiler_options=FAST_CPU_COMPILE)
 

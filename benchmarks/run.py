@@ -1,5 +1,5 @@
-"""``jaxattn bench [--quick] [--out DIR]``: the throughput suite. Writes ``DIR/bench.json`` after
-every section (``partial`` until the end) and ``DIR/bench.txt``, the table it prints:
+"""``jaxattn bench``: throughput of the capture trainer's two chunk paths, baselines and arena.
+Writes ``DIR/bench.json`` after every section (``partial`` until the end) and ``bench.txt``:
 
 * ``capture.fig3``: paper Fig. 3's train call (100 sets x 3 learners x 20,000 trials, references
   included) per chunk path, compile included, each in a fresh process; off a GPU the fused
@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
-import math
 import os
 import platform
 import sys
@@ -30,7 +29,7 @@ from pathlib import Path
 
 from jaxattn.options import DEFAULT, CompileOptions
 
-from . import error_text
+from . import ROOT, error_text  # noqa: F401 (ROOT: re-exported)
 
 SCHEMA = 2
 CPU_RUNS = (1, 30, 300, 3_000, 30_000)
@@ -301,16 +300,6 @@ def table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return _jsonable(x.item()) if hasattr(x, "item") else x
-
-
 def main(argv: list[str]) -> int:
     from jaxattn.cli import _use_all_cores
 
@@ -336,7 +325,7 @@ def main(argv: list[str]) -> int:
 
     def save():
         result["elapsed_s"] = time.perf_counter() - t_start
-        return write_json(args.out / "bench.json", _jsonable(result))
+        return write_json(args.out / "bench.json", result)
 
     def log(msg: str) -> None:
         print(msg, flush=True)
