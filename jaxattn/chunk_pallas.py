@@ -75,8 +75,8 @@ def precise_sqrt_lowering():
     """A context in which a Pallas kernel's float32 square roots lower to Triton's
     ``tt.precise_sqrt`` (PTX ``sqrt.rn.f32``, correctly rounded) instead of libdevice's
     ``__nv_sqrtf``, whose precision follows the NVVM reflect flags that the compiler sets
-    (Triton 3.9 on its own gives ``sqrt.approx.ftz.f32``). Not the library's default: the GPU
-    bench (``benchmarks.kernel.ops_agree``) measures which of the two matches XLA's square root.
+    (Triton 3.9 on its own gives ``sqrt.approx.ftz.f32``). Not the library's default: which of
+    the two matches XLA's square root bit for bit on a GPU is to be measured there.
     It swaps one entry of Pallas' private table of Triton lowering rules, for the lowering done
     inside, and yields True; a JAX without that table or op keeps its own rule (yields False)."""
     try:
