@@ -2,7 +2,7 @@
 
 Writes into the output folder ``metrics.json``, ``fig3.png`` and the Q-table snapshots
 ``checkpoints/trial_<t>/`` (one subfolder ``FIELD=VALUE/`` per sweep value, plus ``sweep.png``),
-keeps a resumable train state in ``checkpoints/train_state/`` (see experiments.common), writes
+keeps a resumable train state in ``checkpoints/train_state/`` (see jaxattn.resume), writes
 ``config.json`` before compiling and ``summary.json`` (final success ± SE) last.
 """
 
@@ -16,10 +16,12 @@ from tqdm import tqdm
 from jaxattn import checkpoint as ckpt
 from jaxattn import config as C
 from jaxattn import distributed
+from jaxattn.background_writes import BackgroundWrites
+from jaxattn.figure_workers import FigureWorkers, figure_workers, import_in_background
+from jaxattn.outputs import format_value, metrics_record, versions, write_json
+from jaxattn.resume import StateSaver, join_success, prepare_output
 from jaxattn.runs import build_capture, sweep_configs, train_capture
-
-from . import common
-from .common import format_value, versions, write_json
+from jaxattn.summary import summary_rows, write_summary
 
 MOVING_AVERAGE = 2000  # trials, the window of success_std (paper Fig. 3 left)
 QTABLES = "jaxattn.experiments.qtables"
@@ -75,13 +77,13 @@ def run(
     """Train (or continue an interrupted run), then write the files. Returns {folder: metrics}."""
     cfg = C.validate(C.resolve(cfg))
     cfgs = [C.validate(c) for c in sweep_configs(cfg, sweep)]
-    workers = common.figure_workers() if distributed.is_primary() else 0  # (checked first)
+    workers = figure_workers() if distributed.is_primary() else 0  # (checked first)
     out = Path(out)
     ident = identity(cfg, sweep)
-    state = common.prepare_output(out, ident, force=force, resume=resume, total=cfg.run.trials)
+    state = prepare_output(out, ident, force=force, resume=resume, total=cfg.run.trials)
     _, layers, _, _, names = build_capture(cfg, sweep)
     snapshot_trials = set(cfg.checkpoint.trials)
-    saver = common.StateSaver(out, ident, cfg.checkpoint.every, state)
+    saver = StateSaver(out, ident, cfg.checkpoint.every, state)
 
     snap_meta = {
         "kind": "snapshot",
@@ -120,8 +122,8 @@ def run(
     # Process 0 draws the figures, in worker processes where there are cores to spare (they
     # start now, so that they import while this one compiles and trains).
     with (
-        common.FigureWorkers(workers, FIGURE_MODULES) as figures,
-        common.BackgroundWrites() as writes,
+        FigureWorkers(workers, FIGURE_MODULES) as figures,
+        BackgroundWrites() as writes,
     ):
         with tqdm(
             total=cfg.run.trials, initial=start, desc=label, unit="trial", disable=not progress
@@ -132,7 +134,7 @@ def run(
                 on_chunk=on_chunk,
                 tables=state.tables if state else None,
                 start_trial=start,
-                on_compile=lambda: common.import_in_background(*later),
+                on_compile=lambda: import_in_background(*later),
             )
         # Process 0 writes the files; the others wait for it, and fail if it fails.
         return distributed.on_primary(
@@ -145,11 +147,11 @@ def _write(
     cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers, spent, writes, figures
 ) -> dict:
     """The files of a finished train call: the figures and Q-table outputs drawn by
-    ``figures`` (:class:`common.FigureWorkers`), ``metrics.json`` and the summary last, once
-    every figure and every checkpoint of ``writes`` is on disk (a run is complete when its
-    summary exists)."""
+    ``figures`` (:class:`jaxattn.figure_workers.FigureWorkers`), ``metrics.json`` and the
+    summary last, once every figure and every checkpoint of ``writes`` is on disk (a run is
+    complete when its summary exists)."""
     start = state.trial if state else 0
-    success = common.join_success(state, result.success)
+    success = join_success(state, result.success)
     records, by_value = {}, {}
     finals = {name: [] for name in result.run_names}
     errors = {name: [] for name in result.run_names}
@@ -171,7 +173,7 @@ def _write(
         for part in ("write_dominance", "write_policy"):
             figures.submit(f"{QTABLES}:{part}", folder, snapshots, names, c, layers)
         # (computed here while the workers draw)
-        metrics = common.metrics_record(
+        metrics = metrics_record(
             "capture", C.to_dict(c), c.run.sets, c.run.trials, success[w], result,
             MOVING_AVERAGE, start, backend_requested=cfg.run.backend, **spent,
         )  # fmt: skip
@@ -194,5 +196,5 @@ def _write(
         metrics["timing"]["checkpoint_write_s"] = writes.busy_s
         write_json(folder / "metrics.json", metrics, indent=None)  # long per-trial arrays: compact
         written[str(folder)] = metrics
-    common.write_summary(out, "capture", sweep[0] if sweep else None, common.summary_rows(by_value))
+    write_summary(out, "capture", sweep[0] if sweep else None, summary_rows(by_value))
     return written

@@ -46,9 +46,8 @@ from tqdm import tqdm
 from jaxattn import config as C
 from jaxattn import distributed
 from jaxattn.analysis import moving_average
-
-from . import common
-from .common import versions, write_json
+from jaxattn.outputs import timing_record, versions, write_json
+from jaxattn.resume import prepare_output
 
 # The grid (chosen): six sigma^2 from 0.01 to 0.3, roughly evenly spaced in log sigma^2 and
 # holding the paper's 0.15 and the 0.0225 where our reproduction saw depth pay; n = 1 (paper),
@@ -175,7 +174,7 @@ def run(
     cfgs = [C.validate(c) for c in grid_configs(cfg, sigma2, flip_every)]
     out = Path(out)
     ident = identity(cfg, sigma2, flip_every)
-    common.prepare_output(out, ident, force=force, resume=False)
+    prepare_output(out, ident, force=force, resume=False)
 
     def on_chunk(p):
         bar.update(p.trial - bar.n)
@@ -196,7 +195,7 @@ def run(
         "grid": ident["grid"],
         "config": C.to_dict(cfg),
         "cells": cells,
-        "timing": common.timing_record(result),
+        "timing": timing_record(result),
         "versions": versions(),
     }
 

@@ -25,11 +25,10 @@ from tqdm import tqdm
 from jaxattn import config as C
 from jaxattn import learners as L
 from jaxattn.analysis import moving_average
+from jaxattn.outputs import versions, write_json
+from jaxattn.resume import prepare_output
 from jaxattn.tasks import classic_control as CC
 from jaxattn.train import stack_learners, train
-
-from . import common
-from .common import versions, write_json
 
 LEARNERS = ("sarsa1", "sarsa2", "proposed")
 PAIRS = (("proposed", "sarsa1"), ("proposed", "sarsa2"), ("sarsa2", "sarsa1"))
@@ -110,7 +109,7 @@ def run(
 
     cfg = C.validate_generalize(cfg)
     out = Path(out)
-    common.prepare_output(out, {}, force=force, resume=False)
+    prepare_output(out, {}, force=force, resume=False)
     envs = tuple(envs or CC.ENVIRONMENTS)
     r = cfg.run
     record = {"config": C.to_dict(cfg), "sets": r.sets, "episodes": r.episodes}

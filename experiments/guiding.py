@@ -27,6 +27,9 @@ from jaxattn import config as C
 from jaxattn import distributed
 from jaxattn import estimator as E
 from jaxattn import learners as L
+from jaxattn.outputs import metrics_record, versions, write_json
+from jaxattn.resume import StateSaver, join_success, prepare_output
+from jaxattn.summary import summary_rows, write_summary
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding_task import (
     GuidingTask,
@@ -36,9 +39,6 @@ from jaxattn.tasks.guiding_task import (
     table2_mesh,
 )
 from jaxattn.train import train
-
-from . import common
-from .common import versions, write_json
 
 MOVING_AVERAGE = 10  # episodes, the window of success_std and of Fig. 8's left panel
 LABELS = {
@@ -167,7 +167,7 @@ def run(
     cfg = C.validate_guiding(cfg)
     out = Path(out)
     ident = identity(cfg)
-    state = common.prepare_output(out, ident, force=force, resume=resume, total=cfg.run.episodes)
+    state = prepare_output(out, ident, force=force, resume=resume, total=cfg.run.episodes)
     task, layers, lparams, names = build(cfg)
     t0 = time.perf_counter()
 
@@ -181,7 +181,7 @@ def run(
 
     tparams = task.params(table, env_params(cfg))
     tparams = jax.tree.map(lambda x: jnp.asarray(x)[None], tparams)
-    saver = common.StateSaver(out, ident, cfg.checkpoint.every, state)
+    saver = StateSaver(out, ident, cfg.checkpoint.every, state)
     start = state.trial if state else 0
 
     def on_chunk(p):
@@ -220,8 +220,8 @@ def _write(cfg, out, state, result, estimator_s, diagnose) -> dict:
 
     task, layers, tparams, lparams, diagnose_episodes = diagnose
     start = state.trial if state else 0
-    success = common.join_success(state, result.success)
-    metrics = common.metrics_record(
+    success = join_success(state, result.success)
+    metrics = metrics_record(
         "guiding", C.to_dict(cfg), cfg.run.sets, cfg.run.episodes, success[0], result,
         MOVING_AVERAGE, start, estimator_s=estimator_s,
     )  # fmt: skip
@@ -246,6 +246,6 @@ def _write(cfg, out, state, result, estimator_s, diagnose) -> dict:
         band="se",
         hide_in_last=("scripted",),
     )
-    rows = common.summary_rows({"": metrics}, unit="episode")
-    common.write_summary(out, "guiding", None, rows)
+    rows = summary_rows({"": metrics}, unit="episode")
+    write_summary(out, "guiding", None, rows)
     return metrics

@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from .common import versions, write_json
+from jaxattn.outputs import versions, write_json
 
 
 class _OutOfTime(Exception):

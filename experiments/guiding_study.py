@@ -34,10 +34,10 @@ import numpy as np
 
 from jaxattn import config as C
 from jaxattn.analysis import success_metrics
+from jaxattn.outputs import versions, write_json
 from jaxattn.train import train
 
 from . import guiding
-from .common import versions, write_json
 from .guiding_diagnosis import learnability, paired
 
 TRACED_PREFIXES = ("learner.", "task.reward_")

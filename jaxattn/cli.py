@@ -351,39 +351,40 @@ def _finish(out: Path) -> None:
     """What every reproduce command prints at its end: the summary table (process 0, which
     wrote it) and the folder."""
     from jaxattn import distributed
-    from jaxattn.experiments import common
+    from jaxattn.summary import print_summary, read_summary
 
-    summary = common.read_summary(out) if distributed.is_primary() else None
+    summary = read_summary(out) if distributed.is_primary() else None
     if summary is not None:
-        common.print_summary(summary["rows"], summary["field"])
+        print_summary(summary["rows"], summary["field"])
     _print_wrote(out)
 
 
 def _complete(err) -> None:
-    from jaxattn.experiments import common
+    from jaxattn.summary import print_summary, read_summary
 
     print(err)
-    summary = common.read_summary(err.out)
+    summary = read_summary(err.out)
     if summary is not None:
-        common.print_summary(summary["rows"], summary["field"])
+        print_summary(summary["rows"], summary["field"])
 
 
 def _reproduce_capture(args) -> int:
-    from jaxattn.experiments import capture, common
+    from jaxattn.experiments import capture
+    from jaxattn.resume import RunComplete, saved_identity
 
     out = args.resume or args.out
     if args.resume and args.force:
         raise UsageError("jaxattn: --resume and --force exclude each other")
     base = base_sweep = None
     if args.resume:  # the saved config; flags given too must not change it
-        base, base_sweep = capture.config_from_identity(common.saved_identity(out))
+        base, base_sweep = capture.config_from_identity(saved_identity(out))
     cfg, sweep = _capture_config(args, base, base_sweep)
     try:
         capture.run(
             cfg, out, sweep, progress=not args.no_progress, force=args.force,
             resume=bool(args.resume),
         )  # fmt: skip
-    except common.RunComplete as err:
+    except RunComplete as err:
         _complete(err)
         return 0
     _finish(out)
@@ -402,14 +403,15 @@ def _print_wrote(out, detail: str = "") -> None:
 
 def _reproduce_guiding(args) -> int:
     from jaxattn import config as C
-    from jaxattn.experiments import common, guiding
+    from jaxattn.experiments import guiding
+    from jaxattn.resume import RunComplete, saved_identity
 
     out = args.resume or args.out
     if args.resume and args.force:
         raise UsageError("jaxattn: --resume and --force exclude each other")
     cfg = C.GuidingExperiment()
     if args.resume:  # the saved config; flags given too must not change it
-        cfg = C.from_dict(C.GuidingExperiment, common.saved_identity(out)["config"])
+        cfg = C.from_dict(C.GuidingExperiment, saved_identity(out)["config"])
     cfg = C.apply_sets(cfg, args.sets_)
     if args.sets is not None:
         cfg = C.set_field(cfg, "run.sets", args.sets)
@@ -420,7 +422,7 @@ def _reproduce_guiding(args) -> int:
         guiding.run(
             cfg, out, progress=not args.no_progress, force=args.force, resume=bool(args.resume)
         )
-    except common.RunComplete as err:
+    except RunComplete as err:
         _complete(err)
         return 0
     _finish(out)
@@ -487,17 +489,18 @@ def _reproduce_all(args) -> int:
     holding another config's run is refused unless --force."""
     _needs_gymnax()  # before hours of work, not after
     from jaxattn import config as C
-    from jaxattn.experiments import capture, common, depth, generalize, guiding
+    from jaxattn.experiments import capture, depth, generalize, guiding
+    from jaxattn.resume import RunComplete, can_resume
 
     def resuming(out):  # something to continue, else start afresh (nothing finished is lost)
-        return not args.force and common.can_resume(out)
+        return not args.force and can_resume(out)
 
     def resumable(name, run, cfg, **extra):
         out = args.out / name
         resume = resuming(out)
         try:
             run(cfg, out, progress=not args.no_progress, force=not resume, resume=resume, **extra)
-        except common.RunComplete as err:
+        except RunComplete as err:
             _complete(err)
             return
         _finish(out)
@@ -568,7 +571,7 @@ def _run(argv: list[str], worker=None) -> int:
     from jaxattn import distributed
     from jaxattn.checkpoint import CheckpointError
     from jaxattn.config import ConfigError
-    from jaxattn.experiments.common import OutputError
+    from jaxattn.outputs import OutputError
     from jaxattn.train import NonFiniteError
 
     usage = (UsageError, ConfigError, OutputError, distributed.DistributedError)

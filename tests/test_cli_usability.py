@@ -16,7 +16,8 @@ import pytest
 from jaxattn import config as C
 from jaxattn.analysis import moving_average, success_metrics
 from jaxattn.cli import _parser, main
-from jaxattn.experiments import common
+from jaxattn.resume import write_identity
+from jaxattn.summary import format_summary
 
 R = ["reproduce", "capture", "--no-progress", "--out"]
 SMALL = ["--sets", "3", "--trials", "300"]
@@ -181,7 +182,7 @@ def test_summary_table_format():
             ("0.0225", "proposed", 0.35, 0.01),
         ]
     ]
-    assert common.format_summary(rows, "task.sigma2").splitlines() == [
+    assert format_summary(rows, "task.sigma2").splitlines() == [
         "final success (mean over 3 sets of the last 10 % of 300 trials, ± standard error "
         "across sets):",
         "            task.sigma2=0.15  task.sigma2=0.0225",
@@ -189,7 +190,7 @@ def test_summary_table_format():
         "  proposed  0.250             0.350 ± 0.010",
     ]
     one = [dict(r, value="") for r in rows[:2]]
-    assert common.format_summary(one).splitlines()[1:] == [
+    assert format_summary(one).splitlines()[1:] == [
         "            final success",
         "  sarsa1    0.100 ± 0.012",
         "  proposed  0.250",
@@ -218,7 +219,7 @@ def test_sweep_summary_permissions_and_a_complete_resume(tmp_path, capsys):
         want = {n: (m["final_success"][n], m["final_success_se"][n]) for n in m["final_success"]}
         assert got == want and len(got) == 5
     # the command's last words: the table of summary.json, then the folder
-    assert printed == common.format_summary(rows, "task.sigma2") + f"\nwrote {out}\n"
+    assert printed == format_summary(rows, "task.sigma2") + f"\nwrote {out}\n"
 
     # JSON files get the figures' permissions (0o666 less the umask), not 0o600
     umask = os.umask(0)
@@ -234,7 +235,7 @@ def test_sweep_summary_permissions_and_a_complete_resume(tmp_path, capsys):
     assert main(["reproduce", "capture", "--no-progress", "--resume", str(out)]) == 0
     said = capsys.readouterr().out
     assert said.startswith(f"{out}: the run is complete (at 300 of 300); nothing to resume\n")
-    assert common.format_summary(rows, "task.sigma2") in said
+    assert format_summary(rows, "task.sigma2") in said
     assert _files(out) == before
 
 
@@ -266,5 +267,5 @@ def test_killed_before_the_first_save_resumes_from_trial_0(tmp_path):
     assert a == b
     # a resume that changes the config is refused, also before the first save
     (tmp_path / "k2").mkdir()
-    common.write_identity(tmp_path / "k2", saved)
+    write_identity(tmp_path / "k2", saved)
     assert main(["reproduce", "capture", "--resume", str(tmp_path / "k2"), "--trials", "7"]) == 2

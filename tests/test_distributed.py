@@ -29,6 +29,8 @@ import pytest
 from jaxattn import checkpoint as ckpt
 
 ROOT = Path(__file__).resolve().parents[1]
+# its sitecustomize kills a process after a given train-state save (JAXATTN_TEST_CRASH_AFTER_TRIAL)
+CRASH_HOOK = ROOT / "tests" / "crash_hook"
 RUN = [
     "reproduce", "capture", "--sets", "4", "--trials", "60",
     "--sweep", "task.sigma2=0.15,0.0225",
@@ -51,7 +53,7 @@ SPAWNED: list[subprocess.Popen] = []
 
 
 def _spawn(args, **extra):
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), str(CRASH_HOOK)]))
     env.update({"JAXATTN_INIT_TIMEOUT_S": "120", "JAXATTN_HEARTBEAT_TIMEOUT_S": "20", **extra})
     env.pop("XLA_FLAGS", None)
     p = subprocess.Popen(

@@ -15,9 +15,9 @@ import pytest
 
 from jaxattn import checkpoint as ckpt
 from jaxattn import config as C
-from jaxattn import plots
+from jaxattn import outputs, plots, resume
 from jaxattn.cli import _parser, main
-from jaxattn.experiments import capture, common
+from jaxattn.experiments import capture
 from jaxattn.mesh import Mesh
 
 R = ["reproduce", "capture", "--no-progress", "--out"]
@@ -182,7 +182,7 @@ def test_resume_with_a_changed_flag_names_saved_and_given(tmp_path, capsys):
     ident = capture.identity(cfg, None)
     before = tmp_path / "before"  # stopped before its first save: config.json alone
     before.mkdir()
-    common.write_identity(before, ident)
+    resume.write_identity(before, ident)
     assert main(["reproduce", "capture", "--resume", str(before), "--set", "task.sigma2=0.2"]) == 2
     err = capsys.readouterr().err
     assert "cannot resume with a different config (config.task.sigma2: saved 0.1, given 0.2)" in err
@@ -190,7 +190,7 @@ def test_resume_with_a_changed_flag_names_saved_and_given(tmp_path, capsys):
     saved = tmp_path / "saved"  # with a train state
     saved.mkdir()
     ckpt.save(
-        common.state_path(saved), {"tables": {"layer1": np.zeros((1, 1, 1, 2, 3), np.float32)}},
+        resume.state_path(saved), {"tables": {"layer1": np.zeros((1, 1, 1, 2, 3), np.float32)}},
         {"kind": "train_state", "trial": 5, "identity": ident},
     )  # fmt: skip
     assert main(["reproduce", "capture", "--resume", str(saved), "--set", "task.sigma2=0.2"]) == 2
@@ -248,7 +248,7 @@ def _fail_atomic_json(monkeypatch, name: str):
             raise _no_space()
         return real(fd)
 
-    monkeypatch.setattr(common.os, "fsync", fsync)
+    monkeypatch.setattr(outputs.os, "fsync", fsync)
 
 
 def _fail_figure(monkeypatch, name: str):

@@ -173,7 +173,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
 def test_background_writes_keep_order_wait_and_raise():
     """Checkpoint writes on their thread: done in the order given, all on disk after wait()
     and after the block (also one that raised), a failed write raised by the next submit."""
-    from jaxattn.experiments.common import BackgroundWrites
+    from jaxattn.background_writes import BackgroundWrites
 
     done = []
 
@@ -209,20 +209,20 @@ def test_background_writes_keep_order_wait_and_raise():
 def test_figure_workers_draw_the_same_files(tmp_path, monkeypatch):
     """Figures drawn by spawned worker processes (as on a machine of many cores) are the same
     bytes as those drawn in the command's own process, and a bad worker count is refused."""
-    from jaxattn.experiments import common
+    from jaxattn import figure_workers as fw
 
     files = ("fig3.png", "fig4.png", "policy.png", "dominance.json", "summary.json")
     got = {}
     for n in ("0", "2"):
-        monkeypatch.setenv(common.FIGURE_WORKERS_ENV, n)
-        assert common.figure_workers() == int(n)
+        monkeypatch.setenv(fw.FIGURE_WORKERS_ENV, n)
+        assert fw.figure_workers() == int(n)
         assert main(_small(tmp_path, n, "--trials", "200")) == 0
         got[n] = {f: (tmp_path / n / f).read_bytes() for f in files}
     assert got["0"] == got["2"]
-    monkeypatch.setenv(common.FIGURE_WORKERS_ENV, "-1")
+    monkeypatch.setenv(fw.FIGURE_WORKERS_ENV, "-1")
     with pytest.raises(C.ConfigError, match="JAXATTN_FIGURE_WORKERS = '-1': must be a whole"):
-        common.figure_workers()
-    monkeypatch.setenv(common.FIGURE_WORKERS_ENV, "two")
+        fw.figure_workers()
+    monkeypatch.setenv(fw.FIGURE_WORKERS_ENV, "two")
     assert main(_small(tmp_path, "bad")) == 2  # refused before anything is written
     assert not (tmp_path / "bad").exists()
 
@@ -230,7 +230,7 @@ def test_figure_workers_draw_the_same_files(tmp_path, monkeypatch):
 def test_figure_workers_that_cannot_start_leave_the_figures_to_this_process():
     """A pool whose workers fail to start (here: a module they cannot import) is broken; the
     calls given to it run again in the calling process, in order."""
-    from jaxattn.experiments.common import FigureWorkers
+    from jaxattn.figure_workers import FigureWorkers
 
     with FigureWorkers(1, ("no_such_module_of_jaxattn",)) as figures:
         figures.submit("json:dumps", [1, 2])

@@ -1,0 +1,106 @@
+"""The files of a results folder: atomic JSON, the ``metrics.json`` record every experiment
+writes, the versions it records, and how a sweep value names its folder.
+
+Nothing here runs at import; a function writes only the file it is asked to write.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import secrets
+from pathlib import Path
+
+
+class OutputError(RuntimeError):
+    """The output folder cannot be used as asked (exists, or has nothing to resume)."""
+
+
+def write_json(path: Path, data, indent: int | None = 1) -> Path:
+    """Write JSON atomically: a temporary file in the same folder, then rename.
+
+    The file gets the permissions of any other new file (``0o666`` less the umask, as the
+    figures get), not ``tempfile``'s private ``0o600``. ``indent=None`` writes it compact, with
+    Python's C encoder, about twice as fast for files of long arrays (``metrics.json``). A write
+    that fails (a full disk) removes the temporary file and raises an :class:`OSError` naming
+    ``path``.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(json.dumps(data, indent=indent, allow_nan=False))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        Path(tmp).unlink(missing_ok=True)
+        if err.errno is not None and (err.filename is None or os.fspath(err.filename) == str(tmp)):
+            raise OSError(err.errno, err.strerror, str(path)) from None
+        raise
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def metrics_record(
+    task: str, config: dict, sets: int, trials: int, success, result, window: int,
+    start: int, **timing,
+) -> dict:  # fmt: skip
+    """``metrics.json`` of one config: the schema shared by every experiment.
+
+    ``success`` bool [sets, runs, trials]; ``result`` the :class:`jaxattn.train.TrainResult`;
+    ``timing`` extra timings (seconds) listed after ``run_s``.
+    """
+    from jaxattn.analysis import success_metrics
+
+    return {
+        "task": task,
+        "config": config,
+        "sets": sets,
+        "trials": trials,
+        **success_metrics(success, result.run_names, window),
+        "timing": timing_record(result, **timing, resumed_from_trial=start),
+        "versions": versions(),
+    }
+
+
+def timing_record(result, **extra) -> dict:
+    """The ``timing`` block of a result file: compile and run seconds of the train call,
+    ``extra``, and where it ran (platform, chunk backend, devices)."""
+    return {
+        "compile_s": result.compile_s,
+        "run_s": result.run_s,
+        **extra,
+        "backend": result.backend,
+        "chunk_backend": result.chunk_backend,
+        "device": result.device,
+    }
+
+
+def versions() -> dict:
+    import jax
+    import jaxlib
+    import numpy
+
+    import jaxattn
+
+    return {
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "numpy": numpy.__version__,
+        "jaxattn": jaxattn.__version__,
+    }
+
+
+def format_value(v) -> str:
+    if isinstance(v, tuple | list):
+        return ",".join(format_value(x) for x in v)
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
