@@ -31,7 +31,7 @@ from jaxattn.outputs import metrics_record, versions, write_json
 from jaxattn.resume import StateSaver, join_success, prepare_output
 from jaxattn.summary import summary_rows, write_summary
 from jaxattn.tasks import guiding as G
-from jaxattn.tasks.guiding_task import (
+from jaxattn.tasks.guiding.task import (
     GuidingTask,
     estimator_quality,
     fit_estimator,

@@ -11,7 +11,7 @@
   episode's time, with the primitives and rewards.
 
 The scripted policy is the guiding experiment's ``scripted`` reference
-(:func:`jaxattn.tasks.guiding_task.scripted_action`): it sees the true poses (a demonstration,
+(:func:`jaxattn.tasks.guiding.task.scripted_action`): it sees the true poses (a demonstration,
 not a learner), searches when the guided robot is out of sight, orbits it until the guiding
 robot is on its far side from the cage, then moves toward it.
 """
@@ -32,8 +32,9 @@ from matplotlib.colors import ListedColormap, Normalize  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from jaxattn.tasks import guiding, guiding_task  # noqa: E402
+from jaxattn.tasks import guiding  # noqa: E402
 from jaxattn.tasks.guiding import guided  # noqa: E402
+from jaxattn.tasks.guiding import task as guiding_task  # noqa: E402
 
 __all__ = ["main", "scripted_action", "run_episode"]
 

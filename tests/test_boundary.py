@@ -47,7 +47,7 @@ def _stacked():
 
 def test_every_library_task_conforms_to_the_protocol():
     from jaxattn.tasks import classic_control
-    from jaxattn.tasks.guiding_task import GuidingTask
+    from jaxattn.tasks.guiding.task import GuidingTask
 
     tasks = [CaptureTask(), CaptureTask(n_layers=3), GuidingTask(), Chain()]
     tasks += [classic_control.make(name)[0] for name in classic_control.ENVIRONMENTS]

@@ -12,7 +12,7 @@ from jaxattn import config as C
 from jaxattn.experiments import guiding
 from jaxattn.mesh import cell_index, parent_cell
 from jaxattn.tasks import guiding as G
-from jaxattn.tasks.guiding_task import GuidingTask, table2_mesh
+from jaxattn.tasks.guiding.task import GuidingTask, table2_mesh
 
 
 def test_not_detected_has_its_own_bin():
@@ -55,7 +55,7 @@ def test_observe_uses_the_estimator_at_the_previous_action():
     table = np.full((task.layer1_mesh.size, task.n_actions), np.nan, np.float32)
     table[cell, 3] = 0.8125
     params = task.params(table, env)
-    from jaxattn.tasks.guiding_task import GuidingTaskState
+    from jaxattn.tasks.guiding.task import GuidingTaskState
 
     astate = G.as_async(state, env)
     seen = task.observe(GuidingTaskState(env=astate, prev_action=jnp.int32(3)), params)

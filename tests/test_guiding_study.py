@@ -16,7 +16,7 @@ from jaxattn import config as C
 from jaxattn.draws import set_keys
 from jaxattn.experiments import guiding, guiding_diagnosis, guiding_study
 from jaxattn.tasks import guiding as G
-from jaxattn.tasks.guiding_task import scripted_action
+from jaxattn.tasks.guiding.task import scripted_action
 
 SETS, EPISODES = 2, 2
 

@@ -67,3 +67,23 @@ def test_experiments_hold_no_file_resume_or_worker_machinery():
                 if isinstance(node.value, ast.Name) and node.value.id == "os":
                     found.append(f"{path.name}:{node.lineno}: calls os.{node.attr}")
     assert found == []
+
+
+def test_no_module_stands_beside_a_folder_of_its_name():
+    """A module about a package's subject lives in that package: for every folder F under
+    jaxattn/ there is no F.py and no F_*.py beside it (the guiding arena's trainer task is
+    jaxattn/tasks/guiding/task.py, not jaxattn/tasks/guiding_task.py)."""
+    folders = [
+        p
+        for p in (ROOT / "jaxattn").rglob("*")
+        if p.is_dir() and p.name != "__pycache__" and "__pycache__" not in p.parts
+    ]
+    assert ROOT / "jaxattn" / "tasks" / "guiding" in folders
+    beside = [
+        str(f.relative_to(ROOT))
+        for d in folders
+        for f in d.parent.glob("*.py")
+        if f.stem == d.name or f.stem.startswith(d.name + "_")
+    ]
+    assert beside == []
+

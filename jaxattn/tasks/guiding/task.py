@@ -1,4 +1,4 @@
-"""The guiding arena as a learning task for the trainer (paper §IV.A, SPEC §3).
+"""The guiding arena as a learning task for the trainer (paper §IV.A, docs/spec.md §3).
 
 :class:`GuidingTask` adapts :mod:`jaxattn.tasks.guiding` (one ``step`` = one primitive of
 Table III) to the trainer's task protocol (see :mod:`jaxattn.train`), and adds the paper's
