@@ -87,3 +87,75 @@ def test_no_module_stands_beside_a_folder_of_its_name():
     ]
     assert beside == []
 
+
+def _copy_sources(dest: Path) -> Path:
+    """What a wheel is built from (pyproject, README, the package and its two symlinked
+    folders), copied so that the build's own files (build/, *.egg-info) stay out of the
+    checkout."""
+    import shutil
+
+    dest.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy2(ROOT / name, dest / name)
+    skip = shutil.ignore_patterns("__pycache__", "*.egg-info")
+    for name in ("jaxattn", "experiments", "benchmarks"):
+        shutil.copytree(ROOT / name, dest / name, symlinks=True, ignore=skip)
+    return dest
+
+
+def test_a_wheel_installed_in_a_fresh_venv_reproduces_capture(tmp_path):
+    """``pip install .`` (not editable): a wheel of the checkout, installed with ``--no-deps``
+    into a fresh venv that sees this venv's dependencies, runs ``jaxattn reproduce capture``
+    from a folder outside the checkout, importing jaxattn from its own site-packages."""
+    import os
+    import subprocess
+    import sys
+    import sysconfig
+
+    python = sys.executable
+    # the build backend the pyproject asks for (setuptools>=77) in an isolated build env
+    wheels = tmp_path / "wheels"
+    subprocess.run(
+        [python, "-m", "pip", "wheel", "--quiet", "--no-deps", "-w", str(wheels),
+         str(_copy_sources(tmp_path / "src"))],
+        check=True, cwd=tmp_path,
+    )  # fmt: skip
+    (wheel,) = wheels.glob("jaxattn-*.whl")
+    venv = tmp_path / "venv"
+    subprocess.run([python, "-m", "venv", "--without-pip", str(venv)], check=True)
+    fresh = venv / "bin" / "python"
+    subprocess.run(
+        [python, "-m", "pip", "--python", str(fresh), "install", "--quiet", "--no-deps",
+         "--no-index", str(wheel)],
+        check=True, cwd=tmp_path,
+    )  # fmt: skip
+    site = Path(
+        subprocess.run(
+            [fresh, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+            check=True, capture_output=True, text=True,
+        ).stdout.strip()
+    )  # fmt: skip
+    # jax and the rest from this venv, after the fresh venv's own site-packages (a plain path
+    # in a .pth: this venv's editable-install hook in its own .pth files is not run)
+    (site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    env["JAX_PLATFORMS"] = "cpu"
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    where = subprocess.run(
+        [fresh, "-c", "import jaxattn, jaxattn.experiments.capture as c; "
+         "print(jaxattn.__file__); print(c.__file__)"],
+        check=True, capture_output=True, text=True, cwd=elsewhere, env=env,
+    ).stdout.split()  # fmt: skip
+    assert len(where) == 2
+    for path in map(Path, where):
+        assert path.is_relative_to(site) and not path.resolve().is_relative_to(ROOT), path
+    out = tmp_path / "out"
+    run = subprocess.run(
+        [venv / "bin" / "jaxattn", "reproduce", "capture", "--sets", "2", "--trials", "20",
+         "--no-progress", "--out", str(out)],
+        capture_output=True, text=True, cwd=elsewhere, env=env, timeout=300,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    assert (out / "metrics.json").is_file() and (out / "summary.json").is_file()
+    assert run.stdout.strip().endswith(f"wrote {out}")
