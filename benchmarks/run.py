@@ -311,7 +311,7 @@ def main(argv: list[str]) -> int:
     load_before, t_start = [round(x, 2) for x in os.getloadavg()], time.perf_counter()
     import jax
 
-    from jaxattn.experiments.common import versions, write_json
+    from jaxattn.outputs import versions, write_json
 
     from .kernel import kernel_ops
 

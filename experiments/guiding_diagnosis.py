@@ -1,4 +1,4 @@
-"""What the guiding learners' tables do (issue 13): rollouts of frozen tables on fresh episodes.
+"""What the guiding learners' tables do: rollouts of frozen tables on fresh episodes.
 
 :func:`rollout` plays whole episodes with fixed tables (no update) or a reference policy, in
 vmapped runs, and records per episode what the return is made of: the count of each reward of

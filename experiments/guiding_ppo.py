@@ -1,4 +1,4 @@
-"""brax's PPO on the registered ``'jaxattn_guiding'`` environment (issue 13): a deep-RL second
+"""brax's PPO on the registered ``'jaxattn_guiding'`` environment: a deep-RL second
 opinion on the guiding task's learnability, not a competitor to tune.
 
 One brax step is one primitive; the policy emits 8 scores whose argmax is the primitive (see

@@ -1,4 +1,4 @@
-"""The guiding task's open values (issue 13): diagnosis runs and sweeps judged by learnability.
+"""The guiding task's open values: diagnosis runs and sweeps judged by learnability.
 
 Learnability (the one criterion, fixed before any learner ranking was looked at): the best
 single-layer learner's final success (``sarsa1`` or ``sarsa2``; last 10 % of the episodes, mean

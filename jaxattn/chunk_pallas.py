@@ -6,16 +6,15 @@ the whole wall time. Here each GPU program owns ``block`` runs, one lane each, a
 chunk of trials x steps with no launch in between: tables stay in global memory, each step
 gathers its rows, and the pending update is stored in place (Triton, through Pallas).
 
-The kernel is written once against the trainer's protocol, evaluated on a *vector of runs*:
+The kernel runs the trainer's one algorithm (:mod:`jaxattn.algorithm`) on a *vector of runs*,
+one lane each, through an :class:`~jaxattn.algorithm.Access` of its own:
 
   * the task's ``reset_from_noise``, ``step_from_noise`` and reference policies, called with
     every state leaf a ``[block]`` vector (they are elementwise single-run code);
   * its ``features(state, params)``, the observation as a tuple of per-run scalars
-    (``observe`` is their stack; Triton has no small non-power-of-two axes);
-  * the learner's :func:`~jaxattn.learners.total_value`, :func:`~jaxattn.learners.act_columns`
-    and :func:`~jaxattn.learners.td_error`, and :func:`~jaxattn.mesh.prefix_cells` for the
-    layer cells;
-  * the same pending-transition logic as the XLA path, so a run computes the same numbers.
+    (``observe`` is their stack; Triton has no small non-power-of-two axes), and
+    :func:`~jaxattn.mesh.prefix_cells` for the layer cells;
+  * table rows read by pointer loads, and each update stored in place by a masked store.
 
 Random numbers are the trainer's own (:func:`jaxattn.draws.chunk_draws`): drawn for the whole
 chunk outside the kernel, with the same ``fold_in`` keys, and passed in. A run's successes on

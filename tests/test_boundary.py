@@ -234,7 +234,7 @@ def test_the_td_update_and_the_pending_rule_are_written_once():
         "td_error(": r"\btd_error\(",
         "alpha * delta": r"alpha\w*(\[\w+\])? \* (jnp\.where\()?delta",
         "Pending(": r"\bPending\(",
-        "same (cell, action)": r"== pend\.cells|\.cells == ",
+        "same (cell, action)": r"== pend\.action",
     }
     for label, pattern in patterns.items():
         found = sorted(n for n, text in sources.items() if re.search(pattern, text))
