@@ -146,7 +146,7 @@ def run(
             "wall_s": env_s,
             # every run is stepped max_steps times an episode, ended or not
             "run_steps_per_s": steps / result.run_s if result.run_s > 0 else None,
-            "backend": result.backend,
+            "backend": result.platform,  # the platform (key kept for old files)
             "device": result.device,
         }
     timing["total_s"] = time.perf_counter() - t_all

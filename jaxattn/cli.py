@@ -172,7 +172,7 @@ def _output_args(p, out: str, *, set_help: str | None = None, sweep_help: str | 
     )
     if set_help is not None:
         p.add_argument(
-            "--set", dest="sets_", action="append", default=[], metavar="FIELD=VALUE",
+            "--set", dest="assignments", action="append", default=[], metavar="FIELD=VALUE",
             help=set_help,
         )  # fmt: skip
     if sweep_help is not None:
@@ -335,7 +335,7 @@ def _capture_config(args, base=None, base_sweep=None):
     from jaxattn import config as C
 
     cfg = base or C.CaptureExperiment()
-    cfg = C.apply_sets(cfg, args.sets_)
+    cfg = C.apply_sets(cfg, args.assignments)
     if args.sets is not None:
         cfg = C.set_field(cfg, "run.sets", args.sets)
     if args.trials is not None:
@@ -412,7 +412,7 @@ def _reproduce_guiding(args) -> int:
     cfg = C.GuidingExperiment()
     if args.resume:  # the saved config; flags given too must not change it
         cfg = C.from_dict(C.GuidingExperiment, saved_identity(out)["config"])
-    cfg = C.apply_sets(cfg, args.sets_)
+    cfg = C.apply_sets(cfg, args.assignments)
     if args.sets is not None:
         cfg = C.set_field(cfg, "run.sets", args.sets)
     if args.episodes is not None:
@@ -433,13 +433,13 @@ def _depth_config(args):
     from jaxattn import config as C
     from jaxattn.experiments import depth
 
-    for a in args.sets_:
+    for a in args.assignments:
         name = a.partition("=")[0].strip()
         if name in ("task.sigma2", "task.flip_every"):
             raise C.ConfigError(
                 name, a.partition("=")[2], "an axis of the depth grid (not settable)"
             )
-    cfg = C.apply_sets(depth.default_config(), args.sets_)
+    cfg = C.apply_sets(depth.default_config(), args.assignments)
     if args.sets is not None:
         cfg = C.set_field(cfg, "run.sets", args.sets)
     if args.trials is not None:

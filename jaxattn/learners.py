@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxattn.defaults import ALPHA, BIAS, EPSILON, GAMMA, LAM
-from jaxattn.mesh import Mesh, cell_index
+from jaxattn.mesh import StateMesh, cell_index
 
 Tables = tuple  # tuple of K float32 arrays, layer k shaped [layers.sizes[k], n_actions]
 
@@ -46,7 +46,7 @@ class Layers:
       n_actions: number of discrete actions.
     """
 
-    mesh: Mesh
+    mesh: StateMesh
     dims: tuple[int, ...]
     n_actions: int
 
@@ -72,7 +72,7 @@ class Layers:
         return len(self.dims)
 
     @property
-    def meshes(self) -> tuple[Mesh, ...]:
+    def meshes(self) -> tuple[StateMesh, ...]:
         return tuple(self.mesh.prefix(d) for d in self.dims)
 
     @property

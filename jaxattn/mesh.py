@@ -1,6 +1,6 @@
-"""Mesh-type function approximators: a continuous observation -> one cell index.
+"""Mesh-type function approximators (the paper's term): a continuous observation -> one cell index.
 
-A :class:`Mesh` is static configuration (hashable): for each observation dimension a range
+A :class:`StateMesh` is static configuration (hashable): for each observation dimension a range
 ``[low, high]`` and a number of equal-width cells. :func:`cell_index` clips each coordinate to its
 range, bins it, and combines the bins row-major (the first dimension varies slowest), so a Q-table
 over the mesh is a flat ``[mesh.size, n_actions]`` array.
@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 
 @dataclass(frozen=True)
-class Mesh:
+class StateMesh:
     """Equal-width cells over a box. All fields are static (hashable) configuration.
 
     Attributes:
@@ -71,9 +71,9 @@ class Mesh:
             c / (hi - lo) for lo, hi, c in zip(self.low, self.high, self.cells, strict=True)
         )
 
-    def prefix(self, ndim: int) -> Mesh:
+    def prefix(self, ndim: int) -> StateMesh:
         """The mesh over the first ``ndim`` dimensions (a shallower nested layer)."""
-        return Mesh(self.low[:ndim], self.high[:ndim], self.cells[:ndim], self.names[:ndim])
+        return StateMesh(self.low[:ndim], self.high[:ndim], self.cells[:ndim], self.names[:ndim])
 
     def centres(self, dim: int) -> list[float]:
         """Cell centres along one dimension (for plot axes)."""
@@ -82,7 +82,7 @@ class Mesh:
         return [lo + (i + 0.5) * w for i in range(c)]
 
 
-def bin_index(mesh: Mesh, obs: jnp.ndarray) -> jnp.ndarray:
+def bin_index(mesh: StateMesh, obs: jnp.ndarray) -> jnp.ndarray:
     """Per-dimension bin of ``obs[..., :mesh.ndim]``: int32 array ``[..., mesh.ndim]``."""
     obs = jnp.asarray(obs, jnp.float32)[..., : mesh.ndim]
     low = jnp.asarray(mesh.low, jnp.float32)
@@ -93,7 +93,7 @@ def bin_index(mesh: Mesh, obs: jnp.ndarray) -> jnp.ndarray:
     return jnp.clip(idx, 0, cells - 1)
 
 
-def cell_index(mesh: Mesh, obs: jnp.ndarray) -> jnp.ndarray:
+def cell_index(mesh: StateMesh, obs: jnp.ndarray) -> jnp.ndarray:
     """Flat row-major cell index of ``obs[..., :mesh.ndim]``: int32 ``[...]`` in [0, mesh.size)."""
     idx = bin_index(mesh, obs)
     flat = idx[..., 0]
@@ -102,7 +102,7 @@ def cell_index(mesh: Mesh, obs: jnp.ndarray) -> jnp.ndarray:
     return flat
 
 
-def feature_bin(mesh: Mesh, dim: int, x: jnp.ndarray) -> jnp.ndarray:
+def feature_bin(mesh: StateMesh, dim: int, x: jnp.ndarray) -> jnp.ndarray:
     """:func:`bin_index` of one dimension, elementwise over ``x`` (any shape): the form the
     fused GPU kernel uses, with the same float32 arithmetic."""
     lo, hi = jnp.float32(mesh.low[dim]), jnp.float32(mesh.high[dim])
@@ -112,7 +112,7 @@ def feature_bin(mesh: Mesh, dim: int, x: jnp.ndarray) -> jnp.ndarray:
     return jnp.clip(idx, 0, mesh.cells[dim] - 1)
 
 
-def prefix_cells(mesh: Mesh, features, dims) -> tuple:
+def prefix_cells(mesh: StateMesh, features, dims) -> tuple:
     """Flat cell of each prefix mesh ``mesh.prefix(d)``, d in ``dims`` (increasing), from the
     per-dimension values ``features[d]`` (elementwise arrays): equals :func:`cell_index`."""
     out, flat = [], None
@@ -124,6 +124,6 @@ def prefix_cells(mesh: Mesh, features, dims) -> tuple:
     return tuple(out)
 
 
-def parent_cell(mesh: Mesh, cell: jnp.ndarray, ndim: int) -> jnp.ndarray:
+def parent_cell(mesh: StateMesh, cell: jnp.ndarray, ndim: int) -> jnp.ndarray:
     """The cell of the ``ndim``-dimensional prefix mesh that contains ``cell`` of ``mesh``."""
     return cell // math.prod(mesh.cells[ndim:])

@@ -76,7 +76,7 @@ def timing_record(result, **extra) -> dict:
         "compile_s": result.compile_s,
         "run_s": result.run_s,
         **extra,
-        "backend": result.backend,
+        "backend": result.platform,  # the platform (key kept for old files)
         "chunk_backend": result.chunk_backend,
         "device": result.device,
     }

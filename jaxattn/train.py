@@ -88,9 +88,9 @@ class TrainResult:
     run_names: tuple[str, ...]
     compile_s: float
     run_s: float
-    backend: str  # the platform, e.g. cpu or gpu
+    platform: str  # the devices' platform, e.g. cpu or gpu
     device: str
-    chunk_backend: str = "xla"  # the way chunks ran: xla or pallas
+    chunk_backend: str = "xla"  # the chunk path that ran (``backend`` resolved): xla or pallas
     returns: np.ndarray | None = None  # float32 like success, with record_returns
 
     def _index(self, name: str) -> int:
@@ -601,7 +601,7 @@ def train(
         run_names=run_names,
         compile_s=compiled.compile_s,
         run_s=run_s,
-        backend=place.devices[0].platform,
+        platform=place.devices[0].platform,
         device=f"{place.n_dev} x {place.devices[0].device_kind}"
         + (f" ({jax.process_count()} processes)" if jax.process_count() > 1 else ""),
         chunk_backend="pallas" if isinstance(trainer, chunk_pallas.PallasChunk) else "xla",

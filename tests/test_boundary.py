@@ -16,11 +16,11 @@ from jaxattn import config as C
 from jaxattn import learners as L
 from jaxattn import protocol
 from jaxattn import train as T
-from jaxattn.mesh import Mesh
+from jaxattn.mesh import StateMesh
 from jaxattn.runs import build_capture
 from jaxattn.tasks.capture import CaptureTask
 
-CHAIN_LAYERS = L.Layers(Mesh((-0.5, -1.5), (6.5, 1.5), (7, 3)), (1, 2), 3)
+CHAIN_LAYERS = L.Layers(StateMesh((-0.5, -1.5), (6.5, 1.5), (7, 3)), (1, 2), 3)
 KW = {"sets": 2, "trials": 12}
 
 

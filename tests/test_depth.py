@@ -14,7 +14,7 @@ from jaxattn import draws as D
 from jaxattn import learners as L
 from jaxattn import train as T
 from jaxattn.cli import main
-from jaxattn.mesh import Mesh
+from jaxattn.mesh import StateMesh
 from jaxattn.runs import build_capture, capture_task, train_capture
 from jaxattn.tasks.capture import CaptureParams, CaptureTask
 
@@ -22,7 +22,7 @@ from jaxattn.tasks.capture import CaptureParams, CaptureTask
 @pytest.mark.parametrize("jit", [False, True])
 def test_three_layer_update_by_hand(jit):
     # x (2 cells) | + y (2) | + z (2): layers of 2, 4 and 8 cells, 3 actions.
-    layers = L.Layers(Mesh((0.0, 0.0, 0.0), (1.0, 1.0, 1.0), (2, 2, 2)), (1, 2, 3), 3)
+    layers = L.Layers(StateMesh((0.0, 0.0, 0.0), (1.0, 1.0, 1.0), (2, 2, 2)), (1, 2, 3), 3)
     q1, q2, q3 = L.init(layers)
     q1 = q1.at[1].set(jnp.array([0.5, 0.0, 0.25]))
     q2 = q2.at[3].set(jnp.array([-0.25, 0.0, 0.125]))

@@ -15,7 +15,7 @@ from reference_numpy import Learner
 from jaxattn import draws as D
 from jaxattn import learners as L
 from jaxattn import train as T
-from jaxattn.mesh import Mesh
+from jaxattn.mesh import StateMesh
 
 N, START, MAX_STEPS, SLIP = 6, 3, 9, 0.3
 
@@ -87,7 +87,7 @@ def _train_beside_numpy(task, epsilon, trials, chunk, episode):
     every run on the trainer's own draws with ``episode(learner, cells_of, u_choice, u_step,
     reference) -> (success, *extra)``, and check that successes are identical and the tables
     equal to float32 rounding. Returns every episode's ``extra``."""
-    mesh = Mesh((-0.5, -1.5), (N + 0.5, 1.5), (N + 1, 3))
+    mesh = StateMesh((-0.5, -1.5), (N + 0.5, 1.5), (N + 1, 3))
     layers = L.Layers(mesh, (1, 2), 3)
     pre = L.presets(2, [0.2, 0.3], [1.0, 1.0], epsilon, 0.9, 0.007)
     lparams = jax.tree.map(lambda x: x[None], T.stack_learners(pre))

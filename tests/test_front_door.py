@@ -18,7 +18,7 @@ from jaxattn import config as C
 from jaxattn import outputs, plots, resume
 from jaxattn.cli import _parser, main
 from jaxattn.experiments import capture
-from jaxattn.mesh import Mesh
+from jaxattn.mesh import StateMesh
 
 R = ["reproduce", "capture", "--no-progress", "--out"]
 # Four train states (every 10 trials) and two snapshots: each run takes a few seconds.
@@ -49,7 +49,7 @@ def _overlap(a, b) -> bool:
 @pytest.mark.parametrize("snapshots", [1, 3])
 def test_fig4_colour_bar_labels_do_not_overlap(monkeypatch, tmp_path, snapshots):
     figs = _figures(monkeypatch)
-    mesh = Mesh((-1.0, 0.0), (1.0, 1.0), (8, 6), names=("dx", "dy"))
+    mesh = StateMesh((-1.0, 0.0), (1.0, 1.0), (8, 6), names=("dx", "dy"))
     img = np.linspace(0, 1, 48).reshape(6, 8)
     panels = [(f"trial {t:,}", img) for t in range(1000, 1000 * (snapshots + 1), 1000)]
     title = "Fig. 4: dominance of layer 1 (proposed), mean over 100 sets, σ² = 0.0225, n = 2"

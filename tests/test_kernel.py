@@ -23,7 +23,7 @@ from jaxattn import config as C
 from jaxattn import learners as L
 from jaxattn import train as T
 from jaxattn.cli import main
-from jaxattn.mesh import Mesh
+from jaxattn.mesh import StateMesh
 from jaxattn.options import DRAWS_LAYOUTS, CompileOptions
 from jaxattn.runs import build_capture, train_capture
 
@@ -121,7 +121,7 @@ def test_kernel_equals_xla_with_three_layers_and_a_resume():
 
 def test_kernel_equals_xla_on_episodes_that_end_early():
     """The toy chain of test_episodic: early ends, time limits, terminal updates."""
-    mesh = Mesh((-0.5, -1.5), (N + 0.5, 1.5), (N + 1, 3))
+    mesh = StateMesh((-0.5, -1.5), (N + 0.5, 1.5), (N + 1, 3))
     layers = L.Layers(mesh, (1, 2), 3)
     pre = L.presets(2, [0.2, 0.3], [1.0, 1.0], 0.2, 0.9, 0.007)
     lparams = jax.tree.map(lambda x: x[None], T.stack_learners(pre))
@@ -349,7 +349,7 @@ def test_draws_shapes_are_the_draws_programs_shapes(layout):
         task, layers, tparams, lparams, _ = build_capture(_cfg(3, 10, 5), sweep)
         lp = jax.tree.map(lambda x: np.broadcast_to(x[None], (3,) + x.shape), lparams)
         check(task, layers, tparams, lp)
-    mesh = Mesh((-0.5, -1.5), (N + 0.5, 1.5), (N + 1, 3))
+    mesh = StateMesh((-0.5, -1.5), (N + 0.5, 1.5), (N + 1, 3))
     pre = L.presets(2, [0.2, 0.3], [1.0, 1.0], 0.2, 0.9, 0.007)
     lparams = jax.tree.map(lambda x: np.broadcast_to(x[None, None], (2, 1) + x.shape),
                            T.stack_learners(pre))  # fmt: skip

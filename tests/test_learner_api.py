@@ -13,14 +13,14 @@ from test_learners import _params as learner_params
 
 from jaxattn import learners as L
 from jaxattn import train as T
-from jaxattn.mesh import Mesh
+from jaxattn.mesh import StateMesh
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
 def _layers(dims=(1, 2)):
     # layer 1: 2 cells of x; layer 2: x (2 cells) x y (3 cells) = 6 cells; 3 actions.
-    return L.Layers(Mesh((0.0, 0.0), (1.0, 3.0), (2, 3)), dims, 3)
+    return L.Layers(StateMesh((0.0, 0.0), (1.0, 3.0), (2, 3)), dims, 3)
 
 
 def _params(alpha=(0.5, 0.25), lam=(1.0, 1.0), eps=0.0, gamma=0.9, bias=0.007):
@@ -63,8 +63,8 @@ def test_layers_accepts_a_list_of_dims():
     assert jax.jit(lambda x, layers: L.layer_cells(layers, x), static_argnums=1)(
         jnp.float32([0.7, 1.2]), as_list
     ).tolist() == [1, 4]
-    mesh = Mesh([0.0, 0.0], [1.0, 3.0], [2, 3])  # lists too
-    assert mesh == Mesh((0.0, 0.0), (1.0, 3.0), (2, 3)) and hash(mesh)
+    mesh = StateMesh([0.0, 0.0], [1.0, 3.0], [2, 3])  # lists too
+    assert mesh == StateMesh((0.0, 0.0), (1.0, 3.0), (2, 3)) and hash(mesh)
     with pytest.raises(ValueError, match="layers: dims \\[1.5, 2\\] must be a sequence of integ"):
         _layers([1.5, 2])
 

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from jaxattn import learners as L
-from jaxattn.mesh import Mesh
+from jaxattn.mesh import StateMesh
 
 
 def _layers():
     # layer 1: 2 cells of x; layer 2: x (2 cells) x y (3 cells) = 6 cells; 3 actions.
-    return L.Layers(Mesh((0.0, 0.0), (1.0, 3.0), (2, 3)), (1, 2), 3)
+    return L.Layers(StateMesh((0.0, 0.0), (1.0, 3.0), (2, 3)), (1, 2), 3)
 
 
 def _params(alpha, lam, eps=0.1, gamma=0.9, bias=0.007):

@@ -19,7 +19,7 @@ from jaxattn import checkpoint as ckpt
 from jaxattn import config as C
 from jaxattn import learners as L
 from jaxattn.cli import main
-from jaxattn.mesh import Mesh, cell_index
+from jaxattn.mesh import StateMesh, cell_index
 from jaxattn.runs import train_capture
 from jaxattn.train import NonFiniteError
 
@@ -91,11 +91,11 @@ def test_bad_commands(tmp_path, capsys):
 
 def test_bad_library_input():
     with pytest.raises(ValueError, match=r"cells\[0\] = 0 must be an integer >= 1"):
-        Mesh((0.0,), (1.0,), (0,))
+        StateMesh((0.0,), (1.0,), (0,))
     with pytest.raises(ValueError, match="low < high"):
-        Mesh((1.0,), (0.0,), (3,))
+        StateMesh((1.0,), (0.0,), (3,))
     with pytest.raises(ValueError, match="strictly increasing"):
-        L.Layers(Mesh((0.0, 0.0), (1.0, 1.0), (2, 2)), (2, 2), 3)
+        L.Layers(StateMesh((0.0, 0.0), (1.0, 1.0), (2, 2)), (2, 2), 3)
     with pytest.raises(C.ConfigError, match="task.sigma2 = -0.5"):
         train_capture(C.CaptureExperiment(task=C.CaptureConfig(sigma2=-0.5)))
     with pytest.raises(C.ConfigError, match="unknown field"):
@@ -274,7 +274,7 @@ floats = st.floats(allow_nan=True, allow_infinity=True, width=32)
 @settings(max_examples=200, deadline=None)
 @given(st.lists(floats, min_size=3, max_size=3))
 def test_mesh_index_always_in_range(obs):
-    mesh = Mesh((-1.05, 0.02, -3.0), (1.05, 1.02, 3.0), (21, 25, 6))
+    mesh = StateMesh((-1.05, 0.02, -3.0), (1.05, 1.02, 3.0), (21, 25, 6))
     idx = int(cell_index(mesh, jnp.asarray(obs, jnp.float32)))
     assert 0 <= idx < mesh.size
     # NaN is the first cell of its dimension, +-inf the clipped edges (documented in mesh.py)
@@ -295,7 +295,7 @@ def test_mesh_index_always_in_range(obs):
     st.floats(0, 1, width=32),
 )
 def test_learner_update_stays_finite(values, reward, q_next, alpha, gamma):
-    layers = L.Layers(Mesh((0.0, 0.0), (1.0, 1.0), (2, 2)), (1, 2), 3)
+    layers = L.Layers(StateMesh((0.0, 0.0), (1.0, 1.0), (2, 2)), (1, 2), 3)
     tables = (jnp.full((2, 3), values[0]), jnp.full((4, 3), values[1]))
     p = L.LearnerParams(
         jnp.float32([alpha, alpha]),

@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxattn.mesh import Mesh
+from jaxattn.mesh import StateMesh
 
 LEFT, STAY, RIGHT = 0, 1, 2
 N_ACTIONS = 3
@@ -142,13 +142,13 @@ class CaptureTask:
         return self.n_steps
 
     @property
-    def mesh(self) -> Mesh:
+    def mesh(self) -> StateMesh:
         # dy takes the values start_gap - k * step_gap, k = 0..n_steps-1; the range
         # [step_gap / 2, start_gap + step_gap / 2] puts each of them at a cell centre when
         # dy_cells == n_steps (one cell a step), far from any edge.
         dy_low, dy_high = 0.5 * self.step_gap, self.start_gap + 0.5 * self.step_gap
         d = self.n_layers + 1  # ydot_prev is meshed like ydot
-        return Mesh(
+        return StateMesh(
             low=(self.dx_range[0], dy_low, self.ydot_range[0], self.ydot_range[0])[:d],
             high=(self.dx_range[1], dy_high, self.ydot_range[1], self.ydot_range[1])[:d],
             cells=(self.dx_cells, self.dy_cells, self.ydot_cells, self.ydot_cells)[:d],

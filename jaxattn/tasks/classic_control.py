@@ -33,7 +33,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from jaxattn.mesh import Mesh
+from jaxattn.mesh import StateMesh
 from jaxattn.tasks.gymnax_task import GymnaxTask
 
 CELL_LADDER = (4, 6, 8, 10)
@@ -54,9 +54,9 @@ class EnvSpec:
     cells: int  # per dimension
     success_label: str
 
-    def mesh(self, cells: int | None = None) -> Mesh:
+    def mesh(self, cells: int | None = None) -> StateMesh:
         n = self.cells if cells is None else cells
-        return Mesh(self.low, self.high, (n,) * len(self.order), self.names)
+        return StateMesh(self.low, self.high, (n,) * len(self.order), self.names)
 
 
 ENVIRONMENTS: dict[str, EnvSpec] = {

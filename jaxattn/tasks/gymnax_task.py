@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxattn.mesh import Mesh
+from jaxattn.mesh import StateMesh
 
 SUCCESS_RULES = ("terminated", "time_limit")
 
@@ -84,7 +84,7 @@ class GymnaxTask:
     """
 
     env: Any
-    mesh: Mesh
+    mesh: StateMesh
     order: tuple[int, ...]
     layer_dims: tuple[int, ...]
     max_steps: int

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxattn import estimator as E
-from jaxattn.mesh import Mesh, cell_index
+from jaxattn.mesh import StateMesh, cell_index
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding.env import make_template
 from jaxattn.tasks.guiding.model import QPOS
@@ -60,12 +60,16 @@ def feature_range(name: str, bins: int) -> tuple[float, float, int]:
     return -1.0 / bins, 1.0, bins + 1
 
 
-def table2_mesh(feature_bins: dict[str, int] = FEATURE_BINS, ydot_bins: int = YDOT_BINS) -> Mesh:
+def table2_mesh(
+    feature_bins: dict[str, int] = FEATURE_BINS, ydot_bins: int = YDOT_BINS
+) -> StateMesh:
     """The mesh over the 7 Table II features followed by the estimator's prediction."""
     dims = [feature_range(n, feature_bins[n]) for n in G.OBSERVATION_NAMES]
     dims.append(feature_range("predicted_image_x", ydot_bins))
     low, high, cells = zip(*dims, strict=True)
-    return Mesh(tuple(low), tuple(high), tuple(cells), G.OBSERVATION_NAMES + ("predicted_image_x",))
+    return StateMesh(
+        tuple(low), tuple(high), tuple(cells), G.OBSERVATION_NAMES + ("predicted_image_x",)
+    )
 
 
 @struct.dataclass
@@ -87,7 +91,7 @@ class GuidingTaskState:
 class GuidingTask:
     """Static configuration of the guiding learning task."""
 
-    mesh: Mesh = table2_mesh()
+    mesh: StateMesh = table2_mesh()
     time_limit: float = 150.0  # s, must equal the env params' time_limit (checked in params())
     name: str = "guiding"
 
@@ -105,7 +109,7 @@ class GuidingTask:
         return G.max_segments(G.GuidingParams(time_limit=self.time_limit))
 
     @property
-    def layer1_mesh(self) -> Mesh:
+    def layer1_mesh(self) -> StateMesh:
         return self.mesh.prefix(self.layer_dims[0])
 
     def params(self, estimator_table, env: G.GuidingParams | None = None) -> GuidingTaskParams:
