@@ -44,6 +44,7 @@ import numpy as np
 from tqdm import tqdm
 
 from jaxattn import config as C
+from jaxattn import defaults as D
 from jaxattn import distributed
 from jaxattn.analysis import moving_average
 from jaxattn.outputs import timing_record, versions, write_json
@@ -63,8 +64,8 @@ DIFFERENCES = (
 REFERENCE_GAP = "reference2 - reference1"
 # Default size (chosen by the standard error it buys within 10 minutes on the 2-core CPU;
 # README "When does attentive depth pay?").
-SETS = 20
-TRIALS = 20000
+SETS = D.DEPTH_SETS
+TRIALS = D.DEPTH_TRIALS
 
 
 def default_config(sets: int = SETS, trials: int = TRIALS) -> C.CaptureExperiment:

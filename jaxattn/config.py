@@ -14,7 +14,7 @@ import dataclasses
 import difflib
 import math
 import re
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import MISSING, dataclass, field, fields, replace
 from typing import Any
 
 from jaxattn import defaults as D
@@ -30,24 +30,120 @@ class ConfigError(ValueError):
         super().__init__(f"{name} = {value!r}: {allowed}")
 
 
+def _finite(x) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _fmt(x) -> str:
+    return f"{x:g}" if isinstance(x, float) else str(x)
+
+
+@dataclass(frozen=True)
+class Range:
+    """The values a config field takes, declared beside the field (``field(metadata=...)``, see
+    :func:`bounded`) and read by :func:`check_fields`.
+
+    Numbers in ``[lo, hi]`` (``lo_open``/``hi_open``: the bound excluded; None: unbounded),
+    whole numbers with ``integer``, one of ``choices``; with ``each``, a tuple whose every entry
+    is. ``text`` is what the error says is allowed (default: from the bounds); ``finite_text``,
+    what it says of a value that is not a finite number (default: ``text``)."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    integer: bool = False
+    each: bool = False
+    choices: tuple = ()
+    text: str = ""
+    finite_text: str = ""
+
+    @property
+    def allowed(self) -> str:
+        if self.text:
+            return self.text
+        if self.choices:
+            return f"must be one of {', '.join(map(str, self.choices))}"
+        kind = "an integer " if self.integer else ""
+        lo, hi = self.lo, self.hi
+        if lo is not None and hi is not None:
+            left, right = "(" if self.lo_open else "[", ")" if self.hi_open else "]"
+            text = f"must be {kind}in {left}{_fmt(lo)}, {_fmt(hi)}{right}"
+        elif lo is not None:
+            text = f"must be {kind}{'>' if self.lo_open else '>='} {_fmt(lo)}"
+        else:
+            text = "must be an integer" if self.integer else "must be a finite number"
+        return ("each " + text) if self.each else text
+
+    def problem(self, value) -> str | None:
+        """What is wrong with ``value`` (the allowed text), or None."""
+        if self.each and not isinstance(value, tuple):
+            return self.allowed
+        for x in value if self.each else (value,):
+            if self.choices:
+                if x not in self.choices:
+                    return self.allowed
+                continue
+            if self.integer and (not isinstance(x, int) or isinstance(x, bool)):
+                return self.allowed
+            if not self.integer and not _finite(x):
+                return self.finite_text or self.allowed
+            lo, hi = self.lo, self.hi
+            if lo is not None and (x < lo or (self.lo_open and x == lo)):
+                return self.allowed
+            if hi is not None and (x > hi or (self.hi_open and x == hi)):
+                return self.allowed
+        return None
+
+
+def bounded(default=MISSING, *, factory=MISSING, **range_args):
+    """A dataclass field with its :class:`Range` beside it."""
+    meta = {"range": Range(**range_args)}
+    if factory is not MISSING:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def check_fields(section, prefix: str) -> None:
+    """Check every field of ``section`` that declares a :class:`Range`, in declaration order;
+    the first bad one raises :class:`ConfigError` named ``prefix.field``."""
+    for f in fields(section):
+        bound = f.metadata.get("range")
+        if bound is None:
+            continue
+        value = getattr(section, f.name)
+        why = bound.problem(value)
+        if why is not None:
+            raise ConfigError(f"{prefix}.{f.name}", value, why)
+
+
+_P, _T = D.CAPTURE_PARAMS, D.CAPTURE_TASK
+_POSITIVE = {"lo": 0, "lo_open": True, "finite_text": "must be a finite number"}
+_CELLS = {"lo": 1, "hi": 100_000, "integer": True}
+_INTERVAL = "must be two finite numbers, low < high"
+
+
 @dataclass(frozen=True)
 class CaptureConfig:
-    """The capture task (docs/spec.md §2)."""
+    """The capture task (docs/spec.md §2); defaults from :mod:`jaxattn.defaults`."""
 
-    robot_radius: float = 0.1  # R [m] (paper)
-    move: float = 0.2  # Delta [m] (paper)
-    u0: float = 0.2  # |u| [m] (paper)
-    sigma2: float = 0.15  # sigma^2 [m^2] (paper)
-    flip_every: int = 1  # n (paper)
-    random_start_sign: bool = True  # (chosen)
-    start_gap: float = 1.0  # [m] (paper)
-    speed: float = 0.2  # v [m/s] (paper)
-    dt: float = 0.2  # [s] (paper)
-    dx_range: tuple[float, float] = (-1.05, 1.05)  # (chosen)
-    dx_cells: int = 21  # (chosen)
-    dy_cells: int = 25  # (chosen) one a step
-    ydot_range: tuple[float, float] = (-3.0, 3.0)  # [m/s] (chosen)
-    ydot_cells: int = 6  # (chosen)
+    robot_radius: float = bounded(_P["robot_radius"], **_POSITIVE)  # R [m] (paper)
+    move: float = bounded(_P["move"], **_POSITIVE)  # Delta [m] (paper)
+    u0: float = bounded(_P["u0"], lo=0, finite_text="must be a finite number")  # |u| (paper)
+    sigma2: float = bounded(_P["sigma2"], lo=0, lo_open=True, text="must be a finite number > 0")
+    flip_every: int = bounded(_P["flip_every"], lo=1, integer=True)  # n (paper: 1)
+    random_start_sign: bool = _P["random_start_sign"]  # (chosen)
+    start_gap: float = bounded(_T["start_gap"], **_POSITIVE)  # [m] (paper)
+    speed: float = bounded(_T["speed"], **_POSITIVE)  # v [m/s] (paper)
+    dt: float = bounded(_T["dt"], **_POSITIVE)  # [s] (paper)
+    dx_range: tuple[float, float] = _T["dx_range"]  # (chosen)
+    dx_cells: int = bounded(_T["dx_cells"], **_CELLS)  # (chosen)
+    dy_cells: int = bounded(_T["dy_cells"], **_CELLS)  # (chosen) one a step
+    ydot_range: tuple[float, float] = _T["ydot_range"]  # [m/s] (chosen)
+    ydot_cells: int = bounded(_T["ydot_cells"], **_CELLS)  # (chosen)
+
+
+_UNIT = {"lo": 0, "hi": 1}
 
 
 @dataclass(frozen=True)
@@ -55,23 +151,27 @@ class LearnerConfig:
     """The learners (docs/spec.md §1, §2.1). ``alpha`` and ``lam`` are per layer (``layers``
     entries); one value sets every layer, and equal values follow ``layers`` when it changes."""
 
-    alpha: tuple[float, ...] = (D.ALPHA, D.ALPHA)  # (paper)
-    lam: tuple[float, ...] = (D.LAM, D.LAM)  # (paper)
-    bias: float = D.BIAS  # b, optimistic action selection (paper)
-    epsilon: float = D.EPSILON  # (chosen)
-    gamma: float = D.GAMMA  # (chosen)
+    alpha: tuple[float, ...] = bounded((D.ALPHA, D.ALPHA), each=True, **_UNIT)  # (paper)
+    lam: tuple[float, ...] = bounded((D.LAM, D.LAM), each=True)  # (paper)
+    bias: float = bounded(D.BIAS)  # b, optimistic action selection (paper)
+    epsilon: float = bounded(D.EPSILON, **_UNIT)  # (chosen)
+    gamma: float = bounded(D.GAMMA, **_UNIT)  # (chosen)
     layers: int = 2  # K nested layers (static): 2 is the paper's system; 1 or 3 (docs/spec.md §2.1)
+
+
+_SEED32 = {"lo": 0, "hi": 2**32, "hi_open": True, "integer": True,
+           "text": "must be an integer in [0, 2**32)"}  # fmt: skip
 
 
 @dataclass(frozen=True)
 class RunConfig:
-    sets: int = 100  # (paper)
-    trials: int = 20000  # (paper)
-    seed: int = 0
-    chunk: int = 1000  # trials per compiled call (never changes a number)
+    sets: int = bounded(D.SETS, lo=1, hi=10_000_000, integer=True)  # (paper)
+    trials: int = bounded(D.TRIALS, lo=1, hi=100_000_000, integer=True)  # (paper)
+    seed: int = bounded(0, **_SEED32)
+    chunk: int = bounded(1000, lo=1, integer=True)  # trials per compiled call (no number moves)
     # how a chunk runs: "auto" takes the fused GPU kernel on a GPU when the task supports it,
     # else XLA; "xla"; "pallas" (on a CPU the interpreted kernel: slow, for tests)
-    backend: str = "auto"
+    backend: str = bounded("auto", choices=BACKENDS)
 
 
 @dataclass(frozen=True)
@@ -79,7 +179,10 @@ class CheckpointConfig:
     # Q-table snapshots after these trials; () resolves to "early" and "final":
     # (min(1000, run.trials), run.trials), i.e. (1000, 20000) at paper scale.
     trials: tuple[int, ...] = ()
-    every: int = 0  # resume checkpoints every this many trials (0: only at snapshots)
+    # resume checkpoints every this many trials (0: only at snapshots)
+    every: int = bounded(
+        0, lo=0, integer=True, text="must be an integer >= 0 (0: only at checkpoint.trials)"
+    )
 
 
 @dataclass(frozen=True)
@@ -90,41 +193,54 @@ class CaptureExperiment:
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
 
 
+_BINS = {"lo": 1, "hi": 64, "integer": True}
+_REWARD = {"lo": -1e6, "hi": 1e6, "text": "must be a finite number"}
+
+
 @dataclass(frozen=True)
 class GuidingConfig:
     """The guiding learning task (docs/spec.md §3; its meshes are chosen in the guiding task)."""
 
     # s of simulated time per episode (chosen by the guiding study: docs/results/guiding.md)
-    time_limit: float = 30.0
+    time_limit: float = bounded(
+        30.0, lo=1, hi=3600, text="must be a number of seconds in [1, 3600]"
+    )
     # bins over [0, 1] of the 7 Table II features (neck yaw; guided robot's image centre, cos,
     # sin; cage's image centre, left edge, right edge); each detectable one also gets a bin
     # of its own for "not detected" (chosen by the guiding study: docs/results/guiding.md)
-    feature_bins: tuple[int, ...] = (1, 3, 1, 1, 3, 1, 1)
-    ydot_bins: int = 3  # bins of the estimator's prediction over [0, 1] (chosen)
-    reward_overlap: float = 0.1  # guided robot and cage overlap in the image (paper)
-    reward_toward: float = 1.0  # from an overlap, the guiding robot moves toward it (paper)
-    reward_success: float = 10.0  # guided robot in the cage, seen there (paper)
+    feature_bins: tuple[int, ...] = bounded((1, 3, 1, 1, 3, 1, 1), each=True, **_BINS)
+    ydot_bins: int = bounded(3, **_BINS)  # bins of the estimator's prediction over [0, 1] (chosen)
+    reward_overlap: float = bounded(0.1, **_REWARD)  # guided robot and cage overlap (paper)
+    reward_toward: float = bounded(1.0, **_REWARD)  # from an overlap, moving toward it (paper)
+    reward_success: float = bounded(10.0, **_REWARD)  # guided robot in the cage, seen (paper)
+
+
+_SEED = {"lo": 0, "hi": 2**32 - 1, "integer": True}
+_MILLION = {"lo": 1, "hi": 1_000_000, "integer": True}
 
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    hours: float = 10.0  # simulated hours of random primitives (paper)
-    worlds: int = 256  # vmapped worlds sharing them
-    holdout_steps: int = 48  # segments (1 s) per world of a fill chunk and of the held-out check
-    seed: int = 1
+    hours: float = bounded(10.0, lo=0, lo_open=True, hi=1000,
+                           text="must be a number of hours in (0, 1000]")  # (paper)  # fmt: skip
+    worlds: int = bounded(256, **_MILLION)  # vmapped worlds sharing them
+    # segments (1 s) per world of a fill chunk and of the held-out check
+    holdout_steps: int = bounded(48, **_MILLION)
+    seed: int = bounded(1, **_SEED)
 
 
 @dataclass(frozen=True)
 class GuidingRunConfig:
-    sets: int = 100  # (paper)
-    episodes: int = 300  # (chosen; docs/results/guiding.md)
-    seed: int = 0
-    chunk: int = 2  # episodes per compiled call (never changes a number)
+    sets: int = bounded(100, **_MILLION)  # (paper)
+    episodes: int = bounded(300, lo=1, hi=10_000_000, integer=True)  # (chosen; results/guiding)
+    seed: int = bounded(0, **_SEED)
+    chunk: int = bounded(2, **_MILLION)  # episodes per compiled call (never changes a number)
 
 
 @dataclass(frozen=True)
 class GuidingCheckpointConfig:
-    every: int = 0  # resume checkpoints every this many episodes (0: at most once a minute)
+    # resume checkpoints every this many episodes (0: at most once a minute)
+    every: int = bounded(0, lo=0, hi=10_000_000, integer=True)
 
 
 @dataclass(frozen=True)
@@ -141,10 +257,11 @@ class GeneralizeRunConfig:
     """``jaxattn reproduce generalize`` (gymnax classic control; meshes in
     jaxattn.tasks.classic_control)."""
 
-    sets: int = 100  # (paper: 100 sets a figure)
-    episodes: int = 2000  # per environment (chosen; docs/results/generalize.md)
-    seed: int = 0
-    chunk: int = 100  # episodes per compiled call (never changes a number)
+    sets: int = bounded(100, **_MILLION)  # (paper: 100 sets a figure)
+    # per environment (chosen; docs/results/generalize.md)
+    episodes: int = bounded(2000, lo=1, hi=10_000_000, integer=True)
+    seed: int = bounded(0, **_SEED)
+    chunk: int = bounded(100, **_MILLION)  # episodes per compiled call (never changes a number)
 
 
 @dataclass(frozen=True)
@@ -357,6 +474,18 @@ def parse_sweep(cfg, text: str) -> tuple[str, list]:
     return name, values
 
 
+def parse_sweeps(cfg, texts) -> list[tuple[str, list]]:
+    """Several ``--sweep FIELD=V1,V2,...`` (:func:`parse_sweep` each) -> ``[(field, values)]``,
+    the axes of a grid whose points are the Cartesian product of the values (first field
+    outermost). A field given twice is refused."""
+    axes = [parse_sweep(cfg, t) for t in texts]
+    names = [name for name, _ in axes]
+    for i, name in enumerate(names):
+        if name in names[:i]:
+            raise ConfigError("--sweep", name, "each field may be swept once (one --sweep each)")
+    return axes
+
+
 _GROUP = re.compile(r"\[([^\[\]]*)\]")
 
 
@@ -407,11 +536,8 @@ def _check(ok: bool, name: str, value, allowed: str):
         raise ConfigError(name, value, allowed)
 
 
-def _finite(x) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-
-
 def _validate_learner(lc: LearnerConfig, allowed_layers=(1, 2, 3)) -> None:
+    """The learner's fields: their ranges, and the rules that tie them to ``layers``."""
     _check(
         isinstance(lc.layers, int)
         and not isinstance(lc.layers, bool)
@@ -420,114 +546,46 @@ def _validate_learner(lc: LearnerConfig, allowed_layers=(1, 2, 3)) -> None:
         lc.layers,
         f"must be one of {', '.join(map(str, allowed_layers))}",
     )
-    n_layers = lc.layers
     for name in ("alpha", "lam"):
         v = getattr(lc, name)
         _check(
-            isinstance(v, tuple) and len(v) == n_layers,
+            isinstance(v, tuple) and len(v) == lc.layers,
             f"learner.{name}",
             v,
-            f"must have one value per layer ({n_layers})",
+            f"must have one value per layer ({lc.layers})",
         )
-    for a in lc.alpha:
-        _check(_finite(a) and 0 <= a <= 1, "learner.alpha", lc.alpha, "each must be in [0, 1]")
-    for lam in lc.lam:
-        _check(_finite(lam), "learner.lam", lc.lam, "each must be a finite number")
-    _check(_finite(lc.bias), "learner.bias", lc.bias, "must be a finite number")
-    _check(
-        _finite(lc.epsilon) and 0 <= lc.epsilon <= 1,
-        "learner.epsilon",
-        lc.epsilon,
-        "must be in [0, 1]",
-    )
-    _check(_finite(lc.gamma) and 0 <= lc.gamma <= 1, "learner.gamma", lc.gamma, "must be in [0, 1]")
-
-
-def _int_in(v, name: str, lo: int, hi: int) -> None:
-    _check(
-        isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi,
-        name,
-        v,
-        f"must be an integer in [{lo}, {hi}]",
-    )
+    check_fields(lc, "learner")
 
 
 def validate_guiding(cfg: GuidingExperiment) -> GuidingExperiment:
     """Check every field of the guiding experiment before anything compiles."""
-    t, e, r = cfg.task, cfg.estimator, cfg.run
-    _check(
-        _finite(t.time_limit) and 1 <= t.time_limit <= 3600,
-        "task.time_limit",
-        t.time_limit,
-        "must be a number of seconds in [1, 3600]",
-    )
+    t = cfg.task
     _check(
         isinstance(t.feature_bins, tuple) and len(t.feature_bins) == 7,
         "task.feature_bins",
         t.feature_bins,
         "must have 7 values, one per Table II feature",
     )
-    for b in t.feature_bins:
-        _check(
-            isinstance(b, int) and 1 <= b <= 64,
-            "task.feature_bins",
-            t.feature_bins,
-            "each must be an integer in [1, 64]",
-        )
-    _int_in(t.ydot_bins, "task.ydot_bins", 1, 64)
-    for name in ("reward_overlap", "reward_toward", "reward_success"):
-        v = getattr(t, name)
-        _check(_finite(v) and abs(v) <= 1e6, f"task.{name}", v, "must be a finite number")
+    check_fields(t, "task")
     _validate_learner(cfg.learner, allowed_layers=(2,))  # the guiding task has two layers
-    _check(
-        _finite(e.hours) and 0 < e.hours <= 1000,
-        "estimator.hours",
-        e.hours,
-        "must be a number of hours in (0, 1000]",
-    )
-    _int_in(e.worlds, "estimator.worlds", 1, 1_000_000)
-    _int_in(e.holdout_steps, "estimator.holdout_steps", 1, 1_000_000)
-    _int_in(e.seed, "estimator.seed", 0, 2**32 - 1)
-    _int_in(r.sets, "run.sets", 1, 1_000_000)
-    _int_in(r.episodes, "run.episodes", 1, 10_000_000)
-    _int_in(r.seed, "run.seed", 0, 2**32 - 1)
-    _int_in(r.chunk, "run.chunk", 1, 1_000_000)
-    _int_in(cfg.checkpoint.every, "checkpoint.every", 0, 10_000_000)
+    check_fields(cfg.estimator, "estimator")
+    check_fields(cfg.run, "run")
+    check_fields(cfg.checkpoint, "checkpoint")
     return cfg
 
 
 def validate_generalize(cfg: GeneralizeExperiment) -> GeneralizeExperiment:
     """Check every field of the generalisation experiment before anything compiles."""
     _validate_learner(cfg.learner)
-    r = cfg.run
-    _int_in(r.sets, "run.sets", 1, 1_000_000)
-    _int_in(r.episodes, "run.episodes", 1, 10_000_000)
-    _int_in(r.seed, "run.seed", 0, 2**32 - 1)
-    _int_in(r.chunk, "run.chunk", 1, 1_000_000)
+    check_fields(cfg.run, "run")
     return cfg
 
 
 def validate(cfg: CaptureExperiment) -> CaptureExperiment:
-    """Check every field (types, ranges, combinations) before anything compiles."""
-    t, lc, r, c = cfg.task, cfg.learner, cfg.run, cfg.checkpoint
-    for name in ("robot_radius", "move", "u0", "start_gap", "speed", "dt"):
-        v = getattr(t, name)
-        _check(_finite(v), f"task.{name}", v, "must be a finite number")
-    _check(t.robot_radius > 0, "task.robot_radius", t.robot_radius, "must be > 0")
-    _check(t.move > 0, "task.move", t.move, "must be > 0")
-    _check(t.u0 >= 0, "task.u0", t.u0, "must be >= 0")
-    _check(
-        _finite(t.sigma2) and t.sigma2 > 0, "task.sigma2", t.sigma2, "must be a finite number > 0"
-    )
-    _check(
-        isinstance(t.flip_every, int) and t.flip_every >= 1,
-        "task.flip_every",
-        t.flip_every,
-        "must be an integer >= 1",
-    )
-    _check(t.start_gap > 0, "task.start_gap", t.start_gap, "must be > 0")
-    _check(t.speed > 0, "task.speed", t.speed, "must be > 0")
-    _check(t.dt > 0, "task.dt", t.dt, "must be > 0")
+    """Check every field (types, ranges, combinations) before anything compiles: the ranges
+    declared beside the fields (:class:`Range`), then the rules that tie fields together."""
+    t, r, c = cfg.task, cfg.run, cfg.checkpoint
+    check_fields(t, "task")
     steps = t.start_gap / (t.speed * t.dt)
     _check(
         abs(steps - round(steps)) < 1e-6 and round(steps) >= 1,
@@ -538,43 +596,10 @@ def validate(cfg: CaptureExperiment) -> CaptureExperiment:
     _check(round(steps) <= 10_000, "task.start_gap", t.start_gap, "at most 10000 steps a trial")
     for name in ("dx_range", "ydot_range"):
         v = getattr(t, name)
-        _check(
-            len(v) == 2 and all(_finite(x) for x in v) and v[0] < v[1],
-            f"task.{name}",
-            v,
-            "must be two finite numbers, low < high",
-        )
-    for name in ("dx_cells", "dy_cells", "ydot_cells"):
-        v = getattr(t, name)
-        _check(
-            isinstance(v, int) and 1 <= v <= 100_000,
-            f"task.{name}",
-            v,
-            "must be an integer in [1, 100000]",
-        )
-    _validate_learner(lc)
-    _check(
-        isinstance(r.sets, int) and 1 <= r.sets <= 10_000_000,
-        "run.sets",
-        r.sets,
-        "must be an integer in [1, 10000000]",
-    )
-    _check(
-        isinstance(r.trials, int) and 1 <= r.trials <= 100_000_000,
-        "run.trials",
-        r.trials,
-        "must be an integer in [1, 100000000]",
-    )
-    _check(
-        isinstance(r.seed, int) and 0 <= r.seed < 2**32,
-        "run.seed",
-        r.seed,
-        "must be an integer in [0, 2**32)",
-    )
-    _check(
-        isinstance(r.chunk, int) and r.chunk >= 1, "run.chunk", r.chunk, "must be an integer >= 1"
-    )
-    _check(r.backend in BACKENDS, "run.backend", r.backend, f"must be one of {', '.join(BACKENDS)}")
+        ok = isinstance(v, tuple | list) and len(v) == 2 and all(_finite(x) for x in v)
+        _check(ok and v[0] < v[1], f"task.{name}", v, _INTERVAL)
+    _validate_learner(cfg.learner)
+    check_fields(r, "run")
     for tr in c.trials:
         _check(
             isinstance(tr, int) and 1 <= tr <= r.trials,
@@ -582,10 +607,5 @@ def validate(cfg: CaptureExperiment) -> CaptureExperiment:
             c.trials,
             f"each must be an integer in [1, run.trials={r.trials}]",
         )
-    _check(
-        isinstance(c.every, int) and c.every >= 0,
-        "checkpoint.every",
-        c.every,
-        "must be an integer >= 0 (0: only at checkpoint.trials)",
-    )
+    check_fields(c, "checkpoint")
     return cfg

@@ -8,12 +8,15 @@
 
 from __future__ import annotations
 
+import itertools
+import os
 from collections.abc import Sequence
 
 import jax
 import numpy as np
 
 from jaxattn import config as C
+from jaxattn import defaults as D
 from jaxattn import learners as L
 from jaxattn.options import FAST_CPU_COMPILE, CompileOptions
 from jaxattn.tasks.capture import CaptureParams, CaptureTask
@@ -22,29 +25,14 @@ from jaxattn.train import TrainResult, train
 
 def capture_task(tc: C.CaptureConfig, n_layers: int = 2) -> CaptureTask:
     """The static capture task of a config, its observation built for ``n_layers`` layers."""
-    return CaptureTask(
-        start_gap=tc.start_gap,
-        speed=tc.speed,
-        dt=tc.dt,
-        dx_range=tuple(tc.dx_range),
-        dx_cells=tc.dx_cells,
-        dy_cells=tc.dy_cells,
-        ydot_range=tuple(tc.ydot_range),
-        ydot_cells=tc.ydot_cells,
-        n_layers=n_layers,
-    )
+    static = {name: getattr(tc, name) for name in D.CAPTURE_TASK}
+    static = {k: tuple(v) if isinstance(v, list) else v for k, v in static.items()}
+    return CaptureTask(**static, n_layers=n_layers)
 
 
 def capture_params(tc: C.CaptureConfig) -> CaptureParams:
     """The traced task parameters of a config, as 0-d NumPy arrays (jitted code takes them)."""
-    return CaptureParams(
-        robot_radius=tc.robot_radius,
-        move=tc.move,
-        u0=tc.u0,
-        sigma2=tc.sigma2,
-        flip_every=tc.flip_every,
-        random_start_sign=tc.random_start_sign,
-    ).as_numpy()
+    return CaptureParams(**{name: getattr(tc, name) for name in D.CAPTURE_PARAMS}).as_numpy()
 
 
 def learner_params(lc: C.LearnerConfig, n_layers: int) -> dict[str, L.LearnerParams]:
@@ -52,14 +40,98 @@ def learner_params(lc: C.LearnerConfig, n_layers: int) -> dict[str, L.LearnerPar
     return L.presets(n_layers, lc.alpha, lc.lam, lc.epsilon, lc.gamma, lc.bias, numpy=True)
 
 
-def sweep_configs(
-    cfg: C.CaptureExperiment, sweep: tuple[str, Sequence] | None
-) -> list[C.CaptureExperiment]:
-    """One config per sweep value (or just ``cfg``)."""
+def as_grid(sweep) -> tuple[tuple[str, list], ...]:
+    """A sweep in its one form, the axes of a grid: ``None`` -> ``()``; one ``(field,
+    values)`` -> a one-axis grid; a sequence of them -> the grid of their Cartesian product."""
     if sweep is None:
-        return [cfg]
-    name, values = sweep
-    return [C.set_field(cfg, name, v) for v in values]
+        return ()
+    if len(sweep) == 2 and isinstance(sweep[0], str):
+        return ((sweep[0], list(sweep[1])),)
+    return tuple((name, list(values)) for name, values in sweep)
+
+
+def grid_points(sweep) -> list[tuple]:
+    """The grid's points, one value per axis, the first axis outermost (``[()]``: no sweep)."""
+    return list(itertools.product(*(values for _, values in as_grid(sweep))))
+
+
+def sweep_configs(cfg: C.CaptureExperiment, sweep) -> list[C.CaptureExperiment]:
+    """One config per sweep value, or per point of a grid of several fields (the order of
+    :func:`grid_points`); just ``cfg`` without a sweep."""
+    grid = as_grid(sweep)
+    out = []
+    for point in grid_points(grid):
+        c = cfg
+        for (name, _), value in zip(grid, point, strict=True):
+            c = C.set_field(c, name, value)
+        out.append(c)
+    return out
+
+
+class GridTooLarge(C.ConfigError):
+    """A train call whose estimated memory is above :func:`memory_limit`: one line with the
+    estimate and the limit (the CLI's exit 2)."""
+
+    def __init__(self, message: str):
+        self.field, self.value, self.allowed = "--sweep", None, message
+        ValueError.__init__(self, message)
+
+
+MEMORY_LIMIT_ENV = "JAXATTN_MEMORY_LIMIT"  # bytes (suffix K, M, G allowed); default: half of RAM
+MEMORY_FRACTION = 0.5
+
+
+def memory_limit() -> tuple[int, str]:
+    """``(bytes, where from)``: ``$JAXATTN_MEMORY_LIMIT`` if set, else half of this machine's
+    physical memory."""
+    text = os.environ.get(MEMORY_LIMIT_ENV, "").strip()
+    if text:
+        scale = {"K": 2**10, "M": 2**20, "G": 2**30}.get(text[-1:].upper(), 1)
+        number = text[:-1] if scale > 1 else text
+        try:
+            return int(float(number) * scale), f"{MEMORY_LIMIT_ENV}={text}"
+        except ValueError:
+            raise C.ConfigError(MEMORY_LIMIT_ENV, text, "must be bytes, e.g. 8G") from None
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    return int(total * MEMORY_FRACTION), f"half of this machine's {_gb(total)}"
+
+
+def _gb(n: float) -> str:
+    return f"{n / 2**30:.2f} GB" if n >= 2**28 else f"{n / 2**20:.1f} MB"
+
+
+def estimate_memory(
+    layers: L.Layers, *, points: int, sets: int, learners: int, runs: int, trials: int,
+    chunk: int, steps: int, snapshots: int,
+) -> dict[str, int]:  # fmt: skip
+    """Bytes a train call holds, by part: ``tables`` (S x W x L x cells x A x 4 bytes summed
+    over the layers, on the devices, and the host copy of the final tables), ``snapshots``
+    (one host copy of the tables per snapshot trial), ``chunk`` (one chunk's draws: task noise
+    and choice uniforms, float32, and its success and finiteness outputs) and ``success`` (the
+    host's success bool [W, S, runs, trials]); ``total`` is their sum."""
+    one = sum(points * sets * learners * cells * layers.n_actions * 4 for cells in layers.sizes)
+    draws = chunk * sets * steps * (2 * points + learners) * 4
+    est = {
+        "tables": 2 * one,
+        "snapshots": snapshots * one,
+        "chunk": draws + chunk * sets * points * runs * 2,
+        "success": points * sets * runs * trials,
+    }
+    est["total"] = sum(est.values())
+    return est
+
+
+def check_memory(est: dict[str, int], points: int) -> None:
+    """Refuse (:class:`GridTooLarge`) a train call whose estimate is above the limit."""
+    limit, source = memory_limit()
+    if est["total"] <= limit:
+        return
+    parts = ", ".join(f"{k} {_gb(v)}" for k, v in est.items() if k != "total")
+    raise GridTooLarge(
+        f"--sweep: {points} grid point(s) need about {_gb(est['total'])} ({parts}), above the "
+        f"memory limit {_gb(limit)} ({source}; {MEMORY_LIMIT_ENV}=BYTES sets it): sweep fewer "
+        f"values, or fewer sets or checkpoint.trials"
+    )
 
 
 def build_capture(cfg: C.CaptureExperiment, sweep: tuple[str, Sequence] | None = None):
@@ -102,7 +174,9 @@ def train_configs(
     cfg: C.CaptureExperiment, cfgs: Sequence[C.CaptureExperiment], **kwargs
 ) -> TrainResult:
     """Train the configs ``cfgs`` (traced variations of ``cfg``, see :func:`build_configs`) as
-    the sweep values of one compiled call; sets, trials, seed and snapshots are ``cfg``'s."""
+    the sweep values of one compiled call; sets, trials, seed and snapshots are ``cfg``'s.
+    A call whose memory estimate (:func:`train_memory`) is above :func:`memory_limit` is
+    refused before anything compiles (:class:`GridTooLarge`)."""
     cfg = C.validate(C.resolve(cfg))
     for c in cfgs:
         C.validate(c)
@@ -115,6 +189,7 @@ def train_configs(
             raise ValueError(f"train_configs: {static[0]} differs between configs (static)")
     task, layers, tparams, lparams, names = build_configs(cfg, cfgs)
     kwargs.setdefault("chunk", cfg.run.chunk)
+    check_memory(train_memory(cfg, len(cfgs), task, layers, len(names), kwargs), len(cfgs))
     kwargs.setdefault("backend", cfg.run.backend)
     kwargs.setdefault("snapshot_trials", cfg.checkpoint.trials)
     kwargs.setdefault("options", CompileOptions(cpu_compiler_options=FAST_CPU_COMPILE))
@@ -129,3 +204,15 @@ def train_configs(
         seed=cfg.run.seed,
         **kwargs,
     )
+
+
+def train_memory(cfg, points: int, task, layers: L.Layers, learners: int, kwargs) -> dict:
+    """:func:`estimate_memory` of a :func:`train_configs` call (``kwargs`` as given to it)."""
+    sets = len(kwargs["set_ids"]) if kwargs.get("set_ids") is not None else cfg.run.sets
+    trials = cfg.run.trials - kwargs.get("start_trial", 0)
+    return estimate_memory(
+        layers, points=points, sets=sets, learners=learners,
+        runs=learners + len(task.references), trials=trials,
+        chunk=min(kwargs.get("chunk") or cfg.run.chunk, cfg.run.trials), steps=task.max_steps,
+        snapshots=len(kwargs.get("snapshot_trials", cfg.checkpoint.trials)),
+    )  # fmt: skip

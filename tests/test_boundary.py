@@ -250,3 +250,60 @@ def test_no_module_assigns_another_modules_tuning_variable():
         for path in (ROOT.parent / folder).rglob("*.py"):
             assert not assigned.search(path.read_text()), path
     assert not (ROOT.parent / "benchmarks" / "choose_kernel.py").exists()
+
+
+# -- each default once, each range beside its field ----------------------------------------------
+
+
+def test_the_configs_take_the_tasks_and_learners_defaults():
+    from jaxattn import defaults as D
+    from jaxattn.tasks.capture import CaptureParams
+
+    tc, params, task = C.CaptureConfig(), CaptureParams(), CaptureTask()
+    for name, value in D.CAPTURE_PARAMS.items():
+        assert getattr(tc, name) == getattr(params, name) == value, name
+    for name, value in D.CAPTURE_TASK.items():
+        assert getattr(tc, name) == getattr(task, name) == value, name
+    assert (C.RunConfig().sets, C.RunConfig().trials) == (D.SETS, D.TRIALS) == (100, 20_000)
+    pre = L.presets()["proposed"]
+    lc = C.LearnerConfig()
+    assert np.float32(lc.epsilon) == pre.epsilon and np.float32(lc.bias) == pre.bias
+    np.testing.assert_array_equal(np.float32(lc.alpha), pre.alpha)
+
+
+SPECIAL = {  # fields whose rule ties them to another field, checked by code of their own
+    "CaptureConfig": {"random_start_sign", "dx_range", "ydot_range"},
+    "LearnerConfig": {"layers"},
+    "CheckpointConfig": {"trials"},
+}
+
+
+def test_every_config_field_declares_its_range_or_is_a_named_special_rule():
+    classes = [C.CaptureConfig, C.LearnerConfig, C.RunConfig, C.CheckpointConfig,
+               C.GuidingConfig, C.EstimatorConfig, C.GuidingRunConfig,
+               C.GuidingCheckpointConfig, C.GeneralizeRunConfig]  # fmt: skip
+    for cls in classes:
+        for f in dataclasses.fields(cls):
+            has = isinstance(f.metadata.get("range"), C.Range)
+            assert has != (f.name in SPECIAL.get(cls.__name__, set())), (cls.__name__, f.name)
+            if has:  # the default is in its own range
+                assert f.metadata["range"].problem(getattr(cls(), f.name)) is None
+
+
+@pytest.mark.parametrize(
+    ("bound", "value", "message"),
+    [
+        (C.Range(lo=1, hi=64, integer=True), 0, "must be an integer in [1, 64]"),
+        (C.Range(lo=1, hi=64, integer=True), 2.0, "must be an integer in [1, 64]"),
+        (C.Range(lo=0, lo_open=True), 0.0, "must be > 0"),
+        (C.Range(lo=0, hi=1, each=True), (0.5, float("nan")), "each must be in [0, 1]"),
+        (
+            C.Range(lo=0, finite_text="must be a finite number"),
+            float("inf"),
+            "must be a finite number",
+        ),  # fmt: skip
+        (C.Range(choices=("a", "b")), "c", "must be one of a, b"),
+    ],
+)
+def test_a_range_says_what_is_allowed(bound, value, message):
+    assert bound.problem(value) == message

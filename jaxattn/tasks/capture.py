@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxattn import defaults as D
 from jaxattn.mesh import StateMesh
 
 LEFT, STAY, RIGHT = 0, 1, 2
@@ -51,14 +52,12 @@ def _pytree_dataclass(cls):
 class CaptureParams:
     """Traced task parameters (vmappable; sweeps batch over them). Defaults: docs/spec.md §2."""
 
-    robot_radius: jnp.ndarray = 0.1  # R [m]
-    move: jnp.ndarray = 0.2  # Delta [m], the robot's horizontal move per action
-    u0: jnp.ndarray = 0.2  # |u| [m], mean of the agent's move
-    sigma2: jnp.ndarray = 0.15  # sigma^2 [m^2], variance of the agent's move
-    flip_every: jnp.ndarray = (
-        1  # n: the sign of u flips every n steps (random phase, docs/spec.md §2.1)
-    )
-    random_start_sign: jnp.ndarray = True  # (chosen) sign of u at a trial's start is +-1 at random
+    robot_radius: jnp.ndarray = D.CAPTURE_PARAMS["robot_radius"]  # R [m]
+    move: jnp.ndarray = D.CAPTURE_PARAMS["move"]  # Delta [m], the robot's move per action
+    u0: jnp.ndarray = D.CAPTURE_PARAMS["u0"]  # |u| [m], mean of the agent's move
+    sigma2: jnp.ndarray = D.CAPTURE_PARAMS["sigma2"]  # sigma^2 [m^2], its variance
+    flip_every: jnp.ndarray = D.CAPTURE_PARAMS["flip_every"]  # n (docs/spec.md §2.1)
+    random_start_sign: jnp.ndarray = D.CAPTURE_PARAMS["random_start_sign"]  # sign of u at start
 
     def as_numpy(self) -> CaptureParams:
         """The same values as NumPy arrays of :meth:`as_arrays`' dtypes (no device work)."""
@@ -103,14 +102,14 @@ class CaptureTask:
     layer 1 = (dx, dy), layer 2 = (dx, dy, ydot) (paper), layer 3 = (dx, dy, ydot, ydot_prev).
     """
 
-    start_gap: float = 1.0  # [m] agent starts this far above the robot's centre (paper)
-    speed: float = 0.2  # v [m/s] (paper)
-    dt: float = 0.2  # [s] between decisions (paper)
-    dx_range: tuple[float, float] = (-1.05, 1.05)
-    dx_cells: int = 21
-    dy_cells: int = 25
-    ydot_range: tuple[float, float] = (-3.0, 3.0)
-    ydot_cells: int = 6
+    start_gap: float = D.CAPTURE_TASK["start_gap"]  # [m] the agent's start above the robot
+    speed: float = D.CAPTURE_TASK["speed"]  # v [m/s]
+    dt: float = D.CAPTURE_TASK["dt"]  # [s] between decisions
+    dx_range: tuple[float, float] = D.CAPTURE_TASK["dx_range"]
+    dx_cells: int = D.CAPTURE_TASK["dx_cells"]
+    dy_cells: int = D.CAPTURE_TASK["dy_cells"]
+    ydot_range: tuple[float, float] = D.CAPTURE_TASK["ydot_range"]
+    ydot_cells: int = D.CAPTURE_TASK["ydot_cells"]
     n_layers: int = 2
     name: str = field(default="capture", compare=False)
 
