@@ -303,7 +303,8 @@ def train_small(
 ) -> Explored:
     """Train every learner of a small capture config (seconds on a CPU) and return what
     :func:`load_outputs` would read back from its folder. ``snapshot_trials`` () means the
-    config's default (early and final); ``layers`` K and ``flip_every`` n as in SPEC §2.1."""
+    config's default (early and final); ``layers`` K and ``flip_every`` n as in
+    docs/spec.md §2.1."""
     from jaxattn import config as C
     from jaxattn.runs import train_capture
 
