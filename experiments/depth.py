@@ -52,7 +52,7 @@ from jaxattn.resume import prepare_output
 
 # The grid (chosen): six sigma^2 from 0.01 to 0.3, roughly evenly spaced in log sigma^2 and
 # holding the paper's 0.15 and the 0.0225 where our reproduction saw depth pay; n = 1 (paper),
-# 2 and 3 (SPEC §2.1).
+# 2 and 3 (docs/spec.md §2.1).
 SIGMA2 = (0.01, 0.0225, 0.05, 0.1, 0.15, 0.3)
 FLIP_EVERY = (1, 2, 3)
 SINGLES = ("sarsa1", "sarsa2", "sarsa3")
