@@ -1,7 +1,9 @@
 """``jaxattn reproduce capture``: Fig. 3 (success curves) and the Q-table outputs, optionally swept.
 
 Writes into the output folder ``metrics.json``, ``fig3.png`` and the Q-table snapshots
-``checkpoints/trial_<t>/`` (one subfolder ``FIELD=VALUE/`` per sweep value, plus ``sweep.png``),
+``checkpoints/trial_<t>/`` (one subfolder ``FIELD=VALUE/`` per sweep value, plus ``sweep.png``;
+a grid of several swept fields has one subfolder ``F1=V1,F2=V2/`` per point, and ``sweep.png``
+is a heatmap per learner, faceted over the third and later fields),
 keeps a resumable train state in ``checkpoints/train_state/`` (see jaxattn.resume), writes
 ``config.json`` before compiling and ``summary.json`` (final success ± SE) last.
 """
@@ -20,7 +22,15 @@ from jaxattn.background_writes import BackgroundWrites
 from jaxattn.figure_workers import FigureWorkers, figure_workers, import_in_background
 from jaxattn.outputs import format_value, metrics_record, versions, write_json
 from jaxattn.resume import StateSaver, join_success, prepare_output
-from jaxattn.runs import build_capture, sweep_configs, train_capture
+from jaxattn.runs import (
+    as_grid,
+    build_capture,
+    check_memory,
+    grid_points,
+    sweep_configs,
+    train_capture,
+    train_memory,
+)
 from jaxattn.summary import summary_rows, write_summary
 
 MOVING_AVERAGE = 2000  # trials, the window of success_std (paper Fig. 3 left)
@@ -42,46 +52,83 @@ def fig3(success, names, path: Path, cfg: C.CaptureExperiment, with_n: bool = Fa
     )
 
 
+def _grid_value(v) -> str:
+    """A value in a grid point's name: a per-layer tuple of equal entries as one value (as
+    ``--sweep`` writes it), other tuples bracketed (their commas are not the fields')."""
+    if isinstance(v, tuple | list):
+        return format_value(v[0]) if len(set(v)) == 1 else f"[{format_value(v)}]"
+    return format_value(v)
+
+
+def point_name(sweep, w: int) -> str:
+    """Grid point ``w``'s name: ``FIELD=VALUE`` for one swept field, ``F1=V1,F2=V2`` for a
+    grid; ``""`` without a sweep."""
+    grid = as_grid(sweep)
+    if not grid:
+        return ""
+    point = grid_points(grid)[w]
+    if len(grid) == 1:
+        return f"{grid[0][0]}={format_value(point[0])}"
+    return ",".join(f"{name}={_grid_value(v)}" for (name, _), v in zip(grid, point, strict=True))
+
+
 def sweep_folder(out: Path, sweep, w: int) -> Path:
-    return out / f"{sweep[0]}={format_value(sweep[1][w])}" if sweep else out
+    """The folder of sweep value (grid point) ``w``: ``out/`` :func:`point_name`."""
+    return out / point_name(sweep, w) if sweep else out
+
+
+def _plain_values(values) -> list:
+    return [list(v) if isinstance(v, tuple) else v for v in values]
 
 
 def identity(cfg: C.CaptureExperiment, sweep) -> dict:
-    """What a resumed run must match: the resolved config and the sweep."""
-    return {
-        "task": "capture",
-        "config": C.to_dict(cfg),
-        "sweep": [sweep[0], [list(v) if isinstance(v, tuple) else v for v in sweep[1]]]
-        if sweep
-        else None,
-    }
+    """What a resumed run must match: the resolved config and the sweep (``[field, values]``
+    for one field, ``[[field, values], ...]`` for a grid)."""
+    grid = as_grid(sweep)
+    if len(grid) == 1:
+        saved = [grid[0][0], _plain_values(grid[0][1])]
+    else:
+        saved = [[name, _plain_values(values)] for name, values in grid] or None
+    return {"task": "capture", "config": C.to_dict(cfg), "sweep": saved}
 
 
 def config_from_identity(ident: dict):
-    """Inverse of :func:`identity`: ``(cfg, sweep)``."""
+    """Inverse of :func:`identity`: ``(cfg, sweep)``; a grid's sweep is a list of
+    ``(field, values)``."""
     cfg = C.from_dict(C.CaptureExperiment, ident["config"])
-    sweep = ident["sweep"]
-    if sweep is not None:
-        sweep = (sweep[0], [tuple(v) if isinstance(v, list) else v for v in sweep[1]])
-    return cfg, sweep
+    saved = ident["sweep"]
+    if saved is None:
+        return cfg, None
+
+    def values(vs):
+        return [tuple(v) if isinstance(v, list) else v for v in vs]
+
+    if isinstance(saved[0], str):
+        return cfg, (saved[0], values(saved[1]))
+    return cfg, [(name, values(vs)) for name, vs in saved]
 
 
 def run(
     cfg: C.CaptureExperiment,
     out: Path,
-    sweep: tuple[str, list] | None = None,
+    sweep=None,
     progress: bool = True,
     force: bool = False,
     resume: bool = False,
 ) -> dict:
-    """Train (or continue an interrupted run), then write the files. Returns {folder: metrics}."""
+    """Train (or continue an interrupted run), then write the files. Returns {folder: metrics}.
+
+    ``sweep``: ``(field, values)``, or a list of them for a grid (their Cartesian product,
+    :func:`jaxattn.runs.sweep_configs`), all trained in one compiled call."""
     cfg = C.validate(C.resolve(cfg))
     cfgs = [C.validate(c) for c in sweep_configs(cfg, sweep)]
     workers = figure_workers() if distributed.is_primary() else 0  # (checked first)
     out = Path(out)
     ident = identity(cfg, sweep)
+    task, layers, _, _, names = build_capture(cfg, sweep)
+    # a grid too large for memory is refused before any file is written
+    check_memory(train_memory(cfg, len(cfgs), task, layers, len(names), {}), len(cfgs))
     state = prepare_output(out, ident, force=force, resume=resume, total=cfg.run.trials)
-    _, layers, _, _, names = build_capture(cfg, sweep)
     snapshot_trials = set(cfg.checkpoint.trials)
     saver = StateSaver(out, ident, cfg.checkpoint.every, state)
 
@@ -117,7 +164,7 @@ def run(
     # What this process imports for its checkpoints (and, without figure workers, its
     # figures), on a thread while XLA compiles.
     later = ("orbax.checkpoint",) + (() if workers else ("jaxattn.plots", QTABLES))
-    label = "capture" + (f" ({sweep[0]} x {len(sweep[1])})" if sweep else "") + distributed.label()
+    label = "capture" + _label(sweep) + distributed.label()
     start = state.trial if state else 0
     # Process 0 draws the figures, in worker processes where there are cores to spare (they
     # start now, so that they import while this one compiles and trains).
@@ -181,14 +228,9 @@ def _write(
             finals[name].append(metrics["final_success"][name])
             errors[name].append(metrics["final_success_se"][name])
         records[folder] = metrics
-        by_value[format_value(sweep[1][w]) if sweep else ""] = metrics
+        by_value[_summary_value(sweep, w)] = metrics
     if sweep:
-        from jaxattn import plots
-
-        plots.sweep_summary(
-            sweep[0], [format_value(v) for v in sweep[1]], finals, out / "sweep.png", se=errors,
-            title=f"capture task: final success, mean ± SE over {cfg.run.sets} sets",
-        )  # fmt: skip
+        sweep_figure(sweep, finals, errors, out / "sweep.png", cfg.run.sets)
     figures.gather()
     writes.wait()
     written = {}
@@ -196,5 +238,48 @@ def _write(
         metrics["timing"]["checkpoint_write_s"] = writes.busy_s
         write_json(folder / "metrics.json", metrics, indent=None)  # long per-trial arrays: compact
         written[str(folder)] = metrics
-    write_summary(out, "capture", sweep[0] if sweep else None, summary_rows(by_value))
+    write_summary(out, "capture", summary_field(sweep), summary_rows(by_value))
     return written
+
+
+def _label(sweep) -> str:
+    grid = as_grid(sweep)
+    if len(grid) == 1:
+        return f" ({grid[0][0]} x {len(grid[0][1])})"
+    if grid:
+        return f" ({' x '.join(str(len(v)) for _, v in grid)} grid)"
+    return ""
+
+
+def summary_field(sweep):
+    """``summary.json``'s ``field``: the swept field, the list of a grid's fields, or None."""
+    grid = as_grid(sweep)
+    if len(grid) == 1:
+        return grid[0][0]
+    return [name for name, _ in grid] or None
+
+
+def _summary_value(sweep, w: int) -> str:
+    """A summary row's ``value``: the swept value (one field), the point's name (a grid)."""
+    grid = as_grid(sweep)
+    if len(grid) == 1:
+        return format_value(grid[0][1][w])
+    return point_name(sweep, w)
+
+
+def sweep_figure(sweep, finals, errors, path: Path, sets: int) -> Path:
+    """``sweep.png``: bars over the values of one swept field; for a grid, heatmaps of final
+    success over its first two fields, one panel per learner, faceted over the third and later
+    fields' values."""
+    from jaxattn import plots
+
+    grid = as_grid(sweep)
+    title = f"capture task: final success, mean ± SE over {sets} sets"
+    if len(grid) == 1:
+        return plots.sweep_summary(
+            grid[0][0], [format_value(v) for v in grid[0][1]], finals, path, se=errors,
+            title=title,
+        )  # fmt: skip
+    axes = [(name, [_grid_value(v) for v in values]) for name, values in grid]
+    learners = {k: v for k, v in finals.items() if not k.startswith("reference")}
+    return plots.sweep_grid(axes, learners, path, se=errors, title=title)

@@ -1,11 +1,13 @@
 """``jaxattn``: reproduce the paper's figures, show the arena, benchmark.
 
-    jaxattn reproduce capture [--sets N] [--trials T] [--out DIR] [--set F=V ...] [--sweep F=V1,V2]
+    jaxattn reproduce capture [--sets N] [--trials T] [--out DIR] [--set F=V ...]
+                              [--sweep F=V1,V2 [--sweep G=W1,W2 ...]]
     jaxattn reproduce capture|guiding|depth ... --coordinator HOST:PORT --num-processes N
                                                 --process-id I [--cpu-devices N]
     jaxattn reproduce guiding [--sets N] [--episodes E] [--out DIR] [--set F=V ...] [--resume DIR]
     jaxattn reproduce depth [--sets N] [--trials T] [--out DIR] [--set F=V ...] [--no-progress]
     jaxattn reproduce generalize [--sets N] [--episodes E] [--out DIR]
+    jaxattn reproduce tuning [--sets N] [--trials T] [--out DIR] [--no-progress]
     jaxattn reproduce all [--out DIR]
     jaxattn show guiding [--out DIR]
     jaxattn bench [--quick] [--out DIR]
@@ -65,7 +67,11 @@ SET_HELP = (
 )
 SWEEP_HELP = (
     "train every value of one traced field in the same compiled call, one subfolder "
-    "DIR/FIELD=VALUE per value, plus DIR/sweep.png and DIR/summary.json. Values are "
+    "DIR/FIELD=VALUE per value, plus DIR/sweep.png and DIR/summary.json; repeat it for a grid "
+    "over several fields (their Cartesian product, still one call; folders "
+    "DIR/F1=V1,F2=V2, sweep.png a heatmap per learner). A grid whose estimated memory is "
+    "above half of this machine's (JAXATTN_MEMORY_LIMIT=BYTES sets the limit) is refused. "
+    "Values are "
     "comma-separated with no spaces: --sweep task.sigma2=0.15,0.0225. A per-layer field "
     "separates values with ';' and layers with ',' (quote it): --sweep 'learner.alpha=0.08;0.04' "
     "sweeps both layers together, --sweep 'learner.alpha=0.08,0;0,0.08' per-layer pairs. "
@@ -159,6 +165,7 @@ def _plain(text: str) -> str:
 
 
 PROGRESS_HELP = "no progress bar on stderr (default: shown)"
+TUNING_SIZE = (20, 20000)  # experiments.tuning.SETS, TRIALS (no jax import here)
 FORCE_HELP = "overwrite an existing non-empty --out folder (default: refuse it)"
 
 
@@ -247,6 +254,20 @@ def _parser() -> argparse.ArgumentParser:
         set_help=SET_HELP + "; the grid's axes task.sigma2 and task.flip_every are not settable",
         cluster=True,
     )  # fmt: skip
+    tn = rsub.add_parser(
+        "tuning",
+        help="does the proposed learner's advantage survive tuning α and ε per learner?",
+        description=_wrap(
+            "Tune α (every layer) x ε per learner on tuning sets, at σ² = 0.0225 and 0.15 and "
+            "on the depth task (n = 2, σ² = 0.01); retrain each learner at its chosen point on "
+            "disjoint evaluation sets; write tuning.json and tuning.png into --out and print the "
+            "held-out final success ± SE and the paired differences."
+        ),
+    )
+    tune_sets, tune_trials = TUNING_SIZE
+    tn.add_argument("--sets", type=int, help=f"sets per phase (default {tune_sets})")
+    tn.add_argument("--trials", type=int, help=f"trials per set (default {tune_trials})")
+    _output_args(tn, "results/tuning")
     gen = rsub.add_parser(
         "generalize", help="sarsa1, sarsa2, proposed on gymnax's MountainCar, CartPole, Acrobot"
     )
@@ -266,14 +287,16 @@ def _parser() -> argparse.ArgumentParser:
         "all",
         help="every figure, paper scale",
         description=_wrap(
-            "The capture sweep over σ² = 0.15, 0.0225, then the guiding experiment, at paper "
-            "scale (what make reproduce runs). Given again, it continues an interrupted "
+            "The capture sweep over σ² = 0.15, 0.0225 at paper scale, the depth grid, the "
+            "tuning experiment, the guiding experiment and the generalisation at their default "
+            "sizes (what make reproduce runs). Given again, it continues an interrupted "
             "experiment and leaves a finished one as it is."
         ),
     )
     allp.add_argument(
         "--out", type=Path, default=Path("results"),
-        help="parent folder of capture/ and guiding/ (default: %(default)s)",
+        help="parent folder of capture/, depth/, tuning/, guiding/ and generalize/ "
+        "(default: %(default)s)",
     )  # fmt: skip
     allp.add_argument("--no-progress", action="store_true", help=PROGRESS_HELP)
     allp.add_argument(
@@ -340,9 +363,11 @@ def _capture_config(args, base=None, base_sweep=None):
         cfg = C.set_field(cfg, "run.sets", args.sets)
     if args.trials is not None:
         cfg = C.set_field(cfg, "run.trials", args.trials)
-    if len(args.sweep) > 1:
-        raise C.ConfigError("--sweep", args.sweep, "one sweep field at a time")
-    sweep = C.parse_sweep(cfg, args.sweep[0]) if args.sweep else base_sweep
+    sweep = base_sweep
+    if len(args.sweep) == 1:
+        sweep = C.parse_sweep(cfg, args.sweep[0])
+    elif args.sweep:  # a grid: the Cartesian product of the fields' values
+        sweep = C.parse_sweeps(cfg, args.sweep)
     cfg = C.validate(C.resolve(cfg))
     return cfg, sweep
 
@@ -458,6 +483,30 @@ def _reproduce_depth(args) -> int:
     return 0
 
 
+def _reproduce_tuning(args) -> int:
+    from jaxattn import config as C
+    from jaxattn.experiments import tuning
+
+    cfg = tuning.default_config()
+    if args.sets is not None:
+        cfg = C.set_field(cfg, "run.sets", args.sets)
+    if args.trials is not None:
+        cfg = C.set_field(cfg, "run.trials", args.trials)
+        cfg = C.set_field(cfg, "checkpoint.trials", (args.trials,))
+    cfg = C.validate(C.resolve(cfg))
+    record = tuning.run(cfg, args.out, progress=not args.no_progress, force=args.force)
+    if distributed_primary():
+        print("\n".join(tuning.summary_lines(record)))
+    _print_wrote(args.out)
+    return 0
+
+
+def distributed_primary() -> bool:
+    from jaxattn import distributed
+
+    return distributed.is_primary()
+
+
 def _needs_gymnax() -> None:
     import importlib.util
 
@@ -489,7 +538,7 @@ def _reproduce_all(args) -> int:
     holding another config's run is refused unless --force."""
     _needs_gymnax()  # before hours of work, not after
     from jaxattn import config as C
-    from jaxattn.experiments import capture, depth, generalize, guiding
+    from jaxattn.experiments import capture, depth, generalize, guiding, tuning
     from jaxattn.resume import RunComplete, can_resume
 
     def resuming(out):  # something to continue, else start afresh (nothing finished is lost)
@@ -509,6 +558,10 @@ def _reproduce_all(args) -> int:
     out, cfg = args.out / "depth", depth.default_config()
     if args.force or not depth.finished(out, cfg):  # a finished grid is not trained again
         depth.run(cfg, out, progress=not args.no_progress, force=True)
+    print(f"wrote {out}")
+    out, cfg = args.out / "tuning", tuning.default_config()
+    if args.force or not tuning.finished(out, cfg):  # a finished tuning is not run again
+        tuning.run(cfg, out, progress=not args.no_progress, force=True)
     print(f"wrote {out}")
     resumable("guiding", guiding.run, C.GuidingExperiment())
     generalize.run(
@@ -591,6 +644,8 @@ def _run(argv: list[str], worker=None) -> int:
             return _reproduce_depth(args)
         if args.command == "reproduce" and args.experiment == "generalize":
             return _reproduce_generalize(args)
+        if args.command == "reproduce" and args.experiment == "tuning":
+            return _reproduce_tuning(args)
         if args.command == "reproduce" and args.experiment == "all":
             return _reproduce_all(args)
         if args.command == "show" and args.what == "guiding":

@@ -7,6 +7,7 @@ non-interactive Agg backend, and returns the path written.
 from __future__ import annotations
 
 import functools
+import itertools
 from pathlib import Path
 
 import matplotlib
@@ -236,6 +237,122 @@ def sweep_summary(
     ax.set_title(title or f"final success against {field}, mean ± SE over sets", fontsize=11)
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=3, frameon=False)
     ax.grid(alpha=0.3, axis="y")
+    return _save(fig, path)
+
+
+SHORT = {"task.sigma2": "σ²", "task.u0": "u₀", "task.robot_radius": "R", "task.move": "Δ",
+         "task.flip_every": "n", "learner.alpha": "α", "learner.lam": "λ", "learner.bias": "b",
+         "learner.epsilon": "ε", "learner.gamma": "γ"}  # fmt: skip
+
+
+def _success_map(ax, v, se, xlabels, ylabels, vmin, vmax, mark=None, paper=None):
+    """One heatmap of final success ``v`` [rows, cols], each cell labelled ``mean ± SE``;
+    ``mark`` (row, col) is framed in red, ``paper`` (row, col) in dashed white."""
+    from matplotlib.patches import Rectangle
+
+    im = ax.imshow(v, cmap="viridis", vmin=vmin, vmax=vmax, aspect="auto")
+    small = v.size <= 48
+    for i in range(v.shape[0]):
+        for j in range(v.shape[1]):
+            if np.isnan(v[i, j]):
+                continue
+            err = "" if se is None or not small or np.isnan(se[i, j]) else f"\n±{se[i, j]:.3f}"
+            light = v[i, j] > vmin + 0.6 * (vmax - vmin)
+            ax.text(j, i, f"{v[i, j]:.3f}{err}", ha="center", va="center",
+                    fontsize=7 if small else 5.5, color="black" if light else "white")  # fmt: skip
+    if paper is not None:
+        i, j = paper
+        ax.add_patch(Rectangle((j - 0.4, i - 0.4), 0.8, 0.8, fill=False, ec="white", lw=1.4,
+                               ls="--"))  # fmt: skip
+    if mark is not None:
+        i, j = mark
+        ax.add_patch(Rectangle((j - 0.48, i - 0.48), 0.96, 0.96, fill=False, ec="red", lw=2.2))
+    ax.set_xticks(range(len(xlabels)), xlabels, fontsize=8)
+    ax.set_yticks(range(len(ylabels)), ylabels, fontsize=8)
+    return im
+
+
+def sweep_grid(axes, final: dict[str, list[float]], path, se=None, title: str = "") -> Path:
+    """Final success over a grid of swept fields: a heatmap per learner (columns) over the
+    first two fields (rows: the first, columns: the second); a third and later fields give one
+    row of panels per combination of their values (small multiples). ``axes`` is
+    ``[(field, value labels)]``, ``final`` (and ``se``) per learner a list over the grid's
+    points, the first field outermost."""
+    shape = [len(labels) for _, labels in axes]
+    facets = int(np.prod(shape[2:])) if len(shape) > 2 else 1
+    names = list(final)
+
+    def panels(xs):  # [points] -> [facets, rows, cols]; a point's index is first-field-outermost
+        full = np.asarray([np.nan if x is None else x for x in xs], np.float64).reshape(shape)
+        return np.moveaxis(full, (0, 1), (-2, -1)).reshape(facets, shape[0], shape[1])
+
+    vals = {n: panels(final[n]) for n in names}
+    errs = {n: panels(se[n]) if se else None for n in names}
+    vmin = float(np.nanmin([np.nanmin(v) for v in vals.values()]))
+    vmax = max(vmin + 1e-3, float(np.nanmax([np.nanmax(v) for v in vals.values()])))
+    facet_labels = [
+        ", ".join(f"{SHORT.get(f, f)} = {v}" for (f, _), v in zip(axes[2:], combo, strict=True))
+        for combo in itertools.product(*(labels for _, labels in axes[2:]))
+    ] or [""]
+    w, h = 1.0 + 0.45 * shape[1], 0.8 + 0.4 * shape[0]
+    size = (max(3.2, w) * len(names), max(2.6, h) * facets + 0.8)
+    fig, grid = plt.subplots(facets, len(names), figsize=size, layout="constrained", squeeze=False)
+    for r in range(facets):
+        for c, n in enumerate(names):
+            ax = grid[r, c]
+            e = None if errs[n] is None else errs[n][r]
+            im = _success_map(ax, vals[n][r], e, axes[1][1], axes[0][1], vmin, vmax)
+            ax.set_title(LABELS.get(n, n) + (f"\n{facet_labels[r]}" if facets > 1 else ""),
+                         fontsize=9)  # fmt: skip
+            ax.set_xlabel(QUANTITIES.get(axes[1][0], axes[1][0]), fontsize=8)
+            ax.set_ylabel(QUANTITIES.get(axes[0][0], axes[0][0]), fontsize=8)
+    fig.colorbar(im, ax=grid, location="right", shrink=0.8, label="final success")
+    fig.suptitle(title or "final success over the grid, mean ± SE over sets", fontsize=10)
+    return _save(fig, path)
+
+
+def tuning_maps(record: dict, path) -> Path:
+    """``tuning.png``: one row per task of ``tuning.json``, one heatmap of tuning-set final
+    success over α (rows) × ε (columns) per learner, its chosen point framed in red, with the
+    held-out final success in the panel's title."""
+    tasks = record["tasks"]
+    alphas, epsilons = record["grid"]["alpha"], record["grid"]["epsilon"]
+    cols = max(len(t["learners"]) for t in tasks.values())
+    fig, grid = plt.subplots(len(tasks), cols, figsize=(3.3 * cols, 3.1 * len(tasks) + 0.6),
+                             layout="constrained", squeeze=False)  # fmt: skip
+    for r, (task, t) in enumerate(tasks.items()):
+        v = {n: np.full((len(alphas), len(epsilons)), np.nan) for n in t["learners"]}
+        for p in t["grid"]:
+            i, j = alphas.index(p["alpha"]), epsilons.index(p["epsilon"])
+            for n in t["learners"]:
+                v[n][i, j] = p["final_success"][n]
+        vmin = float(np.nanmin([np.nanmin(x) for x in v.values()]))
+        vmax = max(vmin + 1e-3, float(np.nanmax([np.nanmax(x) for x in v.values()])))
+        for c in range(cols):
+            ax = grid[r, c]
+            if c >= len(t["learners"]):
+                ax.axis("off")
+                continue
+            n = t["learners"][c]
+            ch = t["chosen"][n]
+            mark = (alphas.index(ch["alpha"]), epsilons.index(ch["epsilon"]))
+            pp = record["paper_point"]
+            paper = (alphas.index(pp["alpha"]), epsilons.index(pp["epsilon"]))
+            im = _success_map(ax, v[n], None, [f"{e:g}" for e in epsilons],
+                              [f"{a:g}" for a in alphas], vmin, vmax, mark, paper)  # fmt: skip
+            held = t["held_out"][n]
+            ax.set_title(f"{task}: {n}\nheld out {held['final_success']:.3f} ± {held['se']:.3f}",
+                         fontsize=8.5)  # fmt: skip
+            ax.set_xlabel("ε", fontsize=8)
+            ax.set_ylabel("α (every layer)", fontsize=8)
+        fig.colorbar(im, ax=grid[r, :].tolist(), location="right", shrink=0.85,
+                     label="final success (tuning sets)")  # fmt: skip
+    fig.suptitle(
+        f"Tuning: final success over α × ε on {record['sets']} tuning sets × "
+        f"{record['trials']:,} trials; red frame: the chosen point; dashed white: the paper's "
+        f"α = {record['paper_point']['alpha']:g}, ε = {record['paper_point']['epsilon']:g}",
+        fontsize=10,
+    )  # fmt: skip
     return _save(fig, path)
 
 

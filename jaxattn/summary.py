@@ -13,8 +13,9 @@ SUMMARY = "summary.json"
 
 
 def summary_rows(metrics_by_value: dict[str, dict], unit: str = "trial") -> list[dict]:
-    """One row per sweep value (``""`` without a sweep) and run name: its final success (mean
-    over sets of the last 10 % of trials), the standard error across sets, and the sets."""
+    """One row per sweep value (a grid's point name; ``""`` without a sweep) and run name: its
+    final success (mean over sets of the last 10 % of trials), the standard error across sets,
+    and the sets."""
     rows = []
     for value, m in metrics_by_value.items():
         for name, mean in m["final_success"].items():
@@ -36,12 +37,14 @@ def read_summary(out: Path) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def format_summary(rows: list[dict], field: str | None = None) -> str:
+def format_summary(rows: list[dict], field: str | list[str] | None = None) -> str:
     """The rows as a small text table: one line per run name, one column per sweep value
-    (``field=value``; one column without a sweep), each ``mean ± SE``."""
+    (``field=value``; one column without a sweep), each ``mean ± SE``. A grid of several
+    fields (``field`` a list) has one line per grid point (its name) and one column per run."""
     names = list(dict.fromkeys(r["name"] for r in rows))
     values = list(dict.fromkeys(r["value"] for r in rows))
     cell = {(r["value"], r["name"]): r for r in rows}
+    grid = isinstance(field, list)
 
     def fmt(r):
         if r is None:
@@ -49,8 +52,12 @@ def format_summary(rows: list[dict], field: str | None = None) -> str:
         se = "" if r["se"] is None else f" ± {r['se']:.3f}"
         return f"{r['final_success']:.3f}{se}"
 
-    heads = [f"{field}={v}" if field else (v or "final success") for v in values]
-    table = [[""] + heads] + [[n] + [fmt(cell.get((v, n))) for v in values] for n in names]
+    if grid:
+        table = [["grid point"] + names]
+        table += [[v] + [fmt(cell.get((v, n))) for n in names] for v in values]
+    else:
+        heads = [f"{field}={v}" if field else (v or "final success") for v in values]
+        table = [[""] + heads] + [[n] + [fmt(cell.get((v, n))) for v in values] for n in names]
     widths = [max(len(row[c]) for row in table) for c in range(len(table[0]))]
     first = rows[0] if rows else {"sets": 0, "trials": 0, "unit": "trial"}
     lines = [
