@@ -173,7 +173,7 @@ def _tune(cfg, group: list[str], progress: bool, timing: dict) -> dict:
     seed, ids = sets_of(cfg, "tuning")
     k = cfgs[0].learner.layers
     result = _train(cfgs, seed, ids, f"tuning K={k} ({len(cfgs)} points)", progress)
-    _add_timing(timing, result)
+    _add_timing(timing, result, _steps(cfg))
     names = list(result.run_names)
     learners = [n for n in names if not n.startswith("reference")]
     per_set = per_set_final(result.success).reshape(len(group), len(grid()), len(ids), -1)
@@ -199,7 +199,7 @@ def _evaluate(cfg, group: list[str], tuned: dict, progress: bool, timing: dict) 
     seed, ids = sets_of(cfg, "evaluation")
     k = cfgs[0].learner.layers
     result = _train(cfgs, seed, ids, f"evaluation K={k} ({len(cfgs)} points)", progress)
-    _add_timing(timing, result)
+    _add_timing(timing, result, _steps(cfg))
     names = list(result.run_names)
     per_set = per_set_final(result.success)  # [points, sets, runs]
     for t in group:
@@ -236,20 +236,27 @@ def _differences(rec: dict, col: dict[str, np.ndarray]) -> None:
         rec["differences"][label] = {"value": float(d.mean()), "se": _se(d), "a": a, "b": b}
 
 
-def _add_timing(timing: dict, result) -> None:
+def _steps(cfg: C.CaptureExperiment) -> int:
+    """Decisions a trial: the start gap over the gap closed a step (docs/spec.md §2)."""
+    return round(cfg.task.start_gap / (cfg.task.speed * cfg.task.dt))
+
+
+def _add_timing(timing: dict, result, steps: int) -> None:
+    """Add one train call's compile and train time and learner steps (``steps`` a trial)."""
     timing["compile_s"] = timing.get("compile_s", 0.0) + result.compile_s
     timing["run_s"] = timing.get("run_s", 0.0) + result.run_s
     timing["device"] = result.device
     timing["chunk_backend"] = result.chunk_backend
     runs = result.success.shape[0] * result.success.shape[1] * result.success.shape[2]
-    steps = runs * result.success.shape[3] * 25  # T = 25 decisions a trial (docs/spec.md §2)
-    timing["learner_steps"] = timing.get("learner_steps", 0) + steps
+    total = runs * result.success.shape[3] * steps
+    timing["learner_steps"] = timing.get("learner_steps", 0) + total
 
 
 def run(cfg: C.CaptureExperiment, out: Path, progress: bool = True, force: bool = False) -> dict:
     """Tune, evaluate and write ``tuning.json`` and ``tuning.png``; returns the record.
     ``cfg`` gives the size (``run.sets``, ``run.trials``) and every field the grid leaves
-    alone; its ``run.seed`` is replaced by the tuning and evaluation seeds."""
+    alone; its ``run.seed`` is replaced by the tuning and evaluation seeds. (No resumable train
+    state: the default size takes minutes.)"""
     from jaxattn import plots
 
     cfg = C.validate(C.resolve(cfg))

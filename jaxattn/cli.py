@@ -495,16 +495,9 @@ def _reproduce_tuning(args) -> int:
         cfg = C.set_field(cfg, "checkpoint.trials", (args.trials,))
     cfg = C.validate(C.resolve(cfg))
     record = tuning.run(cfg, args.out, progress=not args.no_progress, force=args.force)
-    if distributed_primary():
-        print("\n".join(tuning.summary_lines(record)))
+    print("\n".join(tuning.summary_lines(record)))
     _print_wrote(args.out)
     return 0
-
-
-def distributed_primary() -> bool:
-    from jaxattn import distributed
-
-    return distributed.is_primary()
 
 
 def _needs_gymnax() -> None:
