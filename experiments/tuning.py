@@ -34,6 +34,7 @@ import numpy as np
 from tqdm import tqdm
 
 from jaxattn import config as C
+from jaxattn import defaults as D
 from jaxattn import distributed
 from jaxattn.outputs import versions, write_json
 from jaxattn.resume import prepare_output
@@ -52,8 +53,8 @@ TUNING_SEED = 0
 EVAL_SEED = 1
 # Default size (chosen by measurement to fit about 15 minutes on the 2-core CPU;
 # docs/results/tuning.md).
-SETS = 20
-TRIALS = 20000
+SETS = D.TUNING_SETS
+TRIALS = D.TUNING_TRIALS
 
 
 def default_config(sets: int = SETS, trials: int = TRIALS) -> C.CaptureExperiment:

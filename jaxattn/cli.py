@@ -165,7 +165,6 @@ def _plain(text: str) -> str:
 
 
 PROGRESS_HELP = "no progress bar on stderr (default: shown)"
-TUNING_SIZE = (20, 20000)  # experiments.tuning.SETS, TRIALS (no jax import here)
 FORCE_HELP = "overwrite an existing non-empty --out folder (default: refuse it)"
 
 
@@ -195,6 +194,7 @@ def _output_args(p, out: str, *, set_help: str | None = None, sweep_help: str | 
 
 
 def _parser() -> argparse.ArgumentParser:
+    from jaxattn import defaults as D  # plain values: no jax import
     from jaxattn.config import (  # plain dataclasses: no jax import
         SWEEPABLE,
         GeneralizeRunConfig,
@@ -203,7 +203,7 @@ def _parser() -> argparse.ArgumentParser:
     )
 
     cap_run, gd_run, gen_run = RunConfig(), GuidingRunConfig(), GeneralizeRunConfig()
-    depth_sets, depth_trials = 20, 20000  # experiments.depth.SETS, TRIALS (no jax import here)
+    depth_sets, depth_trials = D.DEPTH_SETS, D.DEPTH_TRIALS
     p = _Parser(prog="jaxattn", description=_plain(__doc__.split("\n")[0]))
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -264,7 +264,7 @@ def _parser() -> argparse.ArgumentParser:
             "held-out final success ± SE and the paired differences."
         ),
     )
-    tune_sets, tune_trials = TUNING_SIZE
+    tune_sets, tune_trials = D.TUNING_SETS, D.TUNING_TRIALS
     tn.add_argument("--sets", type=int, help=f"sets per phase (default {tune_sets})")
     tn.add_argument("--trials", type=int, help=f"trials per set (default {tune_trials})")
     _output_args(tn, "results/tuning")

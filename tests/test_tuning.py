@@ -93,7 +93,13 @@ def test_the_held_out_numbers_are_a_separate_run_on_the_evaluation_sets(record):
     assert runs[tuning.TUNING_SEED].tobytes() != x.tobytes()
 
 
-def test_the_cli_states_the_default_size():
-    assert cli.TUNING_SIZE == (tuning.SETS, tuning.TRIALS)
+def test_the_cli_states_the_default_size(capsys):
+    from jaxattn import defaults as D
+
+    assert (D.TUNING_SETS, D.TUNING_TRIALS) == (tuning.SETS, tuning.TRIALS)
+    with pytest.raises(SystemExit):
+        cli._parser().parse_args(["reproduce", "tuning", "--help"])
+    shown = capsys.readouterr().out
+    assert f"(default {tuning.SETS})" in shown and f"(default {tuning.TRIALS})" in shown
     cfg = tuning.default_config()
     assert (cfg.run.sets, cfg.run.trials, cfg.run.seed) == (tuning.SETS, tuning.TRIALS, 0)
