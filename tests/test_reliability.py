@@ -63,7 +63,7 @@ BAD_CLI = [
     (["--sweep", "task.dx_cells=1,2"], 2, "task.dx_cells = '1,2': not sweepable"),
     (["--sweep", "task.sigma2=0.1,0.1"], 2, "sweep values must be distinct"),
     (["--sweep", "task.sigma2=0.1,-1"], 2, "task.sigma2 = -1.0: must be a finite number > 0"),
-    (["--sweep", "task.sigma2=0.1", "--sweep", "learner.epsilon=0,1"], 2, "one sweep field"),
+    (["--sweep", "task.sigma2=0.1", "--sweep", "task.sigma2=0.2"], 2, "may be swept once"),
     (["--set", "checkpoint.trials=0"], 2, "checkpoint.trials = (0,): each must be an integer in"),
     (["--trials", "100", "--set", "checkpoint.trials=500"], 2, "in [1, run.trials=100]"),
     (["--set", "checkpoint.every=-1"], 2, "checkpoint.every = -1: must be an integer >= 0"),
