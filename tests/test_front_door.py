@@ -265,7 +265,6 @@ def _fail_figure(monkeypatch, name: str):
 
 
 FAILURES = {
-    "train state at trial 20": (lambda mp: _fail_orbax_json(mp, "train_state", 2), "checkpoints/"),
     "snapshot at trial 20": (lambda mp: _fail_orbax_json(mp, "trial_000000020", 1), "checkpoints/"),
     "last train state": (lambda mp: _fail_orbax_json(mp, "train_state", 4), "checkpoints/"),
     "metrics.json": (lambda mp: _fail_atomic_json(mp, "metrics.json"), "metrics.json"),

@@ -1,5 +1,7 @@
 """Hand-computed learner updates (docs/spec.md §1, eqs. 4-5), under jit and without."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -68,19 +70,27 @@ def test_presets_mask_layers():
     np.testing.assert_array_equal(pre["proposed"].alpha, np.float32([0.08, 0.08]))
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _transition(layers, tables, params, s, s2, a, a2, r, terminal):
+    c, c2 = L.layer_cells(layers, s), L.layer_cells(layers, s2)
+    q_sa = L.q_values(tables, c, params)[a]
+    q2 = L.q_values(tables, c2, params)[a2]
+    delta = L.td_error(q_sa, r, q2, terminal, params.gamma)
+    return L.update(tables, c, a, delta, params)
+
+
 def _sequence(params, layers, n=300, seed=0):
-    """A fixed random sequence of transitions applied with shared TD errors."""
+    """A fixed random sequence of transitions applied with shared TD errors (each transition
+    one compiled call of the learner's functions)."""
     rng = np.random.default_rng(seed)
     tables = L.init(layers)
     for _ in range(n):
         s, s2 = rng.uniform(0, [1, 3], (2, 2)).astype(np.float32)
-        c, c2 = L.layer_cells(layers, s), L.layer_cells(layers, s2)
         a, a2 = int(rng.integers(3)), int(rng.integers(3))
         r = float(rng.choice([-1.0, 0.0, 1.0]))
-        q_sa = L.q_values(tables, c, params)[a]
-        q2 = L.q_values(tables, c2, params)[a2]
-        delta = L.td_error(q_sa, r, q2, bool(rng.random() < 0.1), params.gamma)
-        tables = L.update(tables, c, a, delta, params)
+        term = bool(rng.random() < 0.1)
+        tables = _transition(layers, tables, params, s, s2, np.int32(a), np.int32(a2),
+                             np.float32(r), term)  # fmt: skip
     return tables
 
 
