@@ -47,7 +47,7 @@ from jaxattn import config as C
 from jaxattn import defaults as D
 from jaxattn import distributed
 from jaxattn.analysis import moving_average
-from jaxattn.outputs import timing_record, versions, write_json
+from jaxattn.outputs import read_json, timing_record, versions, write_json
 from jaxattn.resume import prepare_output
 
 # The grid (chosen): six sigma^2 from 0.01 to 0.3, roughly evenly spaced in log sigma^2 and
@@ -142,14 +142,8 @@ def cell_record(sigma2: float, n: int, success: np.ndarray, names) -> dict:
 
 def finished(out: Path, cfg: C.CaptureExperiment, sigma2=SIGMA2, flip_every=FLIP_EVERY) -> bool:
     """``out/depth.json`` holds a finished run of this config and grid."""
-    import json
-
-    path = Path(out) / "depth.json"
-    if not path.is_file():
-        return False
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
+    data = read_json(Path(out) / "depth.json")
+    if not isinstance(data, dict):
         return False
     ident = identity(C.resolve(cfg), sigma2, flip_every)
     return data.get("config") == ident["config"] and data.get("grid") == ident["grid"]

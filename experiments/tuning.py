@@ -36,7 +36,7 @@ from tqdm import tqdm
 from jaxattn import config as C
 from jaxattn import defaults as D
 from jaxattn import distributed
-from jaxattn.outputs import versions, write_json
+from jaxattn.outputs import read_json, versions, write_json
 from jaxattn.resume import prepare_output
 
 ALPHAS = (0.01, 0.02, 0.04, 0.08, 0.16, 0.32)  # every layer together
@@ -295,12 +295,8 @@ def run(cfg: C.CaptureExperiment, out: Path, progress: bool = True, force: bool 
 
 def finished(out: Path, cfg: C.CaptureExperiment) -> bool:
     """``out/tuning.json`` holds a finished run of this config and protocol."""
-    path = Path(out) / "tuning.json"
-    if not path.is_file():
-        return False
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
+    data = read_json(Path(out) / "tuning.json")
+    if not isinstance(data, dict):
         return False
     return data.get("identity") == json.loads(json.dumps(identity(C.resolve(cfg))))
 

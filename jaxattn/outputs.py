@@ -47,6 +47,18 @@ def write_json(path: Path, data, indent: int | None = 1) -> Path:
     return path
 
 
+def read_json(path: Path):
+    """The JSON value in ``path``, or None if there is no such file or it does not parse (a
+    results file a run had not finished writing, say)."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
 def metrics_record(
     task: str, config: dict, sets: int, trials: int, success, result, window: int,
     start: int, **timing,
