@@ -1,9 +1,9 @@
 """JAX throughput of the capture learners, with the trainer's own chunk and entry points.
 
 * :func:`throughput`: a learners-only batch (no reference policies, so ``runs`` counts exactly
-  the learner runs) laid out as :func:`jaxattn.train.train` lays it out (flat tables per layer,
-  sets spread over devices with ``shard_map``), compiled ahead of time, timed call by call;
-* :func:`fig3`: ``jaxattn.runs.train_capture`` in a fresh process (its peak memory its own);
+  the learner runs) laid out as :func:`jaxattn.trainer.train.train` lays it out (flat tables per
+  layer, sets spread over devices with ``shard_map``), compiled ahead of time, timed call by call;
+* :func:`fig3`: ``jaxattn.app.runs.train_capture`` in a fresh process (its peak memory its own);
 * :func:`whole_command`: ``jaxattn reproduce capture`` from a cold process to its exit.
 
 One learner step is one decision plus one table update of one run.
@@ -25,17 +25,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxattn import config as C
-from jaxattn.draws import set_keys
-from jaxattn.options import FAST_CPU_COMPILE, CompileOptions
-from jaxattn.runs import build_capture, capture_task, train_capture
+from jaxattn.app import config as C
+from jaxattn.app.runs import build_capture, capture_task, train_capture
+from jaxattn.core.draws import set_keys
 from jaxattn.tasks.capture import CaptureTask
-from jaxattn.train import chunk_runner, lowering, replicated, sharded_chunk_fn
+from jaxattn.trainer.options import FAST_CPU_COMPILE, CompileOptions
+from jaxattn.trainer.train import chunk_runner, lowering, replicated, sharded_chunk_fn
 
 from . import ROOT, stderr_tail
 
 LEARNERS = ("sarsa1", "sarsa2", "proposed")
-# the options jaxattn.runs.train_capture compiles with
+# the options jaxattn.app.runs.train_capture compiles with
 BASE_OPTIONS = CompileOptions(cpu_compiler_options=FAST_CPU_COMPILE)
 
 
@@ -170,9 +170,9 @@ def fig3(sets: int, trials: int, backend: str, fields: dict | None = None,
 # The whole command's driver: the imports the command makes before its train call, then the
 # command itself, as the `jaxattn` entry point runs it; the time marks on stdout.
 _DRIVER = """import json, sys, time
-from jaxattn import cli
+from jaxattn.app import cli
 cli._use_all_cores()
-import jax, jaxattn.experiments.capture, jaxattn.runs, jaxattn.train
+import jax, jaxattn.experiments.capture, jaxattn.app.runs, jaxattn.trainer.train
 imported = time.time()
 code = cli.main(sys.argv[1:])
 print(json.dumps({"imported": imported, "returned": time.time(), "code": code}), flush=True)

@@ -21,5 +21,5 @@ else
   PY=.venv/bin/python
 fi
 "$PY" -c 'import jax; assert jax.default_backend() == "gpu", f"jax sees no GPU: {jax.devices()}"'
-"$PY" -m jaxattn.cli bench --out "$OUT" "$@"
+"$PY" -m jaxattn.app.cli bench --out "$OUT" "$@"
 echo "gpu.sh: wrote $OUT/bench.json"

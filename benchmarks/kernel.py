@@ -1,6 +1,6 @@
 """The fused kernel as Triton sees it, on any machine: the capture kernel
-(:meth:`jaxattn.chunk_pallas.PallasChunk.kernel_fn`) lowered for CUDA (no GPU needed), and the
-operations of its Triton IR (TTIR) as Pallas hands it to the GPU compiler.
+(:meth:`jaxattn.trainer.chunk_pallas.PallasChunk.kernel_fn`) lowered for CUDA (no GPU needed), and
+the operations of its Triton IR (TTIR) as Pallas hands it to the GPU compiler.
 
 The kernel is two nested ``scf.for`` loops, the trials and, innermost, the steps of a trial:
 the step loop's operations are what every lane runs at every step. Triton's coalescing pass
@@ -14,7 +14,7 @@ import dataclasses
 import re
 import time
 
-from jaxattn.options import DEFAULT, DRAWS_LAYOUTS, CompileOptions
+from jaxattn.trainer.options import DEFAULT, DRAWS_LAYOUTS, CompileOptions
 
 _OP = re.compile(r"=\s+([a-z_]+\.[a-z_]+)|^\s*(tt\.store|scf\.yield)")
 
@@ -47,10 +47,10 @@ def kernel_ttir(sets: int = 100, chunk: int = 1000, options: CompileOptions = DE
     import jax
     import jax.numpy as jnp
 
-    from jaxattn import chunk_pallas
-    from jaxattn import config as C
-    from jaxattn.draws import set_keys
-    from jaxattn.runs import build_capture
+    from jaxattn.app import config as C
+    from jaxattn.app.runs import build_capture
+    from jaxattn.core.draws import set_keys
+    from jaxattn.trainer import chunk_pallas
 
     task, layers, tparams, lparams, names = build_capture(C.CaptureExperiment())
     runner = chunk_pallas.PallasChunk(task=task, layers=layers, chunk=chunk, options=options)

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from jaxattn.config import CaptureExperiment
+from jaxattn.app.config import CaptureExperiment
 
 F = np.float32
 LEARNERS = ("sarsa1", "sarsa2", "proposed")

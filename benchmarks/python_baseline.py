@@ -12,7 +12,7 @@ import math
 import random
 import time
 
-from jaxattn.config import CaptureExperiment
+from jaxattn.app.config import CaptureExperiment
 
 LEARNERS = ("sarsa1", "sarsa2", "proposed")
 REFERENCES = ("reference1", "reference2")

@@ -27,7 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-from jaxattn.options import DEFAULT, CompileOptions
+from jaxattn.trainer.options import DEFAULT, CompileOptions
 
 from . import ROOT, error_text  # noqa: F401 (ROOT: re-exported)
 
@@ -301,7 +301,7 @@ def table(result: dict) -> str:
 
 
 def main(argv: list[str]) -> int:
-    from jaxattn.cli import _use_all_cores
+    from jaxattn.app.cli import _use_all_cores
 
     args = _parser().parse_args(argv)
     _use_all_cores()  # as the CLI: every CPU core a JAX device; before jax is imported
@@ -311,7 +311,7 @@ def main(argv: list[str]) -> int:
     load_before, t_start = [round(x, 2) for x in os.getloadavg()], time.perf_counter()
     import jax
 
-    from jaxattn.outputs import versions, write_json
+    from jaxattn.files.outputs import versions, write_json
 
     from .kernel import kernel_ops
 

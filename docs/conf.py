@@ -1,7 +1,7 @@
 """Sphinx configuration of the jaxattn documentation (``make docs``).
 
 The pages are MyST Markdown; the notebook is rendered by myst-nb with its stored outputs (it is
-never executed here); the command-line page is generated from ``jaxattn.cli._parser()`` and the
+never executed here); the command-line page is generated from ``jaxattn.app.cli._parser()`` and the
 API reference from the docstrings, so neither can drift from the code.
 """
 
@@ -12,7 +12,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # a checkout documents itself, installed or not
-# Importing jaxattn.cli must not touch a GPU or start threads of XLA's CPU pool.
+# Importing jaxattn.app.cli must not touch a GPU or start threads of XLA's CPU pool.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 project = "jaxattn"

@@ -4,7 +4,7 @@ Writes into the output folder ``metrics.json``, ``fig3.png`` and the Q-table sna
 ``checkpoints/trial_<t>/`` (one subfolder ``FIELD=VALUE/`` per sweep value, plus ``sweep.png``;
 a grid of several swept fields has one subfolder ``F1=V1,F2=V2/`` per point, and ``sweep.png``
 is a heatmap per learner, faceted over the third and later fields),
-keeps a resumable train state in ``checkpoints/train_state/`` (see jaxattn.resume), writes
+keeps a resumable train state in ``checkpoints/train_state/`` (see jaxattn.files.resume), writes
 ``config.json`` before compiling and ``summary.json`` (final success ± SE) last.
 """
 
@@ -15,14 +15,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from jaxattn import checkpoint as ckpt
-from jaxattn import config as C
-from jaxattn import distributed
-from jaxattn.background_writes import BackgroundWrites
-from jaxattn.figure_workers import FigureWorkers, figure_workers, import_in_background
-from jaxattn.outputs import format_value, metrics_record, versions, write_json
-from jaxattn.resume import StateSaver, join_success, prepare_output
-from jaxattn.runs import (
+from jaxattn.app import config as C
+from jaxattn.app.runs import (
     as_grid,
     build_capture,
     check_memory,
@@ -31,17 +25,23 @@ from jaxattn.runs import (
     train_capture,
     train_memory,
 )
-from jaxattn.summary import summary_rows, write_summary
+from jaxattn.figures.figure_workers import FigureWorkers, figure_workers, import_in_background
+from jaxattn.files import checkpoint as ckpt
+from jaxattn.files.background_writes import BackgroundWrites
+from jaxattn.files.outputs import format_value, metrics_record, versions, write_json
+from jaxattn.files.resume import StateSaver, join_success, prepare_output
+from jaxattn.files.summary import summary_rows, write_summary
+from jaxattn.trainer import distributed
 
 MOVING_AVERAGE = 2000  # trials, the window of success_std (paper Fig. 3 left)
 QTABLES = "jaxattn.experiments.qtables"
-FIGURE_MODULES = ("jaxattn.plots", QTABLES, __name__)  # what a figure worker imports first
+FIGURE_MODULES = ("jaxattn.figures.plots", QTABLES, __name__)  # what a figure worker imports first
 
 
 def fig3(success, names, path: Path, cfg: C.CaptureExperiment, with_n: bool = False) -> Path:
     """``fig3.png`` of one config (the notebook draws its curves with this too); ``with_n``:
     the title names the flip period too (a sweep's folders)."""
-    from jaxattn import plots
+    from jaxattn.figures import plots
 
     return plots.success_curves(
         success,
@@ -119,7 +119,7 @@ def run(
     """Train (or continue an interrupted run), then write the files. Returns {folder: metrics}.
 
     ``sweep``: ``(field, values)``, or a list of them for a grid (their Cartesian product,
-    :func:`jaxattn.runs.sweep_configs`), all trained in one compiled call."""
+    :func:`jaxattn.app.runs.sweep_configs`), all trained in one compiled call."""
     cfg = C.validate(C.resolve(cfg))
     cfgs = [C.validate(c) for c in sweep_configs(cfg, sweep)]
     workers = figure_workers() if distributed.is_primary() else 0  # (checked first)
@@ -163,7 +163,7 @@ def run(
 
     # What this process imports for its checkpoints (and, without figure workers, its
     # figures), on a thread while XLA compiles.
-    later = ("orbax.checkpoint",) + (() if workers else ("jaxattn.plots", QTABLES))
+    later = ("orbax.checkpoint",) + (() if workers else ("jaxattn.figures.plots", QTABLES))
     label = "capture" + _label(sweep) + distributed.label()
     start = state.trial if state else 0
     # Process 0 draws the figures, in worker processes where there are cores to spare (they
@@ -194,7 +194,7 @@ def _write(
     cfg, cfgs, out, sweep, state, result, snapshot_trials, names, layers, spent, writes, figures
 ) -> dict:
     """The files of a finished train call: the figures and Q-table outputs drawn by
-    ``figures`` (:class:`jaxattn.figure_workers.FigureWorkers`), ``metrics.json`` and the
+    ``figures`` (:class:`jaxattn.figures.figure_workers.FigureWorkers`), ``metrics.json`` and the
     summary last, once every figure and every checkpoint of ``writes`` is on disk (a run is
     complete when its summary exists)."""
     start = state.trial if state else 0
@@ -271,7 +271,7 @@ def sweep_figure(sweep, finals, errors, path: Path, sets: int) -> Path:
     """``sweep.png``: bars over the values of one swept field; for a grid, heatmaps of final
     success over its first two fields, one panel per learner, faceted over the third and later
     fields' values."""
-    from jaxattn import plots
+    from jaxattn.figures import plots
 
     grid = as_grid(sweep)
     title = f"capture task: final success, mean ± SE over {sets} sets"

@@ -43,12 +43,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from jaxattn import config as C
-from jaxattn import defaults as D
-from jaxattn import distributed
-from jaxattn.analysis import moving_average
-from jaxattn.outputs import read_json, timing_record, versions, write_json
-from jaxattn.resume import prepare_output
+from jaxattn.app import config as C
+from jaxattn.core import defaults as D
+from jaxattn.core.analysis import moving_average
+from jaxattn.files.outputs import read_json, timing_record, versions, write_json
+from jaxattn.files.resume import prepare_output
+from jaxattn.trainer import distributed
 
 # The grid (chosen): six sigma^2 from 0.01 to 0.3, roughly evenly spaced in log sigma^2 and
 # holding the paper's 0.15 and the 0.0225 where our reproduction saw depth pay; n = 1 (paper),
@@ -160,8 +160,8 @@ def run(
     """Train the whole grid in one compiled call, then write ``depth.json`` and ``depth.png``.
     Returns the ``depth.json`` record. (No resumable train state: the default size takes a
     few minutes, and a state of every run's three tables would be hundreds of MB.)"""
-    from jaxattn import plots
-    from jaxattn.runs import train_configs
+    from jaxattn.app.runs import train_configs
+    from jaxattn.figures import plots
 
     cfg = C.validate(C.resolve(cfg))
     if cfg.learner.layers != 3:

@@ -22,13 +22,13 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from jaxattn import config as C
-from jaxattn import learners as L
-from jaxattn.analysis import moving_average
-from jaxattn.outputs import versions, write_json
-from jaxattn.resume import prepare_output
+from jaxattn.app import config as C
+from jaxattn.core import learners as L
+from jaxattn.core.analysis import moving_average
+from jaxattn.files.outputs import versions, write_json
+from jaxattn.files.resume import prepare_output
 from jaxattn.tasks import classic_control as CC
-from jaxattn.train import stack_learners, train
+from jaxattn.trainer.train import stack_learners, train
 
 LEARNERS = ("sarsa1", "sarsa2", "proposed")
 PAIRS = (("proposed", "sarsa1"), ("proposed", "sarsa2"), ("sarsa2", "sarsa1"))
@@ -105,7 +105,7 @@ def run(
     envs: tuple[str, ...] | None = None,
 ) -> dict:
     """Train every environment (one compiled call each), then write the files."""
-    from jaxattn import plots
+    from jaxattn.figures import plots
 
     cfg = C.validate_generalize(cfg)
     out = Path(out)

@@ -22,14 +22,13 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from jaxattn import checkpoint as ckpt
-from jaxattn import config as C
-from jaxattn import distributed
-from jaxattn import estimator as E
-from jaxattn import learners as L
-from jaxattn.outputs import metrics_record, versions, write_json
-from jaxattn.resume import StateSaver, join_success, prepare_output
-from jaxattn.summary import summary_rows, write_summary
+from jaxattn.app import config as C
+from jaxattn.core import estimator as E
+from jaxattn.core import learners as L
+from jaxattn.files import checkpoint as ckpt
+from jaxattn.files.outputs import metrics_record, versions, write_json
+from jaxattn.files.resume import StateSaver, join_success, prepare_output
+from jaxattn.files.summary import summary_rows, write_summary
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding.task import (
     GuidingTask,
@@ -38,7 +37,8 @@ from jaxattn.tasks.guiding.task import (
     random_primitives,
     table2_mesh,
 )
-from jaxattn.train import train
+from jaxattn.trainer import distributed
+from jaxattn.trainer.train import train
 
 MOVING_AVERAGE = 10  # episodes, the window of success_std and of Fig. 8's left panel
 LABELS = {
@@ -216,7 +216,7 @@ def run(
 
 
 def _write(cfg, out, state, result, estimator_s, diagnose) -> dict:
-    from jaxattn import plots
+    from jaxattn.figures import plots
 
     task, layers, tparams, lparams, diagnose_episodes = diagnose
     start = state.trial if state else 0

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxattn import learners as L
+from jaxattn.core import learners as L
 from jaxattn.tasks import guiding as G
 
 REWARD_KINDS = ("overlap", "toward", "success")  # 0.1, 1, 10 (paper)
@@ -105,7 +105,7 @@ def rollout(task, layers, tparams, tables, lparams, policy, task_keys, choice_ke
 
     Args:
       tables: tuple over layers of float32 [N, cells_k, A], each run's frozen tables.
-      lparams: :class:`jaxattn.learners.LearnerParams`, leaves [N, ...] (epsilon and the
+      lparams: :class:`jaxattn.core.learners.LearnerParams`, leaves [N, ...] (epsilon and the
         weights are used, alpha is not).
       policy: int32 [N]: 0 acts epsilon-greedily on its tables, p >= 1 plays the task's p-th
         reference policy.
@@ -202,7 +202,7 @@ def table_change(before: tuple, after: tuple, lam) -> dict:
     [sets, cells_k, A]), on the finest layer's cells that the later snapshot has touched: the
     fraction of them whose greedy action (argmax of the total value) differs, and the mean
     absolute change of the total value."""
-    from jaxattn.analysis import _on_cells
+    from jaxattn.core.analysis import _on_cells
 
     n = after[-1].shape[-2]
     qa = sum(
@@ -238,7 +238,7 @@ def learnability(final_success: dict, success, names) -> float | None:
 
 def eval_keys(seed: int, sets: int):
     """Per set, the root of its fresh-episode keys (a stream the trainer never uses)."""
-    from jaxattn.draws import set_keys
+    from jaxattn.core.draws import set_keys
 
     return jax.vmap(lambda k: jax.random.fold_in(k, EVAL_STREAM))(set_keys(seed, range(sets)))
 
@@ -247,7 +247,7 @@ def diagnosis(task, layers, tparams, lparams, names, result, success, episodes: 
     """The numbers of ``diagnosis.json`` (see the module docstring) for one config.
 
     ``tparams`` / ``lparams`` as the trainer got them (leading sweep axis of 1; lparams [1, L]),
-    ``result`` its :class:`jaxattn.train.TrainResult` (with snapshots), ``success`` bool
+    ``result`` its :class:`jaxattn.trainer.train.TrainResult` (with snapshots), ``success`` bool
     [sets, runs, episodes] (all episodes, also those before a resume), ``episodes`` fresh
     episodes per set and policy.
     """
@@ -288,7 +288,7 @@ def diagnosis(task, layers, tparams, lparams, names, result, success, episodes: 
     per = [jax.tree.map(lambda x, v=v: x[v * sets : (v + 1) * sets], stats)
            for v in range(len(variants))]  # fmt: skip
 
-    from jaxattn.analysis import success_metrics
+    from jaxattn.core.analysis import success_metrics
 
     final_success = success_metrics(success, names, 10)["final_success"]
     first = max(1, math.ceil(success.shape[-1] / 10))

@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from jaxattn.outputs import versions, write_json
+from jaxattn.files.outputs import versions, write_json
 
 
 class _OutOfTime(Exception):
@@ -66,7 +66,7 @@ def run(
     from brax.training.agents.ppo import train as ppo
 
     import jaxattn.tasks.guiding.brax_env as brax_env
-    from jaxattn import config as C
+    from jaxattn.app import config as C
 
     from . import guiding
 

@@ -32,10 +32,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxattn import config as C
-from jaxattn.analysis import success_metrics
-from jaxattn.outputs import versions, write_json
-from jaxattn.train import train
+from jaxattn.app import config as C
+from jaxattn.core.analysis import success_metrics
+from jaxattn.files.outputs import versions, write_json
+from jaxattn.trainer.train import train
 
 from . import guiding
 from .guiding_diagnosis import learnability, paired
@@ -140,7 +140,7 @@ def _config(args) -> C.GuidingExperiment:
 
 
 def main(argv=None) -> int:
-    from jaxattn.cli import _use_all_cores
+    from jaxattn.app.cli import _use_all_cores
 
     _use_all_cores()  # as the CLI does: every core a device (the backend starts below)
     p = argparse.ArgumentParser(prog="python -m experiments.guiding_study")

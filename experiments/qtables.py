@@ -17,12 +17,12 @@ the same inputs, read back from a folder's checkpoints or trained on the spot.
      "dx_centres": [...], "dy_centres": [...]}   # row i is dy_centres[i], column j dx_centres[j]
 
 ``null`` marks a cell no set touched (every value exactly zero: nothing learned there). D1 and
-its convention for ties are those of :func:`jaxattn.analysis.dominance`.
+its convention for ties are those of :func:`jaxattn.core.analysis.dominance`.
 
 With three layers (``learner.layers = 3``) each snapshot also holds ``d2_mean``, ``d2_std``,
 ``d2_touched_fraction`` and ``d2_region_means``: D2 (layers 1-2 against all three, over the
 layer-2 cells) on the same (Δy, Δx) grid, pooled over the ẏ cells
-(:func:`jaxattn.analysis.dominance_map`). A one-layer learner has no dominance: no file.
+(:func:`jaxattn.core.analysis.dominance_map`). A one-layer learner has no dominance: no file.
 """
 
 from __future__ import annotations
@@ -33,8 +33,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from jaxattn import analysis as A
-from jaxattn.outputs import write_json
+from jaxattn.core import analysis as A
+from jaxattn.files.outputs import write_json
 from jaxattn.tasks.capture import LEFT, RIGHT, STAY
 
 DOMINANT = "proposed"  # the learner whose D1 is mapped (the only one with two active layers)
@@ -103,7 +103,7 @@ def dominance_record(snapshots: dict[int, tuple], names, cfg, layers) -> dict:
 
 def learner_presets(cfg, layers) -> dict:
     """Each learner's lam and bias (``learners.presets`` of the config), by name."""
-    from jaxattn.runs import learner_params
+    from jaxattn.app.runs import learner_params
 
     return learner_params(cfg.learner, layers.n_layers)
 
@@ -126,9 +126,9 @@ def write_outputs(
       snapshots: trial -> tuple over layers of float32 [S, L, cells_k, A] (one config's sets;
         ``analysis.snapshots_at(result.snapshots, w)``), L in ``names`` order.
       names: the learners' names (``proposed`` among them).
-      cfg: the resolved :class:`jaxattn.config.CaptureExperiment` of this folder (lam and bias
+      cfg: the resolved :class:`jaxattn.app.config.CaptureExperiment` of this folder (lam and bias
         of the total value, the robot's radius, sigma2 for titles).
-      layers: the :class:`jaxattn.learners.Layers` of the tables.
+      layers: the :class:`jaxattn.core.learners.Layers` of the tables.
 
     fig4.png shows the early (first) and the final (last) snapshot side by side; dominance.json
     holds every snapshot. Returns the paths written.
@@ -157,7 +157,7 @@ def write_dominance(
 ) -> list[Path]:
     """``dominance.json`` and ``fig4.png`` (of two layers or more; none for one layer); the
     arguments as :func:`write_outputs`'."""
-    from jaxattn import plots
+    from jaxattn.figures import plots
 
     folder = _checked(folder, snapshots)
     trials = sorted(snapshots)
@@ -206,7 +206,7 @@ def write_policy(
 ) -> list[Path]:
     """``policy.png``: each learner's greedy move at every snapshot; the arguments as
     :func:`write_outputs`'."""
-    from jaxattn import plots
+    from jaxattn.figures import plots
 
     folder = _checked(folder, snapshots)
     trials = sorted(snapshots)
@@ -243,8 +243,8 @@ class Explored(NamedTuple):
 
     snapshots: trial -> tuple over layers of float32 [S, L, cells_k, A].
     names: the learners' names (L axis).
-    cfg: the resolved :class:`jaxattn.config.CaptureExperiment`.
-    layers: the :class:`jaxattn.learners.Layers`.
+    cfg: the resolved :class:`jaxattn.app.config.CaptureExperiment`.
+    layers: the :class:`jaxattn.core.learners.Layers`.
     metrics: ``metrics.json``'s content (success curves), or None if there is none.
     """
 
@@ -258,8 +258,8 @@ class Explored(NamedTuple):
 
 
 def _layers(cfg):
-    from jaxattn import learners as L
-    from jaxattn.runs import capture_task
+    from jaxattn.app.runs import capture_task
+    from jaxattn.core import learners as L
 
     task = capture_task(cfg.task, cfg.learner.layers)
     return L.Layers(task.mesh, task.layer_dims, task.n_actions)
@@ -270,10 +270,10 @@ def load_outputs(path) -> Explored:
 
     ``path``: the folder holding ``checkpoints/`` (and ``metrics.json``), its ``checkpoints/``
     folder, or one ``checkpoints/trial_<t>/`` checkpoint. Every checkpoint is verified
-    (``jaxattn.checkpoint.load``) and they must share one config.
+    (``jaxattn.files.checkpoint.load``) and they must share one config.
     """
-    from jaxattn import checkpoint as ckpt
-    from jaxattn import config as C
+    from jaxattn.app import config as C
+    from jaxattn.files import checkpoint as ckpt
 
     path = Path(path)
     if (path / "checkpoints").is_dir():
@@ -284,7 +284,7 @@ def load_outputs(path) -> Explored:
         folders, root = sorted(p for p in path.glob("trial_*") if p.is_dir()), path.parent
     if not folders:
         raise ckpt.CheckpointError(f"{path}: no checkpoints/trial_* folder")
-    snaps = A.snapshots_from_checkpoints(ckpt.load(p) for p in folders)
+    snaps = ckpt.snapshots_from_checkpoints(ckpt.load(p) for p in folders)
     cfg = C.validate(C.from_dict(C.CaptureExperiment, snaps.config))
     metrics = None
     if (root / "metrics.json").is_file():
@@ -305,8 +305,8 @@ def train_small(
     :func:`load_outputs` would read back from its folder. ``snapshot_trials`` () means the
     config's default (early and final); ``layers`` K and ``flip_every`` n as in
     docs/spec.md §2.1."""
-    from jaxattn import config as C
-    from jaxattn.runs import train_capture
+    from jaxattn.app import config as C
+    from jaxattn.app.runs import train_capture
 
     cfg = C.CaptureExperiment(
         task=C.CaptureConfig(sigma2=sigma2, flip_every=flip_every),
@@ -335,7 +335,7 @@ def learning_curves(run: Explored, path) -> Path | None:
     metrics."""
     import shutil
 
-    from jaxattn import plots
+    from jaxattn.figures import plots
 
     from .capture import fig3
 
@@ -363,7 +363,7 @@ EXPLORER_NOTE = (
 def ydot_labels(run: Explored) -> list[str]:
     """The labels of the layer-2 mesh's ẏ cells (``"ẏ ∈ [-3, -2) m/s"``), ``[""]`` for a
     one-layer run."""
-    from jaxattn import plots
+    from jaxattn.figures import plots
 
     if run.layers.n_layers < 2:
         return [""]
@@ -378,7 +378,7 @@ def selection_figures(
     ``explore_policy.png`` (every learner's greedy move in that set at that ẏ cell) and, with
     two layers or more, ``explore_d1.png`` (D1 of ``proposed`` in that set beside its mean over
     the sets). Raises ValueError for a selection outside the run."""
-    from jaxattn import plots
+    from jaxattn.figures import plots
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -499,8 +499,8 @@ class Explorer:
             self._quiet = False
 
     def _load(self, change=None) -> None:
-        from jaxattn.checkpoint import CheckpointError
-        from jaxattn.config import ConfigError
+        from jaxattn.app.config import ConfigError
+        from jaxattn.files.checkpoint import CheckpointError
 
         folder = self.folder.value.strip()
         try:

@@ -21,7 +21,7 @@ paper's σ² = 0.15 (K = 2: ``sarsa1``, ``sarsa2``, ``proposed``), and the depth
 The two capture tasks train in one compiled call (their 2 x 24 points are its sweep axis W), the
 depth task in another; the evaluation is one call per K as well (W: the distinct chosen points).
 Writes ``tuning.json`` (:func:`run`'s record) and ``tuning.png``
-(:func:`jaxattn.plots.tuning_maps`).
+(:func:`jaxattn.figures.plots.tuning_maps`).
 """
 
 from __future__ import annotations
@@ -33,11 +33,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from jaxattn import config as C
-from jaxattn import defaults as D
-from jaxattn import distributed
-from jaxattn.outputs import read_json, versions, write_json
-from jaxattn.resume import prepare_output
+from jaxattn.app import config as C
+from jaxattn.core import defaults as D
+from jaxattn.files.outputs import read_json, versions, write_json
+from jaxattn.files.resume import prepare_output
+from jaxattn.trainer import distributed
 
 ALPHAS = (0.01, 0.02, 0.04, 0.08, 0.16, 0.32)  # every layer together
 EPSILONS = (0.02, 0.05, 0.1, 0.2)
@@ -112,14 +112,14 @@ def _se(x: np.ndarray) -> float:
 def per_set_final(success: np.ndarray) -> np.ndarray:
     """Each set's final success, float64 [..., sets, runs], from success [..., sets, runs, T]:
     its mean over the last ceil(T / 10) trials (``final_success`` of
-    :func:`jaxattn.analysis.success_metrics`, before the mean over sets)."""
+    :func:`jaxattn.core.analysis.success_metrics`, before the mean over sets)."""
     last = max(1, math.ceil(success.shape[-1] / 10))
     return success[..., -last:].sum(axis=-1, dtype=np.float64) / last
 
 
 def _train(cfgs, seed: int, set_ids, desc: str, progress: bool):
     """One compiled call over ``cfgs`` (the sweep axis) on the sets ``(seed, set_ids)``."""
-    from jaxattn.runs import train_configs
+    from jaxattn.app.runs import train_configs
 
     base = C.set_field(cfgs[0], "run.seed", seed)
     cfgs = [C.set_field(c, "run.seed", seed) for c in cfgs]
@@ -258,7 +258,7 @@ def run(cfg: C.CaptureExperiment, out: Path, progress: bool = True, force: bool 
     ``cfg`` gives the size (``run.sets``, ``run.trials``) and every field the grid leaves
     alone; its ``run.seed`` is replaced by the tuning and evaluation seeds. (No resumable train
     state: the default size takes minutes.)"""
-    from jaxattn import plots
+    from jaxattn.figures import plots
 
     cfg = C.validate(C.resolve(cfg))
     out = Path(out)

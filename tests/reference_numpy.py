@@ -70,7 +70,7 @@ def cell(obs, low, high, cells):
     """Row-major mesh cell, clip then bin; NaN -> first cell."""
     idx = 0
     for x, lo, hi, c in zip(obs, low, high, cells, strict=True):
-        scale = F(c / (hi - lo))  # as jaxattn.mesh: times cells per unit (float64 -> float32)
+        scale = F(c / (hi - lo))  # as jaxattn.core.mesh: times cells per unit (float64 -> float32)
         lo, hi = F(lo), F(hi)
         x = lo if np.isnan(x) else min(max(F(x), lo), hi)
         i = int(np.floor(F(F(x - lo) * scale)))

@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from jaxattn.app.config import CaptureExperiment, RunConfig, set_field
 from jaxattn.benchmarks import numpy_baseline as nb
 from jaxattn.benchmarks import python_baseline as pb
-from jaxattn.config import CaptureExperiment, RunConfig, set_field
-from jaxattn.options import DRAWS_LAYOUTS, CompileOptions
+from jaxattn.trainer.options import DRAWS_LAYOUTS, CompileOptions
 
 ROOT = Path(__file__).resolve().parent.parent
 NAMES = ("sarsa1", "sarsa2", "proposed", "reference1", "reference2")
@@ -41,7 +41,7 @@ def bench_json(tmp_path_factory):
         PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")])),
     )
     cmd = [
-        sys.executable, "-m", "jaxattn.cli", "bench", "--quick", "--out", str(out),
+        sys.executable, "-m", "jaxattn.app.cli", "bench", "--quick", "--out", str(out),
         "--runs", "1,30", "--single-device-runs", "30", "--repeats", "2", "--target-steps", "2e4",
         "--pallas-runs", "30", "--pallas-target-steps", "1e4", "--fig3", "6,40",
         "--pallas-fig3", "2,20", "--command", "2,20", "--kernel-ir", "2,4", "--numpy", "30",
@@ -246,7 +246,7 @@ SETS, TRIALS, PY_SETS = 40, 300, 6
 
 @pytest.fixture(scope="module")
 def jax_runs():
-    from jaxattn.runs import train_capture
+    from jaxattn.app.runs import train_capture
 
     cfg = CaptureExperiment(run=RunConfig(sets=SETS, trials=TRIALS, seed=3))
     res = train_capture(set_field(cfg, "checkpoint.trials", (TRIALS,)))

@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 from test_episodic import Chain
 
-from jaxattn import config as C
-from jaxattn import learners as L
-from jaxattn import protocol
-from jaxattn import train as T
-from jaxattn.mesh import StateMesh
-from jaxattn.runs import build_capture
+from jaxattn.app import config as C
+from jaxattn.app.runs import build_capture
+from jaxattn.core import learners as L
+from jaxattn.core.mesh import StateMesh
 from jaxattn.tasks.capture import CaptureTask
+from jaxattn.trainer import protocol
+from jaxattn.trainer import train as T
 
 CHAIN_LAYERS = L.Layers(StateMesh((-0.5, -1.5), (6.5, 1.5), (7, 3)), (1, 2), 3)
 KW = {"sets": 2, "trials": 12}
@@ -226,10 +226,10 @@ ROOT = Path(__file__).resolve().parents[1] / "jaxattn"
 
 def test_the_td_update_and_the_pending_rule_are_written_once():
     """The TD update (``alpha * delta``), the pending-transition rule and the terminal update
-    live in jaxattn/algorithm.py; the chunk paths call them and repeat none of it. The
+    live in jaxattn/core/algorithm.py; the chunk paths call them and repeat none of it. The
     learner's single-transition API (learners.transition) computes its TD error with the
     same td_error."""
-    sources = {p.name: p.read_text() for p in ROOT.glob("*.py")}
+    sources = {p.name: p.read_text() for p in ROOT.rglob("*.py")}
     patterns = {
         "td_error(": r"\btd_error\(",
         "alpha * delta": r"alpha\w*(\[\w+\])? \* (jnp\.where\()?delta",
@@ -256,7 +256,7 @@ def test_no_module_assigns_another_modules_tuning_variable():
 
 
 def test_the_configs_take_the_tasks_and_learners_defaults():
-    from jaxattn import defaults as D
+    from jaxattn.core import defaults as D
     from jaxattn.tasks.capture import CaptureParams
 
     tc, params, task = C.CaptureConfig(), CaptureParams(), CaptureTask()

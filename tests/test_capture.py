@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from reference_numpy import Capture, reference_rates
 
-from jaxattn import config as C
-from jaxattn.runs import train_capture
+from jaxattn.app import config as C
+from jaxattn.app.runs import train_capture
 from jaxattn.tasks.capture import CaptureParams, CaptureTask, reference1, reference2
 
 

@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from jaxattn import checkpoint as ckpt
-from jaxattn import config as C
-from jaxattn.runs import train_capture
+from jaxattn.app import config as C
+from jaxattn.app.runs import train_capture
+from jaxattn.files import checkpoint as ckpt
 
 NAMES = ("sarsa1", "sarsa2", "proposed")
 

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxattn import config as C
-from jaxattn.analysis import moving_average, success_metrics
-from jaxattn.cli import _parser, main
-from jaxattn.resume import write_identity
-from jaxattn.summary import format_summary
+from jaxattn.app import config as C
+from jaxattn.app.cli import _parser, main
+from jaxattn.core.analysis import moving_average, success_metrics
+from jaxattn.files.resume import write_identity
+from jaxattn.files.summary import format_summary
 
 R = ["reproduce", "capture", "--no-progress", "--out"]
 SMALL = ["--sets", "3", "--trials", "300"]
@@ -245,7 +245,7 @@ def test_killed_before_the_first_save_resumes_from_trial_0(tmp_path):
     from trial 0 with the config it was started with, and ends as an uninterrupted run."""
     args = [*SMALL, "--set", "task.sigma2=0.0225", "--set", "learner.epsilon=0.05"]
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "jaxattn.cli", "reproduce", "capture", "--no-progress"]
+    cmd = [sys.executable, "-m", "jaxattn.app.cli", "reproduce", "capture", "--no-progress"]
     proc = subprocess.Popen(cmd + ["--out", str(out)] + args, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     while not (out / "config.json").exists() and proc.poll() is None:

@@ -9,14 +9,14 @@ import pytest
 from reference_numpy import Capture, Learner, run_trial
 from test_learners import _params
 
-from jaxattn import config as C
-from jaxattn import draws as D
-from jaxattn import learners as L
-from jaxattn import train as T
-from jaxattn.cli import main
-from jaxattn.mesh import StateMesh
-from jaxattn.runs import build_capture, capture_task, train_capture
+from jaxattn.app import config as C
+from jaxattn.app.cli import main
+from jaxattn.app.runs import build_capture, capture_task, train_capture
+from jaxattn.core import draws as D
+from jaxattn.core import learners as L
+from jaxattn.core.mesh import StateMesh
 from jaxattn.tasks.capture import CaptureParams, CaptureTask
+from jaxattn.trainer import train as T
 
 
 @pytest.mark.parametrize("jit", [False, True])
@@ -350,7 +350,7 @@ def test_three_layer_dominance_and_policy_by_hand():
     assert snap["d2_touched_fraction"][dy][dx] == pytest.approx(1 / 6)  # 1 of 6 ydot cells
     flat = [v for row in snap["d2_mean"] for v in row]
     assert sum(v is not None for v in flat) == 1  # nothing else touched
-    from jaxattn import analysis as A
+    from jaxattn.core import analysis as A
 
     pre = qtables.learner_presets(cfg, layers)["proposed"]
     one = tuple(t[:, 0] for t in tables)

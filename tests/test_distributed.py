@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxattn import checkpoint as ckpt
+from jaxattn.files import checkpoint as ckpt
 
 ROOT = Path(__file__).resolve().parents[1]
 # its sitecustomize kills a process after a given train-state save (JAXATTN_TEST_CRASH_AFTER_TRIAL)
@@ -57,7 +57,7 @@ def _spawn(args, **extra):
     env.update({"JAXATTN_INIT_TIMEOUT_S": "120", "JAXATTN_HEARTBEAT_TIMEOUT_S": "20", **extra})
     env.pop("XLA_FLAGS", None)
     p = subprocess.Popen(
-        [sys.executable, "-m", "jaxattn.cli", *args],
+        [sys.executable, "-m", "jaxattn.app.cli", *args],
         cwd=ROOT,
         env=env,
         stdout=subprocess.PIPE,

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxattn import cli
+from jaxattn.app import cli
 from jaxattn.benchmarks import run as bench_run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,7 +82,11 @@ def test_the_cli_page_has_every_option_of_the_parsers(html):
 
 def test_the_api_reference_documents_the_trainer(html):
     text = (html / "api" / "train.html").read_text()
-    for name in ("jaxattn.train.train", "jaxattn.train.TrainResult", "jaxattn.chunk_xla.XlaChunk"):
+    for name in (
+        "jaxattn.trainer.train.train",
+        "jaxattn.trainer.train.TrainResult",
+        "jaxattn.trainer.chunk_xla.XlaChunk",
+    ):
         assert f'id="{name}"' in text, name
 
 

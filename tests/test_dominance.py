@@ -10,10 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxattn import analysis as A
-from jaxattn import config as C
-from jaxattn import learners as L
-from jaxattn.mesh import cell_index, parent_cell
+from jaxattn.app import config as C
+from jaxattn.core import analysis as A
+from jaxattn.core import learners as L
+from jaxattn.core.mesh import cell_index, parent_cell
 from jaxattn.tasks.capture import CaptureTask
 
 PAPER = C.LearnerConfig()  # lam = (1, 1), b = 0.007

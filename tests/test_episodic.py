@@ -12,10 +12,10 @@ import numpy as np
 from flax import struct
 from reference_numpy import Learner
 
-from jaxattn import draws as D
-from jaxattn import learners as L
-from jaxattn import train as T
-from jaxattn.mesh import StateMesh
+from jaxattn.core import draws as D
+from jaxattn.core import learners as L
+from jaxattn.core.mesh import StateMesh
+from jaxattn.trainer import train as T
 
 N, START, MAX_STEPS, SLIP = 6, 3, 9, 0.3
 

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxattn import estimator as E
+from jaxattn.core import estimator as E
 
 
 def test_cell_averages_equal_numpy_average():

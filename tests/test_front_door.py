@@ -13,12 +13,13 @@ import matplotlib.figure
 import numpy as np
 import pytest
 
-from jaxattn import checkpoint as ckpt
-from jaxattn import config as C
-from jaxattn import outputs, plots, resume
-from jaxattn.cli import _parser, main
+from jaxattn.app import config as C
+from jaxattn.app.cli import _parser, main
+from jaxattn.core.mesh import StateMesh
 from jaxattn.experiments import capture
-from jaxattn.mesh import StateMesh
+from jaxattn.figures import plots
+from jaxattn.files import checkpoint as ckpt
+from jaxattn.files import outputs, resume
 
 R = ["reproduce", "capture", "--no-progress", "--out"]
 # Four train states (every 10 trials) and two snapshots: each run takes a few seconds.

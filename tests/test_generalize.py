@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from compiles import count_chunk_compiles
 
-from jaxattn import cli
+from jaxattn.app import cli
 from jaxattn.experiments import generalize
 
 

@@ -6,12 +6,13 @@ import json
 import numpy as np
 import pytest
 
-from jaxattn import config as C
-from jaxattn import resume, runs
-from jaxattn.cli import main
+from jaxattn.app import config as C
+from jaxattn.app import runs
+from jaxattn.app.cli import main
+from jaxattn.app.runs import train_capture
 from jaxattn.experiments import capture
-from jaxattn.runs import train_capture
-from jaxattn.summary import format_summary
+from jaxattn.files import resume
+from jaxattn.files.summary import format_summary
 
 R = ["reproduce", "capture", "--no-progress", "--out"]
 SMALL = ["--sets", "2", "--trials", "60", "--set", "run.chunk=30", "--set", "task.sigma2=0.0225"]
@@ -145,7 +146,7 @@ def test_an_interrupted_grid_resumes_to_the_uninterrupted_numbers(tmp_path, monk
         mp.setattr(resume.StateSaver, "maybe_save", interrupted)
         assert main(R + [str(out), *args]) == 130
     assert not (out / "summary.json").exists()
-    from jaxattn import checkpoint as ckpt
+    from jaxattn.files import checkpoint as ckpt
 
     assert ckpt.load(resume.state_path(out)).trial == 30
     capsys.readouterr()

@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxattn import config as C
+from jaxattn.app import config as C
+from jaxattn.core.mesh import cell_index, parent_cell
 from jaxattn.experiments import guiding
-from jaxattn.mesh import cell_index, parent_cell
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding.task import GuidingTask, table2_mesh
 

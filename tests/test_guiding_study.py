@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxattn import config as C
-from jaxattn.draws import set_keys
+from jaxattn.app import config as C
+from jaxattn.core.draws import set_keys
 from jaxattn.experiments import guiding, guiding_diagnosis, guiding_study
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding.task import scripted_action
@@ -140,7 +140,7 @@ def test_sweep_parsing_and_learnability():
     s[:, 4, :5] = True  # scripted: 0.5
     s[0, 1, -1] = True  # sarsa2: last 10 % (1 episode) of 2 sets: 0.5
     s[:, 2, -1] = True  # proposed 1.0: not a single-layer learner, not counted
-    from jaxattn.analysis import success_metrics
+    from jaxattn.core.analysis import success_metrics
 
     final = success_metrics(s, names, 10)["final_success"]
     assert guiding_diagnosis.learnability(final, s, names) == pytest.approx(1.0)

@@ -5,10 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxattn import learners as L
-from jaxattn.mesh import cell_index, parent_cell
+from jaxattn.core import learners as L
+from jaxattn.core.mesh import cell_index, parent_cell
 from jaxattn.tasks import classic_control as CC
-from jaxattn.train import stack_learners, train
+from jaxattn.trainer.train import stack_learners, train
 
 ENVS = tuple(CC.ENVIRONMENTS)
 

@@ -18,14 +18,14 @@ import numpy as np
 import pytest
 from test_episodic import MAX_STEPS, Chain, N
 
-from jaxattn import chunk_pallas
-from jaxattn import config as C
-from jaxattn import learners as L
-from jaxattn import train as T
-from jaxattn.cli import main
-from jaxattn.mesh import StateMesh
-from jaxattn.options import DRAWS_LAYOUTS, CompileOptions
-from jaxattn.runs import build_capture, train_capture
+from jaxattn.app import config as C
+from jaxattn.app.cli import main
+from jaxattn.app.runs import build_capture, train_capture
+from jaxattn.core import learners as L
+from jaxattn.core.mesh import StateMesh
+from jaxattn.trainer import chunk_pallas
+from jaxattn.trainer import train as T
+from jaxattn.trainer.options import DRAWS_LAYOUTS, CompileOptions
 
 
 def _cfg(sets, trials, chunk, **task):
@@ -245,9 +245,9 @@ def test_cli_pallas_backend_writes_the_same_metrics(tmp_path):
 
 SHARDED = """
 import hashlib, json
-from jaxattn import config as C
-from jaxattn.options import CompileOptions
-from jaxattn.runs import train_capture
+from jaxattn.app import config as C
+from jaxattn.trainer.options import CompileOptions
+from jaxattn.app.runs import train_capture
 cfg = C.CaptureExperiment(run=C.RunConfig(sets=4, trials=30, chunk=20, backend="{backend}"),
                           checkpoint=C.CheckpointConfig(trials=(30,)))
 hashes = {{}}
@@ -282,7 +282,8 @@ def test_kernel_on_sets_sharded_over_two_devices_equals_xla_on_one():
 PRELOAD = """
 import sys, threading
 PALLAS = "jax._src.pallas.triton.pallas_call_registration"
-from jaxattn import chunk_pallas, cli
+from jaxattn.trainer import chunk_pallas
+from jaxattn.app import cli
 cli._start_backend()
 for t in threading.enumerate():
     if t.name == "jaxattn-backend":

@@ -1,5 +1,5 @@
 """The learner API for those who import it: refusals of wrong arguments, list dims,
-``stack_learners`` in ``jaxattn.learners``, and the one-transition helper against a hand
+``stack_learners`` in ``jaxattn.core.learners``, and the one-transition helper against a hand
 computation, and the README's quick start (an own task through the batched trainer)."""
 
 import re
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from test_learners import _params as learner_params
 
-from jaxattn import learners as L
-from jaxattn import train as T
-from jaxattn.mesh import StateMesh
+from jaxattn.core import learners as L
+from jaxattn.core.mesh import StateMesh
+from jaxattn.trainer import train as T
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 

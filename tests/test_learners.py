@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxattn import learners as L
-from jaxattn.mesh import StateMesh
+from jaxattn.core import learners as L
+from jaxattn.core.mesh import StateMesh
 
 
 def _layers():

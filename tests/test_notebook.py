@@ -79,7 +79,7 @@ def _images(nb) -> int:
 
 @pytest.mark.timeout(480)
 def test_notebook_trains_and_loads_with_the_experiments_numbers(tmp_path):
-    from jaxattn import config as C
+    from jaxattn.app import config as C
     from jaxattn.experiments import capture, qtables
 
     cfg = C.CaptureExperiment(
@@ -130,7 +130,7 @@ def test_notebook_trains_and_loads_with_the_experiments_numbers(tmp_path):
 def test_explorer_controls_redraw_the_maps(tmp_path):
     """Each control of the explorer redraws its maps for the new selection; a folder without
     checkpoints is one line in its status, and the maps stay those of the last run shown."""
-    from jaxattn import config as C
+    from jaxattn.app import config as C
     from jaxattn.experiments import capture, qtables
 
     run = qtables.train_small(2, 300, 0.0225, (100, 300), 0)

@@ -29,7 +29,7 @@ def test_checkout_imports_them_by_the_installed_names():
     assert bench_run.ROOT == ROOT  # the folder its subprocesses put on PYTHONPATH
 
 
-# What the library does for every experiment (jaxattn.outputs, .resume, .background_writes,
+# What the library does for every experiment (jaxattn.files.outputs, .resume, .background_writes,
 # .figure_workers, .summary): no experiment defines it again.
 MACHINERY = {
     "write_json", "versions", "format_value", "metrics_record", "timing_record", "OutputError",

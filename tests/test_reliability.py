@@ -15,13 +15,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxattn import checkpoint as ckpt
-from jaxattn import config as C
-from jaxattn import learners as L
-from jaxattn.cli import main
-from jaxattn.mesh import StateMesh, cell_index
-from jaxattn.runs import train_capture
-from jaxattn.train import NonFiniteError
+from jaxattn.app import config as C
+from jaxattn.app.cli import main
+from jaxattn.app.runs import train_capture
+from jaxattn.core import learners as L
+from jaxattn.core.mesh import StateMesh, cell_index
+from jaxattn.files import checkpoint as ckpt
+from jaxattn.trainer.train import NonFiniteError
 
 R = ["reproduce", "capture", "--no-progress", "--out"]
 
@@ -143,7 +143,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     args = ["--sets", "4", "--trials", "3000", "--set", "run.chunk=100"]
     args += ["--set", "checkpoint.every=300", "--set", "task.sigma2=0.0225"]
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "jaxattn.cli", "reproduce", "capture", "--no-progress"]
+    cmd = [sys.executable, "-m", "jaxattn.app.cli", "reproduce", "capture", "--no-progress"]
     proc = subprocess.Popen(cmd + ["--out", str(out)] + args, stderr=subprocess.DEVNULL)
     state = out / "checkpoints" / "train_state"
     deadline = time.monotonic() + 300
@@ -173,7 +173,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
 def test_background_writes_keep_order_wait_and_raise():
     """Checkpoint writes on their thread: done in the order given, all on disk after wait()
     and after the block (also one that raised), a failed write raised by the next submit."""
-    from jaxattn.background_writes import BackgroundWrites
+    from jaxattn.files.background_writes import BackgroundWrites
 
     done = []
 
@@ -209,7 +209,7 @@ def test_background_writes_keep_order_wait_and_raise():
 def test_figure_workers_draw_the_same_files(tmp_path, monkeypatch):
     """Figures drawn by spawned worker processes (as on a machine of many cores) are the same
     bytes as those drawn in the command's own process, and a bad worker count is refused."""
-    from jaxattn import figure_workers as fw
+    from jaxattn.figures import figure_workers as fw
 
     files = ("fig3.png", "fig4.png", "policy.png", "dominance.json", "summary.json")
     got = {}
@@ -230,7 +230,7 @@ def test_figure_workers_draw_the_same_files(tmp_path, monkeypatch):
 def test_figure_workers_that_cannot_start_leave_the_figures_to_this_process():
     """A pool whose workers fail to start (here: a module they cannot import) is broken; the
     calls given to it run again in the calling process, in order."""
-    from jaxattn.figure_workers import FigureWorkers
+    from jaxattn.figures.figure_workers import FigureWorkers
 
     with FigureWorkers(1, ("no_such_module_of_jaxattn",)) as figures:
         figures.submit("json:dumps", [1, 2])

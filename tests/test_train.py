@@ -11,10 +11,10 @@ import pytest
 from compiles import count_chunk_compiles
 from reference_numpy import Capture, Learner, run_trial
 
-from jaxattn import config as C
-from jaxattn import draws as D
-from jaxattn import train as T
-from jaxattn.runs import build_capture, train_capture
+from jaxattn.app import config as C
+from jaxattn.app.runs import build_capture, train_capture
+from jaxattn.core import draws as D
+from jaxattn.trainer import train as T
 
 
 def _cfg(sets=2, trials=40, chunk=1000, seed=0, **task):
@@ -86,7 +86,7 @@ def test_a_fresh_train_call_compiles_two_programs():
     code = (
         "import logging, jax\n"
         "from jaxattn import config as C\n"
-        "from jaxattn.runs import train_capture\n"
+        "from jaxattn.app.runs import train_capture\n"
         "seen = []\n"
         "class H(logging.Handler):\n"
         "    def emit(self, r):\n"
@@ -110,7 +110,7 @@ def test_two_programs_take_the_draws_dispatched_ahead_only_for_their_trial():
     """The fused chunk's draws dispatched ahead (all at once, or the next chunk's with
     ``next_trial0``) serve the call for their first trial; a call for another trial (or with
     none dispatched) draws its own, and draws for trials before a call's are dropped."""
-    from jaxattn.train import _TwoPrograms
+    from jaxattn.trainer.train import _TwoPrograms
 
     drawn = []
 
@@ -148,8 +148,8 @@ def test_sweep_value_equals_its_own_run():
 SCRIPT = """
 import hashlib, json, sys
 import numpy as np
-from jaxattn import config as C
-from jaxattn.runs import train_capture
+from jaxattn.app import config as C
+from jaxattn.app.runs import train_capture
 cfg = C.CaptureExperiment(run=C.RunConfig(sets=5, trials=40, seed=7),
                           checkpoint=C.CheckpointConfig(trials=(40,)))
 r = train_capture(cfg)

@@ -8,12 +8,12 @@ import jax
 import numpy as np
 import pytest
 
-from jaxattn import cli
-from jaxattn import config as C
-from jaxattn.cli import main
-from jaxattn.draws import set_keys
+from jaxattn.app import cli
+from jaxattn.app import config as C
+from jaxattn.app.cli import main
+from jaxattn.app.runs import train_capture
+from jaxattn.core.draws import set_keys
 from jaxattn.experiments import tuning
-from jaxattn.runs import train_capture
 
 SETS, TRIALS = 3, 40
 
@@ -94,7 +94,7 @@ def test_the_held_out_numbers_are_a_separate_run_on_the_evaluation_sets(record):
 
 
 def test_the_cli_states_the_default_size(capsys):
-    from jaxattn import defaults as D
+    from jaxattn.core import defaults as D
 
     assert (D.TUNING_SETS, D.TUNING_TRIALS) == (tuning.SETS, tuning.TRIALS)
     with pytest.raises(SystemExit):

@@ -32,8 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxattn import defaults as D
-from jaxattn.mesh import StateMesh
+from jaxattn.core import defaults as D
+from jaxattn.core.mesh import StateMesh
 
 LEFT, STAY, RIGHT = 0, 1, 2
 N_ACTIONS = 3
@@ -203,7 +203,7 @@ class CaptureTask:
     def features(self, state: CaptureState, params: CaptureParams) -> tuple:
         """The observation as a tuple of float32 scalars ``(dx, dy, ydot)`` (``+ (ydot_prev,)``
         with three layers, ``(dx, dy)`` with one): elementwise, so the fused GPU kernel
-        (:mod:`jaxattn.chunk_pallas`) evaluates it on a vector of runs."""
+        (:mod:`jaxattn.trainer.chunk_pallas`) evaluates it on a vector of runs."""
         dy = self.start_gap - state.k.astype(jnp.float32) * self.step_gap
         values = (state.p - state.x_r, dy, state.ydot, state.ydot_prev)[: self.n_layers + 1]
         return tuple(jnp.asarray(x, jnp.float32) for x in values)

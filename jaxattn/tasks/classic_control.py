@@ -33,7 +33,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from jaxattn.mesh import StateMesh
+from jaxattn.core.mesh import StateMesh
 from jaxattn.tasks.gymnax_task import GymnaxTask
 
 CELL_LADDER = (4, 6, 8, 10)

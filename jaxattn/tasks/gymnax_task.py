@@ -1,8 +1,8 @@
 """Any gymnax environment with discrete actions and a box observation, as a trainer task.
 
 :class:`GymnaxTask` adapts a `gymnax <https://github.com/RobertTLange/gymnax>`_ environment to the
-trainer's task protocol (see :mod:`jaxattn.chunk_xla`), so that the paper's learners (§II, eqs. 4-5)
-run on it unchanged:
+trainer's task protocol (see :mod:`jaxattn.trainer.chunk_xla`), so that the paper's learners (§II,
+eqs. 4-5) run on it unchanged:
 
 * **Noise.** A trial's randomness is gymnax's own PRNG keys: :meth:`GymnaxTask.draw_trial` splits
   the trainer's per-trial task key into one reset key and one key per step, and hands them over
@@ -19,12 +19,12 @@ run on it unchanged:
   ``success_on="time_limit"``, reaching the time limit without terminating (CartPole survives).
 * **Layers.** ``order`` lists the observation entries in mesh order, so that layer 1's
   dimensions come first (positions) and layer 2 adds the rest (velocities): ``layer_dims`` as in
-  :class:`jaxattn.learners.Layers`.
+  :class:`jaxattn.core.learners.Layers`.
 
 gymnax tasks run on the XLA path only (``run.backend`` ``auto`` picks it: the task has no
 ``features``): their step functions build and index small arrays per run (``jnp.array([...])``
 observations, Acrobot's Runge-Kutta state vector and torque table), which are not elementwise
-over a vector of runs, so the fused Pallas kernel (:mod:`jaxattn.chunk_pallas`) cannot take
+over a vector of runs, so the fused Pallas kernel (:mod:`jaxattn.trainer.chunk_pallas`) cannot take
 them.
 
 This module does not import gymnax (which imports matplotlib at import time); the caller passes
@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxattn.mesh import StateMesh
+from jaxattn.core.mesh import StateMesh
 
 SUCCESS_RULES = ("terminated", "time_limit")
 

@@ -1,7 +1,7 @@
 """The guiding arena as a learning task for the trainer (paper §IV.A, docs/spec.md §3).
 
 :class:`GuidingTask` adapts :mod:`jaxattn.tasks.guiding` (one ``step`` = one primitive of
-Table III) to the trainer's task protocol (see :mod:`jaxattn.train`), and adds the paper's
+Table III) to the trainer's task protocol (see :mod:`jaxattn.trainer.train`), and adds the paper's
 layer-2 input:
 
 * **Layer 1** is the 7 features of Table II (neck yaw; the guided robot's image centre and
@@ -31,8 +31,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxattn import estimator as E
-from jaxattn.mesh import StateMesh, cell_index
+from jaxattn.core import estimator as E
+from jaxattn.core.mesh import StateMesh, cell_index
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding.env import make_template
 from jaxattn.tasks.guiding.model import QPOS

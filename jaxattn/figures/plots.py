@@ -17,7 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxattn.analysis import moving_average  # noqa: E402
+from jaxattn.core.analysis import moving_average  # noqa: E402
 
 COLORS = {
     "sarsa1": "tab:blue",
@@ -616,7 +616,7 @@ def q_slices(tables, meshes, path, action_names=("left", "stay", "right"), title
     (``Layers.meshes``). Layer 1 is one row; a deeper layer one row per cell of its further
     dimensions (each ẏ cell). One symmetric colour scale per layer (red > 0 > blue).
     """
-    from jaxattn.analysis import xy_map
+    from jaxattn.core.analysis import xy_map
 
     rows = []
     for k, (t, m) in enumerate(zip(tables, meshes, strict=True)):

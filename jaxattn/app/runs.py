@@ -1,6 +1,6 @@
-"""From a config to a trained batch: the glue between :mod:`jaxattn.config` and the trainer.
+"""From a config to a trained batch: the glue between :mod:`jaxattn.app.config` and the trainer.
 
->>> from jaxattn.config import CaptureExperiment, RunConfig
+>>> from jaxattn.app.config import CaptureExperiment, RunConfig
 >>> result = train_capture(CaptureExperiment(run=RunConfig(sets=8, trials=500)))
 >>> result.success.shape  # [sweep, sets, sarsa1 sarsa2 proposed reference1 reference2, trials]
 (1, 8, 5, 500)
@@ -15,12 +15,12 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
-from jaxattn import config as C
-from jaxattn import defaults as D
-from jaxattn import learners as L
-from jaxattn.options import FAST_CPU_COMPILE, CompileOptions
+from jaxattn.app import config as C
+from jaxattn.core import defaults as D
+from jaxattn.core import learners as L
 from jaxattn.tasks.capture import CaptureParams, CaptureTask
-from jaxattn.train import TrainResult, train
+from jaxattn.trainer.options import FAST_CPU_COMPILE, CompileOptions
+from jaxattn.trainer.train import TrainResult, train
 
 
 def capture_task(tc: C.CaptureConfig, n_layers: int = 2) -> CaptureTask:
@@ -36,7 +36,7 @@ def capture_params(tc: C.CaptureConfig) -> CaptureParams:
 
 
 def learner_params(lc: C.LearnerConfig, n_layers: int) -> dict[str, L.LearnerParams]:
-    """The config's learner presets, as NumPy arrays (:func:`jaxattn.learners.presets`)."""
+    """The config's learner presets, as NumPy arrays (:func:`jaxattn.core.learners.presets`)."""
     return L.presets(n_layers, lc.alpha, lc.lam, lc.epsilon, lc.gamma, lc.bias, numpy=True)
 
 
@@ -164,7 +164,8 @@ def train_capture(
 ) -> TrainResult:
     """Validate ``cfg`` and train every set x learner (x sweep value) of it in one compiled call.
 
-    ``kwargs`` go to :func:`jaxattn.train.train` (``set_ids``, ``chunk``, ``on_chunk``, ...).
+    ``kwargs`` go to :func:`jaxattn.trainer.train.train` (``set_ids``, ``chunk``, ``on_chunk``,
+    ...).
     """
     cfg = C.validate(C.resolve(cfg))
     return train_configs(cfg, sweep_configs(cfg, sweep), **kwargs)

@@ -9,9 +9,9 @@ trial only, never on how many runs share the batch or how the run is chunked:
     (common random numbers), so differences between learners are not noise between agents.
   * stream 1 + l, learner l's action choices: one uniform per step.
 
-The XLA path (:mod:`jaxattn.chunk_xla`) draws one trial at a time inside its scan; the fused
-kernel (:mod:`jaxattn.chunk_pallas`) draws a whole chunk before the kernel starts and passes it in.
-Both call :func:`trial_draws`, so their numbers are the same.
+The XLA path (:mod:`jaxattn.trainer.chunk_xla`) draws one trial at a time inside its scan; the fused
+kernel (:mod:`jaxattn.trainer.chunk_pallas`) draws a whole chunk before the kernel starts and
+passes it in. Both call :func:`trial_draws`, so their numbers are the same.
 """
 
 from __future__ import annotations

@@ -1,22 +1,22 @@
 """The fused way of running a chunk: every trial and step of a chunk in one Pallas kernel.
 
-On a GPU the XLA path (:mod:`jaxattn.chunk_xla`) launches its step's kernels once per
+On a GPU the XLA path (:mod:`jaxattn.trainer.chunk_xla`) launches its step's kernels once per
 dependent step, and at paper scale (500 runs, 500,000 dependent steps) that launch latency is
 the whole wall time. Here each GPU program owns ``block`` runs, one lane each, and runs a whole
 chunk of trials x steps with no launch in between: tables stay in global memory, each step
 gathers its rows, and the pending update is stored in place (Triton, through Pallas).
 
-The kernel runs the trainer's one algorithm (:mod:`jaxattn.algorithm`) on a *vector of runs*,
-one lane each, through an :class:`~jaxattn.algorithm.Access` of its own:
+The kernel runs the trainer's one algorithm (:mod:`jaxattn.core.algorithm`) on a *vector of runs*,
+one lane each, through an :class:`~jaxattn.core.algorithm.Access` of its own:
 
   * the task's ``reset_from_noise``, ``step_from_noise`` and reference policies, called with
     every state leaf a ``[block]`` vector (they are elementwise single-run code);
   * its ``features(state, params)``, the observation as a tuple of per-run scalars
     (``observe`` is their stack; Triton has no small non-power-of-two axes), and
-    :func:`~jaxattn.mesh.prefix_cells` for the layer cells;
+    :func:`~jaxattn.core.mesh.prefix_cells` for the layer cells;
   * table rows read by pointer loads, and each update stored in place by a masked store.
 
-Random numbers are the trainer's own (:func:`jaxattn.draws.chunk_draws`): drawn for the whole
+Random numbers are the trainer's own (:func:`jaxattn.core.draws.chunk_draws`): drawn for the whole
 chunk outside the kernel, with the same ``fold_in`` keys, and passed in. A run's successes on
 this path therefore equal the XLA path's trial by trial, and its tables agree to float32
 rounding (the two compilers may contract ``a + b*c`` into an FMA in different places).
@@ -49,11 +49,11 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxattn import algorithm
-from jaxattn.draws import choice_uniforms, chunk_draws
-from jaxattn.learners import Layers, LearnerParams
-from jaxattn.mesh import prefix_cells
-from jaxattn.options import DEFAULT, CompileOptions
+from jaxattn.core import algorithm
+from jaxattn.core.draws import choice_uniforms, chunk_draws
+from jaxattn.core.learners import Layers, LearnerParams
+from jaxattn.core.mesh import prefix_cells
+from jaxattn.trainer.options import DEFAULT, CompileOptions
 
 
 def rng_kernel_lowering(on: bool = True):
@@ -117,7 +117,7 @@ def _as_kernel_dtype(x):
 @dataclass(frozen=True)
 class PallasChunk:
     """A chunk of trials of every run as one Pallas kernel; the same interface and numbers as
-    :class:`jaxattn.chunk_xla.XlaChunk` (``chunk_fn``, ``reference_names``)."""
+    :class:`jaxattn.trainer.chunk_xla.XlaChunk` (``chunk_fn``, ``reference_names``)."""
 
     task: Any
     layers: Layers
@@ -151,8 +151,8 @@ class PallasChunk:
     def lowering(self, runs: int | None = None, trials: int | None = None):
         """The context to lower :meth:`chunk_fn` in (``jax.jit(...).lower``) for a run of
         ``runs`` (per device) x ``trials`` (None: unknown, taken as short): threefry's GPU kernel
-        lowering where :meth:`~jaxattn.options.CompileOptions.threefry_kernel_for` says so, XLA's
-        own ops elsewhere."""
+        lowering where :meth:`~jaxattn.trainer.options.CompileOptions.threefry_kernel_for` says so,
+        XLA's own ops elsewhere."""
         return rng_kernel_lowering(self.options.threefry_kernel_for(runs, trials))
 
     def chunk_fn(self, tables, set_keys, trial0, n_valid, lparams: LearnerParams, tparams):
@@ -162,14 +162,14 @@ class PallasChunk:
         return self.kernel_fn(tables, drawn, n_valid, lparams, tparams)
 
     def draws_fn(self, set_keys, trial0, lparams: LearnerParams, tparams):
-        """The chunk's random draws (:func:`jaxattn.draws.chunk_draws`) as the kernel reads them:
-        ``(reset_noise, step_noise, uniforms)``, every leaf 2-D with the lanes of its sets
+        """The chunk's random draws (:func:`jaxattn.core.draws.chunk_draws`) as the kernel reads
+        them: ``(reset_noise, step_noise, uniforms)``, every leaf 2-D with the lanes of its sets
         set-major on axis :attr:`draws_axis`. With ``draws_layout="steps"``: reset leaves
         [C, S*W], step leaves [C*T, S*W] and the learners' choice uniforms [C*T, S*L] (``lparams``
         gives L); with ``"lanes"`` the same transposed: [S*W, C], [S*W, C*T] and [S*L, C*T].
 
-        :func:`jaxattn.train.train` compiles this and :meth:`kernel_fn` as two programs on two
-        threads at once, and runs them one after the other per chunk.
+        :func:`jaxattn.trainer.train.train` compiles this and :meth:`kernel_fn` as two programs on
+        two threads at once, and runs them one after the other per chunk.
         """
         n_trials = self.chunk
         n_sets, n_sweep, n_learners = lparams.epsilon.shape
@@ -207,7 +207,7 @@ class PallasChunk:
     def draws_shapes(self, lparams: LearnerParams, tparams):
         """The shapes and dtypes of :meth:`draws_fn`'s output (``jax.ShapeDtypeStruct``s), from
         one trial's draw of the task, laid out by the same code as the chunk's draws, without a
-        trace of the whole chunk's draws: :func:`jaxattn.train.train` traces the kernel with
+        trace of the whole chunk's draws: :func:`jaxattn.trainer.train.train` traces the kernel with
         them first, and the draws program beside the kernel's compile.
         ``lparams`` and ``tparams`` may be arrays or shapes ([S, W, L] and [W] leaves)."""
         n_sets, n_sweep, n_learners = lparams.epsilon.shape
@@ -520,7 +520,7 @@ def _lanes_of(spec: _Spec) -> _Lanes:
 
 
 def _lane_access(spec: _Spec, refs: _Refs, lanes: _Lanes, tp, all_ones) -> algorithm.Access:
-    """The :class:`jaxattn.algorithm.Access` of the kernel: every lane one run, its table
+    """The :class:`jaxattn.core.algorithm.Access` of the kernel: every lane one run, its table
     row read by pointer loads and its update stored in place."""
     task, layers, block = spec.task, spec.layers, spec.block
     n_actions = layers.n_actions

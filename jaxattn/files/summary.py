@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from jaxattn.outputs import write_json
+from jaxattn.files.outputs import write_json
 
 SUMMARY = "summary.json"
 

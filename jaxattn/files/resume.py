@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxattn.background_writes import BackgroundWrites
-from jaxattn.outputs import OutputError, versions, write_json
-from jaxattn.summary import SUMMARY
+from jaxattn.files.background_writes import BackgroundWrites
+from jaxattn.files.outputs import OutputError, versions, write_json
+from jaxattn.files.summary import SUMMARY
 
 
 class RunComplete(Exception):
@@ -73,8 +73,8 @@ def saved_identity(out: Path) -> dict:
     """The identity (config, sweep) of the run in ``out``: its train state's, or the
     ``config.json`` it wrote before compiling (read by process 0 of a multi-process run, which
     alone has the folder, and handed to all)."""
-    from jaxattn import checkpoint as ckpt
-    from jaxattn import distributed
+    from jaxattn.files import checkpoint as ckpt
+    from jaxattn.trainer import distributed
 
     def read():
         path = _resumable(out)
@@ -100,7 +100,7 @@ def prepare_output(
     A resume of a run whose train state is at its last trial (``total``) and which wrote its
     :data:`SUMMARY` raises :class:`RunComplete` and changes nothing.
     """
-    from jaxattn import distributed
+    from jaxattn.trainer import distributed
 
     return distributed.on_primary(_prepare_output, out, ident, force, resume, total)
 
@@ -108,8 +108,8 @@ def prepare_output(
 def _prepare_output(
     out: Path, ident: dict, force: bool, resume: bool, total: int | None
 ) -> SavedState | None:
-    from jaxattn import checkpoint as ckpt
-    from jaxattn import distributed
+    from jaxattn.files import checkpoint as ckpt
+    from jaxattn.trainer import distributed
 
     out = Path(out)
     if resume:
@@ -163,8 +163,8 @@ class StateSaver:
         """Save if due. In a multi-process run every process calls this after each chunk:
         process 0 decides (its clock), all gather the tables, process 0 alone writes, on the
         thread of ``writes`` if given (else before returning). Returns whether it saved."""
-        from jaxattn import checkpoint as ckpt
-        from jaxattn import distributed
+        from jaxattn.files import checkpoint as ckpt
+        from jaxattn.trainer import distributed
 
         due = (
             progress.trial - self.last_trial >= self.every

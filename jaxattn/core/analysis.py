@@ -23,20 +23,51 @@ def moving_average(x: np.ndarray, window: int, axis: int = -1) -> np.ndarray:
     return np.moveaxis(out, -1, axis)
 
 
+def final_window(trials: int) -> int:
+    """The trials a set's final success averages: the last ceil(T / 10), at least one."""
+    return max(1, math.ceil(trials / 10))
+
+
+def per_set_final(success: np.ndarray) -> np.ndarray:
+    """Each set's final success, float64 ``[..., sets, runs]``, from per-trial success
+    ``[..., sets, runs, T]`` (bool or 0/1): its mean over the last :func:`final_window` trials
+    (exact sums of the 0/1 values)."""
+    success = np.asarray(success)
+    last = final_window(success.shape[-1])
+    return success[..., -last:].sum(axis=-1, dtype=np.float64) / last
+
+
+def mean_se(x, axis: int = 0) -> tuple:
+    """The mean over sets (``axis``) and its standard error, ``std(ddof=1) / sqrt(sets)``; the
+    SE is NaN with one set. Floats for a 1-D ``x``, arrays otherwise."""
+    x = np.asarray(x, np.float64)
+    n = x.shape[axis]
+    mean = x.mean(axis=axis)
+    se = x.std(axis=axis, ddof=1) / math.sqrt(n) if n > 1 else np.full_like(mean, np.nan)
+    if np.ndim(mean) == 0:
+        return float(mean), float(se)
+    return mean, se
+
+
+def paired_difference(a, b) -> dict:
+    """A - B over the same sets (common random numbers): ``{"value": mean over sets of the
+    per-set difference, "se": those differences' standard error}`` (:func:`mean_se`)."""
+    value, se = mean_se(np.asarray(a, np.float64) - np.asarray(b, np.float64))
+    return {"value": value, "se": se}
+
+
 def success_metrics(success: np.ndarray, names, window: int = 2000) -> dict:
     """Per-name curves from per-trial success ``[sets, runs, trials]`` (bool).
 
     success_rate: mean over sets of each trial's success (T floats);
     success_std: standard deviation across sets of the ``window``-trial moving average (T floats);
-    final_success: mean over sets and over the last ceil(T/10) trials;
-    final_success_se: its standard error across sets, std(ddof=1) / sqrt(sets) of each set's
-      mean over those trials (None with one set).
+    final_success: mean over sets and over the last :func:`final_window` trials;
+    final_success_se: its standard error across sets (:func:`mean_se`; None with one set).
     """
     success = np.asarray(success)
     if success.dtype != np.bool_:
         success = success.astype(np.float64)
-    n_trials = success.shape[-1]
-    last = max(1, math.ceil(n_trials / 10))
+    last = final_window(success.shape[-1])
     out = {"success_rate": {}, "success_std": {}, "final_success": {}, "final_success_se": {}}
     sets = success.shape[0]
     # One run at a time, on the 0/1 values (exact sums): the same floats as float64 arrays of
@@ -45,10 +76,9 @@ def success_metrics(success: np.ndarray, names, window: int = 2000) -> dict:
         s_i = success[:, i]
         out["success_rate"][name] = (s_i.sum(axis=0, dtype=np.float64) / sets).tolist()
         out["success_std"][name] = moving_average(s_i, window).std(axis=0).tolist()
-        per_set = s_i[:, -last:].sum(axis=1, dtype=np.float64) / last
-        out["final_success"][name] = float(per_set.mean())
-        se = float(per_set.std(ddof=1) / math.sqrt(sets)) if sets > 1 else None
-        out["final_success_se"][name] = se
+        mean, se = mean_se(s_i[:, -last:].sum(axis=1, dtype=np.float64) / last)
+        out["final_success"][name] = mean
+        out["final_success_se"][name] = se if sets > 1 else None
     return out
 
 
@@ -90,8 +120,9 @@ class SetMean(NamedTuple):
 def learner_weights(config) -> tuple[np.ndarray, np.float32]:
     """``(lam float32 [K], bias float32)`` of a learner.
 
-    ``config`` is a :class:`jaxattn.config.CaptureExperiment` (its ``learner``), a
-    :class:`jaxattn.config.LearnerConfig` or a :class:`jaxattn.learners.LearnerParams` (e.g. one
+    ``config`` is a :class:`jaxattn.app.config.CaptureExperiment` (its ``learner``), a
+    :class:`jaxattn.app.config.LearnerConfig` or a :class:`jaxattn.core.learners.LearnerParams`
+    (e.g. one
     of ``learners.presets``): anything with ``lam`` and ``bias``, directly or under ``learner``.
     """
     src = getattr(config, "learner", config)
@@ -326,46 +357,6 @@ def learner_tables(tables: tuple, names, name: str) -> tuple:
         raise ValueError(f"learner {name!r} is not among {names}")
     i = names.index(name)
     return tuple(np.asarray(t)[:, i] for t in tables)
-
-
-class Snapshots(NamedTuple):
-    """Snapshots of one config read back from checkpoints.
-
-    snapshots: trial -> tuple over layers of float32 [S, L, cells_k, A] (L in ``names`` order).
-    names: the learners' names.
-    config: the resolved config they were written with (``config.to_dict`` form).
-    """
-
-    snapshots: dict[int, tuple]
-    names: tuple[str, ...]
-    config: dict
-
-
-def snapshots_from_checkpoints(checkpoints) -> Snapshots:
-    """Loaded snapshot checkpoints (``jaxattn.checkpoint.load``) of one config, in any order,
-    to the ``snapshots`` form the experiments and plots take.
-
-    Raises ValueError if they were written by different configs or learners, or twice for the
-    same trial.
-    """
-    from jaxattn.checkpoint import tables_by_learner
-
-    checkpoints = list(checkpoints)
-    if not checkpoints:
-        raise ValueError("snapshots_from_checkpoints: no checkpoint given")
-    first = checkpoints[0]
-    names = tuple(first.meta["names"])
-    out: dict[int, tuple] = {}
-    for c in checkpoints:
-        if c.config != first.config or tuple(c.meta["names"]) != names:
-            raise ValueError(
-                f"snapshots_from_checkpoints: trial {c.trial} has another config or learners "
-                f"than trial {first.trial}"
-            )
-        if c.trial in out:
-            raise ValueError(f"snapshots_from_checkpoints: trial {c.trial} given twice")
-        out[c.trial] = tables_by_learner(c, names)
-    return Snapshots(snapshots=dict(sorted(out.items())), names=names, config=first.config)
 
 
 def region_means(image, x_centres, y_centres, regions: dict) -> dict[str, float | None]:

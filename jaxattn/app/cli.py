@@ -63,7 +63,7 @@ SET_HELP = (
     "set one config field; repeat for more. A list field takes its values comma-separated with "
     "no spaces; a per-layer field (learner.alpha, learner.lam) takes one value per layer, or "
     "one value for every layer. E.g. --set task.sigma2=0.0225 --set learner.alpha=0.08,0. "
-    "Every field and its default: jaxattn/config.py (default: none, the paper's values)"
+    "Every field and its default: jaxattn/app/config.py (default: none, the paper's values)"
 )
 SWEEP_HELP = (
     "train every value of one traced field in the same compiled call, one subfolder "
@@ -118,7 +118,7 @@ def _start_backend() -> None:
     while the command goes on importing the trainer and building its config; the command's
     first use of a device waits for it (JAX starts its backends under a lock). On a GPU the
     thread then imports what the fused kernel's first trace would
-    (:func:`jaxattn.chunk_pallas.preload`). One process only: ``jax.distributed`` must be
+    (:func:`jaxattn.trainer.chunk_pallas.preload`). One process only: ``jax.distributed`` must be
     initialised before any backend starts."""
     import threading
 
@@ -128,7 +128,7 @@ def _start_backend() -> None:
 
             jax.devices()
             if jax.default_backend() == "gpu":
-                from jaxattn import chunk_pallas
+                from jaxattn.trainer import chunk_pallas
 
                 chunk_pallas.preload()
         except Exception:  # the command's own first use of a device raises it in its own words
@@ -194,13 +194,13 @@ def _output_args(p, out: str, *, set_help: str | None = None, sweep_help: str | 
 
 
 def _parser() -> argparse.ArgumentParser:
-    from jaxattn import defaults as D  # plain values: no jax import
-    from jaxattn.config import (  # plain dataclasses: no jax import
+    from jaxattn.app.config import (  # plain dataclasses: no jax import
         SWEEPABLE,
         GeneralizeRunConfig,
         GuidingRunConfig,
         RunConfig,
     )
+    from jaxattn.core import defaults as D  # plain values: no jax import
 
     cap_run, gd_run, gen_run = RunConfig(), GuidingRunConfig(), GeneralizeRunConfig()
     depth_sets, depth_trials = D.DEPTH_SETS, D.DEPTH_TRIALS
@@ -355,7 +355,7 @@ def _parse(argv: list[str]) -> argparse.Namespace:
 
 def _capture_config(args, base=None, base_sweep=None):
     """The config of the command line: ``base`` (default: the defaults) with the flags applied."""
-    from jaxattn import config as C
+    from jaxattn.app import config as C
 
     cfg = base or C.CaptureExperiment()
     cfg = C.apply_sets(cfg, args.assignments)
@@ -375,8 +375,8 @@ def _capture_config(args, base=None, base_sweep=None):
 def _finish(out: Path) -> None:
     """What every reproduce command prints at its end: the summary table (process 0, which
     wrote it) and the folder."""
-    from jaxattn import distributed
-    from jaxattn.summary import print_summary, read_summary
+    from jaxattn.files.summary import print_summary, read_summary
+    from jaxattn.trainer import distributed
 
     summary = read_summary(out) if distributed.is_primary() else None
     if summary is not None:
@@ -385,7 +385,7 @@ def _finish(out: Path) -> None:
 
 
 def _complete(err) -> None:
-    from jaxattn.summary import print_summary, read_summary
+    from jaxattn.files.summary import print_summary, read_summary
 
     print(err)
     summary = read_summary(err.out)
@@ -395,7 +395,7 @@ def _complete(err) -> None:
 
 def _reproduce_capture(args) -> int:
     from jaxattn.experiments import capture
-    from jaxattn.resume import RunComplete, saved_identity
+    from jaxattn.files.resume import RunComplete, saved_identity
 
     out = args.resume or args.out
     if args.resume and args.force:
@@ -417,7 +417,7 @@ def _reproduce_capture(args) -> int:
 
 
 def _print_wrote(out, detail: str = "") -> None:
-    from jaxattn import distributed
+    from jaxattn.trainer import distributed
 
     if distributed.is_primary():
         print(f"wrote {out}{detail}")
@@ -427,9 +427,9 @@ def _print_wrote(out, detail: str = "") -> None:
 
 
 def _reproduce_guiding(args) -> int:
-    from jaxattn import config as C
+    from jaxattn.app import config as C
     from jaxattn.experiments import guiding
-    from jaxattn.resume import RunComplete, saved_identity
+    from jaxattn.files.resume import RunComplete, saved_identity
 
     out = args.resume or args.out
     if args.resume and args.force:
@@ -455,7 +455,7 @@ def _reproduce_guiding(args) -> int:
 
 
 def _depth_config(args):
-    from jaxattn import config as C
+    from jaxattn.app import config as C
     from jaxattn.experiments import depth
 
     for a in args.assignments:
@@ -484,7 +484,7 @@ def _reproduce_depth(args) -> int:
 
 
 def _reproduce_tuning(args) -> int:
-    from jaxattn import config as C
+    from jaxattn.app import config as C
     from jaxattn.experiments import tuning
 
     cfg = tuning.default_config()
@@ -508,7 +508,7 @@ def _needs_gymnax() -> None:
 
 
 def _reproduce_generalize(args) -> int:
-    from jaxattn import config as C
+    from jaxattn.app import config as C
 
     _needs_gymnax()
     cfg = C.GeneralizeExperiment()
@@ -530,9 +530,9 @@ def _reproduce_all(args) -> int:
     (or restarts one stopped before its first save) and leaves a finished one as it is; a folder
     holding another config's run is refused unless --force."""
     _needs_gymnax()  # before hours of work, not after
-    from jaxattn import config as C
+    from jaxattn.app import config as C
     from jaxattn.experiments import capture, depth, generalize, guiding, tuning
-    from jaxattn.resume import RunComplete, can_resume
+    from jaxattn.files.resume import RunComplete, can_resume
 
     def resuming(out):  # something to continue, else start afresh (nothing finished is lost)
         return not args.force and can_resume(out)
@@ -573,7 +573,7 @@ def main(argv: list[str] | None = None) -> int:
         from jaxattn.benchmarks import run as bench_run
 
         return bench_run.main(argv[1:])
-    from jaxattn import distributed
+    from jaxattn.trainer import distributed
 
     worker = distributed.worker_cluster()  # a process of a multi-process run (supervised)
     if worker is None:
@@ -601,7 +601,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _cluster(args):
     """The processes of a ``reproduce`` run, sets ``--cpu-devices``; None for one process."""
-    from jaxattn import distributed
+    from jaxattn.trainer import distributed
 
     if "coordinator" not in vars(args):  # a command without _add_cluster_args
         return None
@@ -614,11 +614,11 @@ def _cluster(args):
 def _run(argv: list[str], worker=None) -> int:
     """Parse and run a command; ``worker``: the cluster this process joins first."""
     _use_all_cores()
-    from jaxattn import distributed
-    from jaxattn.checkpoint import CheckpointError
-    from jaxattn.config import ConfigError
-    from jaxattn.outputs import OutputError
-    from jaxattn.train import NonFiniteError
+    from jaxattn.app.config import ConfigError
+    from jaxattn.files.checkpoint import CheckpointError
+    from jaxattn.files.outputs import OutputError
+    from jaxattn.trainer import distributed
+    from jaxattn.trainer.train import NonFiniteError
 
     usage = (UsageError, ConfigError, OutputError, distributed.DistributedError)
     args = None
@@ -711,7 +711,7 @@ def end_process(code: int) -> None:
     streams and logs are flushed and the process ends with ``os._exit``. A process of a
     multi-process run ends normally instead: ``jax.distributed``'s shutdown talks to its peers.
     """
-    from jaxattn import distributed
+    from jaxattn.trainer import distributed
 
     if distributed.worker_cluster() is not None:
         sys.exit(code)
@@ -722,7 +722,7 @@ def end_process(code: int) -> None:
 
 
 def console() -> None:
-    """The ``jaxattn`` command and ``python -m jaxattn.cli``: :func:`main`, then
+    """The ``jaxattn`` command and ``python -m jaxattn.app.cli``: :func:`main`, then
     :func:`end_process`. (An exception from main, a bug, ends the normal way, traceback first.)"""
     end_process(main())
 

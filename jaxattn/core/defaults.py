@@ -1,7 +1,7 @@
 """The defaults of docs/spec.md, each defined once and without JAX: the task and learner code
 (:class:`jaxattn.tasks.capture.CaptureParams`, :class:`~jaxattn.tasks.capture.CaptureTask`,
-:func:`jaxattn.learners.presets`) and the experiment configs (:mod:`jaxattn.config`, which the
-command line parses before JAX is imported) take their values from here."""
+:func:`jaxattn.core.learners.presets`) and the experiment configs (:mod:`jaxattn.app.config`, which
+the command line parses before JAX is imported) take their values from here."""
 
 # -- the learners (docs/spec.md §1) -------------------------------------------------------------
 ALPHA = 0.08  # alpha_k, every layer's learning rate (paper)

@@ -14,7 +14,8 @@ The paper's three systems are presets of that one learner (:func:`presets`): ``s
 ``proposed2`` uses layers 1 and 2, docs/spec.md §2.1). Because an inactive table stays exactly zero,
 ``proposed`` with ``alpha_2 = 0`` computes bit for bit what ``sarsa1`` computes.
 
-Everything here is a single-run pure function; the trainer (:mod:`jaxattn.train`) vmaps them.
+Everything here is a single-run pure function; the trainer (:mod:`jaxattn.trainer.train`) vmaps
+them.
 :func:`first_action` and :func:`transition` are the trainer's per-run step as two calls, for a
 task of one's own stepped in one's own loop (README, "The library").
 """
@@ -28,8 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxattn.defaults import ALPHA, BIAS, EPSILON, GAMMA, LAM
-from jaxattn.mesh import StateMesh, cell_index
+from jaxattn.core.defaults import ALPHA, BIAS, EPSILON, GAMMA, LAM
+from jaxattn.core.mesh import StateMesh, cell_index
 
 Tables = tuple  # tuple of K float32 arrays, layer k shaped [layers.sizes[k], n_actions]
 
@@ -145,8 +146,8 @@ def presets(
     ``alpha`` and ``lam`` are one value for every layer, or a sequence of K values.
     ``sarsaK`` keeps only layer K's ``alpha`` and ``lam`` (the others are 0, so their tables
     stay zero and contribute nothing); ``proposed`` keeps all; ``proposed2`` (K = 3) keeps
-    layers 1 and 2. :func:`jaxattn.train.train` takes the mapping as it is. Jitted code takes
-    either kind of array; the trainer builds from the NumPy ones, since even ``jnp.asarray``
+    layers 1 and 2. :func:`jaxattn.trainer.train.train` takes the mapping as it is. Jitted code
+    takes either kind of array; the trainer builds from the NumPy ones, since even ``jnp.asarray``
     compiles a small program for each dtype and shape before the trainer compiles anything.
     """
     if isinstance(n_layers, bool) or not isinstance(n_layers, int | np.integer) or n_layers < 1:
@@ -172,7 +173,8 @@ def presets(
 
 def stack_learners(learners: dict[str, LearnerParams]) -> LearnerParams:
     """Stack named learner params along a leading L axis (in dict order): the ``lparams`` of
-    one sweep value for :func:`jaxattn.train.train` (``jax.tree.map(lambda x: x[None], ...)``
+    one sweep value for :func:`jaxattn.trainer.train.train` (``jax.tree.map(lambda x: x[None],
+    ...)``
     adds the sweep axis). NumPy leaves (``presets(..., numpy=True)``) stack with NumPy, on the host;
     any other with ``jnp.stack``."""
 

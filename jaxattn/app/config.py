@@ -15,19 +15,10 @@ import difflib
 import math
 import re
 from dataclasses import MISSING, dataclass, field, fields, replace
-from typing import Any
 
-from jaxattn import defaults as D
-
-BACKENDS = ("auto", "xla", "pallas")  # run.backend (jaxattn.train.chunk_runner)
-
-
-class ConfigError(ValueError):
-    """A bad config value; ``str(err)`` is one line: the field, the value and what is allowed."""
-
-    def __init__(self, name: str, value: Any, allowed: str):
-        self.field, self.value, self.allowed = name, value, allowed
-        super().__init__(f"{name} = {value!r}: {allowed}")
+from jaxattn.core import defaults as D
+from jaxattn.core.errors import ConfigError
+from jaxattn.trainer.options import BACKENDS
 
 
 def _finite(x) -> bool:
@@ -125,7 +116,7 @@ _INTERVAL = "must be two finite numbers, low < high"
 
 @dataclass(frozen=True)
 class CaptureConfig:
-    """The capture task (docs/spec.md §2); defaults from :mod:`jaxattn.defaults`."""
+    """The capture task (docs/spec.md §2); defaults from :mod:`jaxattn.core.defaults`."""
 
     robot_radius: float = bounded(_P["robot_radius"], **_POSITIVE)  # R [m] (paper)
     move: float = bounded(_P["move"], **_POSITIVE)  # Delta [m] (paper)

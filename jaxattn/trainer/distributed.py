@@ -164,7 +164,7 @@ def supervise(argv: list[str], cluster: Cluster) -> int:
     env = dict(os.environ, **{WORKER_ENV: cluster.encode(), STDIO_FDS_ENV: f"{fds[0]},{fds[1]}"})
     try:
         child = subprocess.Popen(
-            [sys.executable, "-m", "jaxattn.cli", *argv],
+            [sys.executable, "-m", "jaxattn.app.cli", *argv],
             env=env,
             stdout=log,
             stderr=log,

@@ -4,8 +4,8 @@ Layout of a training batch: ``W`` sweep values x ``S`` sets x ``L`` learners, pl
 policies per set that act without learning. One compiled *chunk* function advances all of them by
 ``C`` trials; :func:`train` calls it ``ceil(trials / C)`` times (so a progress bar can move and
 snapshots can be taken between chunks). Chunking never changes a number: every random draw is
-keyed by ``(set id, stream, trial index)`` (:mod:`jaxattn.draws`), and trials past the end of the
-run inside the last chunk update nothing (their learning rates are masked to zero).
+keyed by ``(set id, stream, trial index)`` (:mod:`jaxattn.core.draws`), and trials past the end of
+the run inside the last chunk update nothing (their learning rates are masked to zero).
 
 A run's result depends only on its set id, learner, config and seed, never on how many runs
 share the batch.
@@ -14,13 +14,14 @@ share the batch.
 (:func:`schedule`), place the sets on the devices (:class:`Placement`), compile the chunk
 (:func:`compile_chunk`), run the chunks, checking every increment was finite
 (:func:`check_finite`). A chunk runs one of two ways, chosen by ``backend``:
-  * ``xla`` (:mod:`jaxattn.chunk_xla`): the single-run task and learner, vmapped; any task;
-  * ``pallas`` (:mod:`jaxattn.chunk_pallas`): the whole chunk in one fused GPU kernel (on a CPU,
+  * ``xla`` (:mod:`jaxattn.trainer.chunk_xla`): the single-run task and learner, vmapped; any task;
+  * ``pallas`` (:mod:`jaxattn.trainer.chunk_pallas`): the whole chunk in one fused GPU kernel (on a
+  CPU,
     interpreted: slow, for tests); tasks whose protocol is elementwise (the capture task);
   * ``auto``: ``pallas`` on a GPU when the task supports it, else ``xla``.
-Both run the one algorithm of :mod:`jaxattn.algorithm` and compute the same numbers.
+Both run the one algorithm of :mod:`jaxattn.core.algorithm` and compute the same numbers.
 
-The task protocol is :class:`jaxattn.protocol.Task`.
+The task protocol is :class:`jaxattn.trainer.protocol.Task`.
 """
 
 from __future__ import annotations
@@ -39,12 +40,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec, SingleDeviceSharding
 
-from jaxattn import chunk_pallas, distributed, protocol
-from jaxattn.chunk_xla import XlaChunk
-from jaxattn.config import BACKENDS
-from jaxattn.draws import set_keys
-from jaxattn.learners import Layers, LearnerParams, stack_learners
-from jaxattn.options import DEFAULT, FAST_CPU_COMPILE, CompileOptions  # noqa: F401 (re-export)
+from jaxattn.core.analysis import per_set_final
+from jaxattn.core.draws import set_keys
+from jaxattn.core.learners import Layers, LearnerParams, stack_learners
+from jaxattn.trainer import chunk_pallas, distributed, protocol
+from jaxattn.trainer.chunk_xla import XlaChunk
+from jaxattn.trainer.options import BACKENDS, DEFAULT, FAST_CPU_COMPILE, CompileOptions  # noqa: F401 (re-export)
 
 SETS = PartitionSpec("sets")  # an array whose leading axis is the sets, spread over devices
 WHOLE = PartitionSpec()  # an array every device holds whole
@@ -60,8 +61,8 @@ class Progress:
 
     trial: trials completed; tables(): learner tables [W, S, L, cells, A] on the host;
     success(): bool [W, S, L + P, trial - start_trial] so far. In a multi-process run
-    (:mod:`jaxattn.distributed`) ``tables()`` gathers every process's sets: a collective, which
-    every process must call after the same chunks.
+    (:mod:`jaxattn.trainer.distributed`) ``tables()`` gathers every process's sets: a collective,
+    which every process must call after the same chunks.
     """
 
     trial: int
@@ -111,10 +112,9 @@ class TrainResult:
 
     def final_success(self, name: str) -> np.ndarray:
         """``name``'s final success rate per sweep value, float64 [W]: the mean over sets and
-        over the last ceil(trials / 10) trials (the figures' ``final_success``)."""
-        s = self.success_of(name)
-        last = max(1, math.ceil(s.shape[-1] / 10))
-        return s[..., -last:].mean(axis=(1, 2), dtype=np.float64)
+        over the last :func:`~jaxattn.core.analysis.final_window` trials (the figures'
+        ``final_success``)."""
+        return per_set_final(self.success_of(name)).mean(axis=1)
 
 
 def _device_mesh(devices: Sequence[Any]):
@@ -199,8 +199,8 @@ def chunk_runner(task, layers: Layers, chunk: int, backend: str = "auto", *,
     """The object that runs a chunk (``XlaChunk`` or ``PallasChunk``) for ``backend``.
 
     ``auto`` takes the fused kernel on a GPU when the task supports it
-    (:func:`jaxattn.chunk_pallas.unsupported`), else XLA; ``pallas`` off a GPU runs the kernel
-    in interpret mode (slow: for tests).
+    (:func:`jaxattn.trainer.chunk_pallas.unsupported`), else XLA; ``pallas`` off a GPU runs the
+    kernel in interpret mode (slow: for tests).
     """
     if backend not in BACKENDS:
         raise ValueError(f"run.backend = {backend!r}: must be one of {', '.join(BACKENDS)}")
@@ -223,7 +223,7 @@ def chunk_runner(task, layers: Layers, chunk: int, backend: str = "auto", *,
 def lowering(trainer, runs: int | None = None, trials: int | None = None):
     """The context its chunk function is lowered in, for a run of ``runs`` (per device) x
     ``trials``: the chunk object's ``lowering`` if it has one (the fused kernel's:
-    :meth:`jaxattn.chunk_pallas.PallasChunk.lowering`)."""
+    :meth:`jaxattn.trainer.chunk_pallas.PallasChunk.lowering`)."""
     if not hasattr(trainer, "lowering"):
         return contextlib.nullcontext()
     return trainer.lowering(runs, trials)
@@ -248,7 +248,7 @@ def check_inputs(task, layers: Layers, tparams, lparams, learner_names):
     the argument, what it expects and what came.
 
     Accepted as well as the batched forms: ``lparams`` as a mapping name -> ``LearnerParams``
-    (:func:`jaxattn.learners.presets`; ``learner_names`` then defaults to its keys), or stacked
+    (:func:`jaxattn.core.learners.presets`; ``learner_names`` then defaults to its keys), or stacked
     without the sweep axis (leaves ``[L, ...]``), and ``tparams`` without it (scalar leaves):
     the axis of one sweep value is added.
     """
@@ -518,13 +518,13 @@ def train(
     """Train every set x learner x sweep value for ``trials`` trials with one compiled function.
 
     Args:
-      task: a task (:class:`jaxattn.protocol.Task`), e.g. ``CaptureTask()``.
+      task: a task (:class:`jaxattn.trainer.protocol.Task`), e.g. ``CaptureTask()``.
       layers: the learner's nested meshes; the task's observation has ``layers.mesh.ndim``
         values.
       tparams: task params; every leaf has a leading sweep axis W (or none: one sweep value).
       lparams: learner params, leaves [W, L, ...] (one row per learner, named
         ``learner_names``); or [L, ...] (one sweep value); or the mapping name ->
-        ``LearnerParams`` of :func:`jaxattn.learners.presets` (names default to its keys).
+        ``LearnerParams`` of :func:`jaxattn.core.learners.presets` (names default to its keys).
       sets: number of independent sets (seeds); ``set_ids`` (default ``range(sets)``) names them:
         set i gives bit-identical numbers alone or in any batch.
       trials: trials (episodes) per run.
@@ -539,7 +539,7 @@ def train(
       backend: how a chunk runs: ``auto`` (the fused kernel on a GPU when the task supports
         it, else XLA), ``xla`` or ``pallas`` (see :func:`chunk_runner`).
       record_returns: also return each trial's return (``TrainResult.returns``).
-      options: kernel and compile choices (:class:`jaxattn.options.CompileOptions`); none of
+      options: kernel and compile choices (:class:`jaxattn.trainer.options.CompileOptions`); none of
         them changes a number.
       on_compile: called once the chunk is traced and lowered, just before XLA compiles it
         (the fused chunk's second program: its first compiles on a thread meanwhile). XLA's

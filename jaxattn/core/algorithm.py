@@ -17,8 +17,8 @@ its update with target ``r`` (:func:`finish`). Each of these rules exists only h
 What the two chunk paths do differently is an :class:`Access`, handed in by the path:
 
   * how a table row is read and an increment written (``read``, ``write``): a gather and a
-    scatter-add on arrays in XLA (:mod:`jaxattn.chunk_xla`); pointer loads and masked stores
-    in the kernel (:mod:`jaxattn.chunk_pallas`), which stores ``value + increment`` from the
+    scatter-add on arrays in XLA (:mod:`jaxattn.trainer.chunk_xla`); pointer loads and masked stores
+    in the kernel (:mod:`jaxattn.trainer.chunk_pallas`), which stores ``value + increment`` from the
     value it carries, since its tables are not arrays it can add to;
   * ``rounded``: the kernel keeps each increment out of FMA contraction (Triton contracts
     ``v + alpha * delta`` into one FMA, XLA's scatter-add rounds the product on its own), so
@@ -48,7 +48,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxattn import learners as L
+from jaxattn.core import learners as L
 
 
 class Pending(NamedTuple):

@@ -18,12 +18,14 @@ DRAWS_LAYOUTS = ("steps", "lanes")
 # compiles in about two thirds of the time and runs as fast (BENCHMARKS.md); the guiding task's
 # heavier step runs slower, so it keeps the default. Without fast-math, LLVM's optimisation
 # level changes no floating-point result: the golden checksum test pins that.
+BACKENDS = ("auto", "xla", "pallas")  # how a chunk runs: train(backend=...), run.backend
+
 FAST_CPU_COMPILE = {"xla_backend_optimization_level": 1}
 
 
 @dataclass(frozen=True)
 class CompileOptions:
-    """Kernel and compile choices of :func:`jaxattn.train.train`.
+    """Kernel and compile choices of :func:`jaxattn.trainer.train.train`.
 
     Attributes:
       block: runs per GPU program of the fused kernel, one lane each (128 runs: 4 warps).

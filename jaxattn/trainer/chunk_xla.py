@@ -4,7 +4,8 @@ Layout of a training batch: ``W`` sweep values x ``S`` sets x ``L`` learners, pl
 policies per set that act without learning, flattened set-major into ``N = S*W*(L+P)`` runs. Only
 the ``S*W*L`` learner runs have tables (``[S*W*L, cells_k * A]`` per layer, set-major).
 :class:`XlaChunk` builds the function that advances all of them by ``chunk`` trials; the
-driver (:mod:`jaxattn.train`) calls it between snapshots. Random numbers: :mod:`jaxattn.draws`.
+driver (:mod:`jaxattn.trainer.train`) calls it between snapshots. Random numbers:
+:mod:`jaxattn.core.draws`.
 
 The task protocol (see :mod:`jaxattn.tasks.capture`): ``n_actions``, ``max_steps``,
 ``draw_trial(key, params) -> (reset_noise, step_noise[max_steps])``, ``reset_from_noise``,
@@ -29,16 +30,16 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from jaxattn import algorithm
-from jaxattn import learners as L
-from jaxattn.draws import trial_draws
-from jaxattn.learners import Layers, LearnerParams
+from jaxattn.core import algorithm
+from jaxattn.core import learners as L
+from jaxattn.core.draws import trial_draws
+from jaxattn.core.learners import Layers, LearnerParams
 
 
 class _Runs:
     """How the XLA path lays out a batch: ``S`` sets x ``W`` sweep values x (``L`` learners then
     ``P`` references), flattened set-major into ``N`` runs, of which the ``NL = S*W*L``
-    learners have table rows; and the :class:`jaxattn.algorithm.Access` over that layout."""
+    learners have table rows; and the :class:`jaxattn.core.algorithm.Access` over that layout."""
 
     def __init__(self, task, layers: Layers, n_sets: int, n_sweep: int, n_learners: int):
         self.task, self.layers = task, layers
@@ -113,7 +114,7 @@ class _Runs:
         return tuple(out)
 
     def access(self, tp_runs) -> algorithm.Access:
-        """The :class:`jaxattn.algorithm.Access` of this layout, with the task params
+        """The :class:`jaxattn.core.algorithm.Access` of this layout, with the task params
         ``tp_runs`` (leaves [N, ...]) of every run."""
         task, layers, refs = self.task, self.layers, self.refs
         tp_learners = jax.tree.map(self.learners, tp_runs)
@@ -164,7 +165,7 @@ class XlaChunk:
     Memory layout: the tables of all learner runs of a layer live in one 2-D array
     ``[runs, cells_k * n_actions]``, and each step does one gather of R rows and one scatter of
     R values per layer (a vmapped per-run ``.at[].add`` would compile to a slower 5-index
-    scatter). The step itself is :func:`jaxattn.algorithm.step` over the layout of
+    scatter). The step itself is :func:`jaxattn.core.algorithm.step` over the layout of
     :class:`_Runs`.
     """
 
@@ -178,8 +179,8 @@ class XlaChunk:
         return tuple(self.task.references)
 
     def _trial(self, tables, set_keys, trial, valid, lparams: LearnerParams, tparams):
-        """One trial of every run (:func:`jaxattn.algorithm.step` over its steps, then
-        :func:`jaxattn.algorithm.finish`). Shapes: set_keys [S]; lparams leaves [S, W, L, ...]
+        """One trial of every run (:func:`jaxattn.core.algorithm.step` over its steps, then
+        :func:`jaxattn.core.algorithm.finish`). Shapes: set_keys [S]; lparams leaves [S, W, L, ...]
         (the learners); tparams leaves [W]; tables layer k [S*W*L, cells_k*A].
 
         A reference is a run that never learns: its action comes from its fixed policy, it has

@@ -65,10 +65,11 @@ def metrics_record(
 ) -> dict:  # fmt: skip
     """``metrics.json`` of one config: the schema shared by every experiment.
 
-    ``success`` bool [sets, runs, trials]; ``result`` the :class:`jaxattn.train.TrainResult`;
+    ``success`` bool [sets, runs, trials]; ``result`` the
+    :class:`jaxattn.trainer.train.TrainResult`;
     ``timing`` extra timings (seconds) listed after ``run_s``.
     """
-    from jaxattn.analysis import success_metrics
+    from jaxattn.core.analysis import success_metrics
 
     return {
         "task": task,

@@ -1,4 +1,4 @@
-"""The task protocol: what :func:`jaxattn.train.train` needs of a task, as code.
+"""The task protocol: what :func:`jaxattn.trainer.train.train` needs of a task, as code.
 
 A task is a plain object whose methods are pure, jittable, single-run functions (the trainer
 vmaps them; a task never batches). ``State`` and ``Params`` may be any pytree (a
@@ -11,7 +11,7 @@ An episode ends where ``done`` is True or after ``max_steps`` steps (a time limi
 terminal). Every library task conforms: :class:`jaxattn.tasks.capture.CaptureTask`, the gymnax
 adapter :class:`jaxattn.tasks.gymnax_task.GymnaxTask` and the guiding arena's
 :class:`jaxattn.tasks.guiding.task.GuidingTask`. :class:`KernelTask` is the narrower protocol
-of a task the fused GPU kernel (:mod:`jaxattn.chunk_pallas`) can run: the capture task.
+of a task the fused GPU kernel (:mod:`jaxattn.trainer.chunk_pallas`) can run: the capture task.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ Noise = Any  # any pytree of arrays
 
 @runtime_checkable
 class Task(Protocol):
-    """A task the trainer can run (:func:`jaxattn.train.train`).
+    """A task the trainer can run (:func:`jaxattn.trainer.train.train`).
 
     Attributes:
       n_actions: the number of discrete actions, ``int``.
@@ -62,7 +62,7 @@ class Task(Protocol):
 
     def observe(self, state: State, params: Params) -> Array:
         """The observation the learner sees, float32 ``[mesh.ndim]``: one value for every
-        dimension of the mesh of the learner's layers (:class:`jaxattn.learners.Layers`)."""
+        dimension of the mesh of the learner's layers (:class:`jaxattn.core.learners.Layers`)."""
         ...
 
 
@@ -108,6 +108,6 @@ def check_task(task, where: str = "train") -> None:
         kind = "method" if name in CALLABLES else "attribute"
         raise TypeError(
             f"{where}: task {type(task).__name__} has no {kind} {name!r} of the task protocol "
-            "(jaxattn.protocol.Task: n_actions, max_steps, references, draw_trial, "
+            "(jaxattn.trainer.protocol.Task: n_actions, max_steps, references, draw_trial, "
             "reset_from_noise, step_from_noise, observe)"
         )

@@ -47,7 +47,7 @@ def figure_workers() -> int:
     except ValueError:
         n = -1
     if n < 0:
-        from jaxattn.config import ConfigError
+        from jaxattn.core.errors import ConfigError
 
         raise ConfigError(FIGURE_WORKERS_ENV, value, "must be a whole number >= 0")
     return n

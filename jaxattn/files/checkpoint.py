@@ -24,6 +24,7 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -50,7 +51,7 @@ def _flatten(tree, prefix=""):
 
 def _checkpointer():
     """An orbax checkpointer of this process alone: in a multi-process run only process 0
-    reads and writes files (:mod:`jaxattn.distributed`), without waiting for the others."""
+    reads and writes files (:mod:`jaxattn.trainer.distributed`), without waiting for the others."""
     import jax
     import orbax.checkpoint as ocp
 
@@ -271,3 +272,41 @@ def tables_by_learner(ckpt: Checkpoint, names) -> tuple:
     return tuple(
         np.stack([ckpt.tables[n][f"layer{k + 1}"] for n in names], axis=1) for k in range(n_layers)
     )
+
+
+class Snapshots(NamedTuple):
+    """Snapshots of one config read back from checkpoints.
+
+    snapshots: trial -> tuple over layers of float32 [S, L, cells_k, A] (L in ``names`` order).
+    names: the learners' names.
+    config: the resolved config they were written with (``config.to_dict`` form).
+    """
+
+    snapshots: dict[int, tuple]
+    names: tuple[str, ...]
+    config: dict
+
+
+def snapshots_from_checkpoints(checkpoints) -> Snapshots:
+    """Loaded snapshot checkpoints (:func:`load`) of one config, in any order,
+    to the ``snapshots`` form the experiments and plots take.
+
+    Raises ValueError if they were written by different configs or learners, or twice for the
+    same trial.
+    """
+    checkpoints = list(checkpoints)
+    if not checkpoints:
+        raise ValueError("snapshots_from_checkpoints: no checkpoint given")
+    first = checkpoints[0]
+    names = tuple(first.meta["names"])
+    out: dict[int, tuple] = {}
+    for c in checkpoints:
+        if c.config != first.config or tuple(c.meta["names"]) != names:
+            raise ValueError(
+                f"snapshots_from_checkpoints: trial {c.trial} has another config or learners "
+                f"than trial {first.trial}"
+            )
+        if c.trial in out:
+            raise ValueError(f"snapshots_from_checkpoints: trial {c.trial} given twice")
+        out[c.trial] = tables_by_learner(c, names)
+    return Snapshots(snapshots=dict(sorted(out.items())), names=names, config=first.config)
