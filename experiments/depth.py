@@ -37,15 +37,21 @@ pay?"):
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from jaxattn.app import config as C
+from jaxattn.app.experiment import Experiment
 from jaxattn.core import defaults as D
-from jaxattn.core.analysis import moving_average
+from jaxattn.core.analysis import (
+    final_window,
+    mean_se,
+    moving_average,
+    paired_difference,
+    per_set_final,
+)
 from jaxattn.files.outputs import read_json, timing_record, versions, write_json
 from jaxattn.files.resume import prepare_output
 from jaxattn.trainer import distributed
@@ -66,6 +72,18 @@ REFERENCE_GAP = "reference2 - reference1"
 # README "When does attentive depth pay?").
 SETS = D.DEPTH_SETS
 TRIALS = D.DEPTH_TRIALS
+
+
+def prepare(cfg: C.CaptureExperiment) -> C.CaptureExperiment:
+    """Resolve and check a config of the depth experiment (three layers; its snapshot at the
+    last trial follows ``run.trials``)."""
+    cfg = C.resolve(cfg)
+    if isinstance(cfg.run.trials, int):
+        cfg = C.set_field(cfg, "checkpoint.trials", (cfg.run.trials,))
+    cfg = C.validate(cfg)
+    if cfg.learner.layers != 3:
+        raise C.ConfigError("learner.layers", cfg.learner.layers, "the depth experiment needs 3")
+    return cfg
 
 
 def default_config(sets: int = SETS, trials: int = TRIALS) -> C.CaptureExperiment:
@@ -95,10 +113,6 @@ def identity(cfg: C.CaptureExperiment, sigma2=SIGMA2, flip_every=FLIP_EVERY) -> 
     }
 
 
-def _se(x: np.ndarray) -> float:
-    return float(x.std(ddof=1) / math.sqrt(x.size)) if x.size > 1 else float("nan")
-
-
 def trials_to_reach(success: np.ndarray, level: float, window: int) -> int | None:
     """First trial t (1-based, t >= ``window``: full windows only) whose trailing
     ``window``-trial moving average of the mean over sets of ``success`` [sets, trials] is
@@ -111,18 +125,16 @@ def trials_to_reach(success: np.ndarray, level: float, window: int) -> int | Non
 def cell_record(sigma2: float, n: int, success: np.ndarray, names) -> dict:
     """One grid cell of ``depth.json`` from its success bool [sets, runs, trials]."""
     names = list(names)
-    trials = success.shape[-1]
-    window = max(1, math.ceil(trials / 10))
-    per_set = np.asarray(success[..., -window:], np.float64).mean(axis=-1)  # [sets, runs]
-    final = {name: float(per_set[:, i].mean()) for i, name in enumerate(names)}
-    final_se = {name: _se(per_set[:, i]) for i, name in enumerate(names)}
-    best = max(SINGLES, key=lambda s: final[s])
+    window = final_window(success.shape[-1])
+    per_set = per_set_final(success)  # [sets, runs]
     col = {name: per_set[:, i] for i, name in enumerate(names)}
+    final = {name: mean_se(x)[0] for name, x in col.items()}
+    final_se = {name: mean_se(x)[1] for name, x in col.items()}
+    best = max(SINGLES, key=lambda s: final[s])
     col["best"] = col[best]
     diffs = {}
     for label, a, b in DIFFERENCES + ((REFERENCE_GAP, "reference2", "reference1"),):
-        d = col[a] - col[b]
-        diffs[label] = {"value": float(d.mean()), "se": _se(d)}
+        diffs[label] = paired_difference(col[a], col[b])
     ref1 = float(np.asarray(success[:, names.index("reference1")], np.float64).mean())
     learners = [x for x in names if not x.startswith("reference")]
     reach = {
@@ -156,12 +168,13 @@ def run(
     force: bool = False,
     sigma2=SIGMA2,
     flip_every=FLIP_EVERY,
+    sweep=None,
+    resume: bool = False,
 ) -> dict:
     """Train the whole grid in one compiled call, then write ``depth.json`` and ``depth.png``.
     Returns the ``depth.json`` record. (No resumable train state: the default size takes a
     few minutes, and a state of every run's three tables would be hundreds of MB.)"""
     from jaxattn.app.runs import train_configs
-    from jaxattn.figures import plots
 
     cfg = C.validate(C.resolve(cfg))
     if cfg.learner.layers != 3:
@@ -185,7 +198,7 @@ def run(
     record = {
         "sets": cfg.run.sets,
         "trials": cfg.run.trials,
-        "window": max(1, math.ceil(cfg.run.trials / 10)),
+        "window": final_window(cfg.run.trials),
         "names": list(result.run_names),
         "grid": ident["grid"],
         "config": C.to_dict(cfg),
@@ -196,7 +209,109 @@ def run(
 
     def write():  # process 0 alone; the others wait for it, and fail if it fails
         write_json(out / "depth.json", record)
-        plots.depth_diagram(record, out / "depth.png")
+        depth_diagram(record, out / "depth.png")
 
     distributed.on_primary(write)
     return record
+
+
+def depth_diagram(record: dict, path, threshold: float = 3.0) -> Path:
+    """Heatmaps over (σ², n) of ``depth.json``'s paired differences, and beside them the gap
+    between the references (reference 2 − reference 1, which bounds what knowing u can give).
+
+    Each cell shows ``value ± SE``; a black frame and bold text mark ``|value| > threshold·SE``.
+    The three learner differences share one diverging colour scale (red: the first learner is
+    better); the reference gap has its own.
+    """
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    from jaxattn.figures.plots import save
+
+    cells = record["cells"]
+    sig = sorted({c["sigma2"] for c in cells})
+    ns = sorted({c["n"] for c in cells})
+    labels = [k for k in cells[0]["differences"] if not k.startswith("reference")]
+    gap_label = next(k for k in cells[0]["differences"] if k.startswith("reference"))
+
+    def grid(label, key):
+        g = np.full((len(ns), len(sig)), np.nan)
+        for c in cells:
+            g[ns.index(c["n"]), sig.index(c["sigma2"])] = c["differences"][label][key]
+        return g
+
+    panels = [(label, grid(label, "value"), grid(label, "se")) for label in labels]
+    gap = (gap_label, grid(gap_label, "value"), grid(gap_label, "se"))
+    lim = max(1e-3, float(np.nanmax([np.nanmax(np.abs(v)) for _, v, _ in panels])))
+    fig, axes = plt.subplots(
+        1, len(panels) + 1, figsize=(4.4 * (len(panels) + 1), 3.6), layout="constrained"
+    )
+    for ax, (label, v, se) in zip(axes, panels + [gap], strict=True):
+        is_gap = label == gap_label
+        if is_gap:
+            im = ax.imshow(v, cmap="Greys", vmin=0.0, vmax=max(1e-3, float(np.nanmax(v))))
+        else:
+            im = ax.imshow(v, cmap="RdBu_r", vmin=-lim, vmax=lim)
+        for i in range(len(ns)):
+            for j in range(len(sig)):
+                if np.isnan(v[i, j]):
+                    continue
+                strong = abs(v[i, j]) > threshold * se[i, j]
+                dark = abs(v[i, j]) > 0.6 * (float(np.nanmax(v)) if is_gap else lim)
+                ax.text(
+                    j,
+                    i,
+                    f"{v[i, j]:+.3f}\n±{se[i, j]:.3f}",
+                    ha="center",
+                    va="center",
+                    fontsize=7.5,
+                    fontweight="bold" if strong else "normal",
+                    color="white" if dark else "black",
+                )
+                if strong and not is_gap:
+                    ax.add_patch(
+                        Rectangle((j - 0.47, i - 0.47), 0.94, 0.94, fill=False, ec="k", lw=1.8)
+                    )
+        ax.set_xticks(range(len(sig)), [f"{s:g}" for s in sig], fontsize=8)
+        ax.set_yticks(range(len(ns)), [str(n) for n in ns])
+        ax.set_xlabel("σ² [m²] (agent's noise)")
+        ax.set_ylabel("n (flip period of u)")
+        ax.set_title(label + (" (bound)" if is_gap else ""), fontsize=10)
+        fig.colorbar(im, ax=ax, location="bottom", shrink=0.8, label="final success difference")
+    fig.suptitle(
+        f"When does attentive depth pay? {record['sets']} sets × {record['trials']:,} trials a "
+        f"cell; framed, bold: |difference| > {threshold:g} SE (paired over sets)",
+        fontsize=10,
+    )
+    return save(fig, path)
+
+
+def report(out: Path, record: dict) -> list[str]:
+    """The command's last line before the folder: the train call's times."""
+    t = record["timing"]
+    return [f"compile {t['compile_s']:.1f} s, train {t['run_s']:.1f} s, "
+            f"{t['chunk_backend']}, {t['device']}"]  # fmt: skip
+
+
+_AXIS = "an axis of the depth grid (not settable)"
+_FOLLOWS = "follows run.trials in the depth experiment (not settable)"
+EXPERIMENT = Experiment(
+    name="depth",
+    summary="when does attentive depth pay? a (σ², n) phase diagram",
+    description=(
+        "Train the K = 3 learners (sarsa1, sarsa2, sarsa3, proposed, proposed2) and the "
+        "references on every cell of the grid σ² x n (task.sigma2 x task.flip_every) in one "
+        "compiled call; write depth.json and depth.png into --out."
+    ),
+    config=default_config,
+    prepare=prepare,
+    run=run,
+    fixed={"task.sigma2": _AXIS, "task.flip_every": _AXIS, "checkpoint.trials": _FOLLOWS},
+    cluster=True,
+    report=report,
+    finished=finished,
+    examples=(
+        "jaxattn reproduce depth --sets 4 --trials 2000 --out results/depth_quick",
+        "jaxattn reproduce depth --set learner.epsilon=0.05 --out results/depth_eps",
+    ),
+)

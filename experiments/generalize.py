@@ -18,21 +18,18 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 from tqdm import tqdm
 
 from jaxattn.app import config as C
-from jaxattn.core import learners as L
-from jaxattn.core.analysis import moving_average
+from jaxattn.app.experiment import EPISODES, SETS, Experiment
+from jaxattn.core.analysis import final_window, mean_se, moving_average
 from jaxattn.files.outputs import versions, write_json
 from jaxattn.files.resume import prepare_output
-from jaxattn.tasks import classic_control as CC
-from jaxattn.trainer.train import stack_learners, train
 
 LEARNERS = ("sarsa1", "sarsa2", "proposed")
+LAYER_NAMES = ("positions", "positions, velocities")
 PAIRS = (("proposed", "sarsa1"), ("proposed", "sarsa2"), ("sarsa2", "sarsa1"))
-FINAL_FRACTION = 0.1  # final values: the mean over the last 10 % of episodes
 THRESHOLD_FRACTION = 0.5  # episodes to reach half the best learner's final success
 
 
@@ -41,31 +38,29 @@ def window(episodes: int) -> int:
     return max(1, episodes // 20)
 
 
-def build(name: str, lc: C.LearnerConfig):
-    """``(task, layers, task params [1], learner params [1, L])`` of one environment."""
+def build(name: str, cfg: C.GeneralizeExperiment):
+    """The :class:`~jaxattn.app.runs.Batch` of one environment (one sweep value)."""
+    from jaxattn.app.runs import build_batch, learner_params
+    from jaxattn.tasks import classic_control as CC
+
     task, tparams = CC.make(name)
-    layers = L.Layers(task.mesh, task.layer_dims, task.n_actions)
-    learners = L.presets(2, lc.alpha, lc.lam, lc.epsilon, lc.gamma, lc.bias)
-    lparams = jax.tree.map(lambda x: x[None], stack_learners({k: learners[k] for k in LEARNERS}))
-    return task, layers, jax.tree.map(lambda x: x[None], tparams), lparams
 
+    def learners(c, n_layers):
+        presets = learner_params(c.learner, n_layers)
+        return {k: presets[k] for k in LEARNERS}
 
-def _mean_se(x: np.ndarray) -> tuple[float, float]:
-    """Mean and standard error over the first axis (sets)."""
-    n = x.shape[0]
-    return float(x.mean()), float(x.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0
+    return build_batch(task, [cfg], lambda c: tparams, learners)
 
 
 def summarize(success: np.ndarray, returns: np.ndarray, names, episodes: int) -> dict:
     """Curves and final numbers of one environment. ``success`` bool and ``returns`` float
     [sets, learners, episodes]."""
     w = window(episodes)
-    tail = max(1, int(round(episodes * FINAL_FRACTION)))
+    tail = final_window(episodes)
     succ, ret = success.astype(np.float64), returns.astype(np.float64)
     ma_s, ma_r = moving_average(succ, w), moving_average(ret, w)  # [sets, learners, episodes]
     final_s, final_r = succ[..., -tail:].mean(-1), ret[..., -tail:].mean(-1)  # [sets, learners]
-    sets = succ.shape[0]
-    se = (lambda x: x.std(0, ddof=1) / np.sqrt(sets)) if sets > 1 else np.zeros_like
+    se = lambda x: mean_se(x)[1]  # noqa: E731
     out = {"window": w, "final_episodes": tail, "learners": {}, "paired": {}}
     best = float(final_s.mean(0).max())
     threshold = THRESHOLD_FRACTION * best
@@ -77,17 +72,17 @@ def summarize(success: np.ndarray, returns: np.ndarray, names, episodes: int) ->
             "success_curve_se": se(ma_s[:, i]).tolist(),
             "return_curve": ma_r[:, i].mean(0).tolist(),
             "return_curve_se": se(ma_r[:, i]).tolist(),
-            "final_success": _mean_se(final_s[:, i]),
-            "final_return": _mean_se(final_r[:, i]),
-            "mean_success": _mean_se(succ[:, i].mean(-1)),
+            "final_success": mean_se(final_s[:, i]),
+            "final_return": mean_se(final_r[:, i]),
+            "mean_success": mean_se(succ[:, i].mean(-1)),
             "episodes_to_threshold": int(reached[0]) + 1 if reached.size else None,
         }
     for a, b in PAIRS:
         ia, ib = names.index(a), names.index(b)
         out["paired"][f"{a} - {b}"] = {
-            "final_success": _mean_se(final_s[:, ia] - final_s[:, ib]),
-            "final_return": _mean_se(final_r[:, ia] - final_r[:, ib]),
-            "mean_success": _mean_se(succ[:, ia].mean(-1) - succ[:, ib].mean(-1)),
+            "final_success": mean_se(final_s[:, ia] - final_s[:, ib]),
+            "final_return": mean_se(final_r[:, ia] - final_r[:, ib]),
+            "mean_success": mean_se(succ[:, ia].mean(-1) - succ[:, ib].mean(-1)),
         }
     out["threshold"] = {
         "success": threshold,
@@ -97,17 +92,28 @@ def summarize(success: np.ndarray, returns: np.ndarray, names, episodes: int) ->
     return out
 
 
+def prepare(cfg: C.GeneralizeExperiment) -> C.GeneralizeExperiment:
+    """Check every field of the generalisation experiment before anything compiles."""
+    C.validate_learner(cfg.learner)
+    C.check_fields(cfg.run, "run")
+    return cfg
+
+
 def run(
     cfg: C.GeneralizeExperiment,
     out: Path,
     progress: bool = True,
     force: bool = False,
     envs: tuple[str, ...] | None = None,
+    sweep=None,
+    resume: bool = False,
 ) -> dict:
     """Train every environment (one compiled call each), then write the files."""
-    from jaxattn.figures import plots
+    from jaxattn.app.runs import train_batch
+    from jaxattn.tasks import classic_control as CC
+    from jaxattn.trainer.options import DEFAULT
 
-    cfg = C.validate_generalize(cfg)
+    cfg = prepare(cfg)
     out = Path(out)
     prepare_output(out, {}, force=force, resume=False)
     envs = tuple(envs or CC.ENVIRONMENTS)
@@ -117,12 +123,13 @@ def run(
     t_all = time.perf_counter()
     for name in envs:
         spec = CC.ENVIRONMENTS[name]
-        task, layers, tparams, lparams = build(name, cfg.learner)
+        batch = build(name, cfg)
+        task, lparams = batch.task, batch.lparams
         t0 = time.perf_counter()
         with tqdm(total=r.episodes, desc=name, unit="episode", disable=not progress) as bar:
-            result = train(
-                task, layers, tparams, lparams, LEARNERS, sets=r.sets, trials=r.episodes,
-                seed=r.seed, chunk=r.chunk, record_returns=True,
+            result = train_batch(
+                batch, sets=r.sets, trials=r.episodes, seed=r.seed, chunk=r.chunk,
+                record_returns=True, options=DEFAULT,  # -O2, as the numbers were made
                 backend="xla",  # gymnax steps are not elementwise (GymnaxTask's docstring)
                 on_chunk=lambda p, bar=bar: bar.update(p.trial - bar.n),
             )  # fmt: skip
@@ -153,7 +160,7 @@ def run(
     record["timing"] = timing
     record["versions"] = dict(versions(), gymnax=_gymnax_version())
     write_json(out / "generalize.json", record)
-    plots.generalize_curves(record, out / "generalize.png")
+    generalize_curves(record, out / "generalize.png")
     return record
 
 
@@ -174,3 +181,64 @@ def summary_lines(record: dict) -> list[str]:
             row = f"{name:12s} {learner:9s} success {s:.3f} ± {s_se:.3f}"
             lines.append(f"{row}   return {r:8.1f} ± {r_se:.1f}")
     return [f"final {tail} episodes, mean ± SE over {record['sets']} sets:"] + lines
+
+
+def generalize_curves(record: dict, path) -> Path:
+    """``generalize.png`` from ``generalize.json``: one column per environment, success (top) and
+    return (bottom) against episodes, set-mean moving averages ± one standard error across
+    sets."""
+    import matplotlib.pyplot as plt
+
+    from jaxattn.figures.plots import COLORS, learner_labels, save
+
+    labels = learner_labels(2, LAYER_NAMES)
+    envs = record["environments"]
+    fig, axes = plt.subplots(
+        2, len(envs), figsize=(5.0 * len(envs), 7.2), squeeze=False, layout="constrained"
+    )
+    for j, env in enumerate(envs.values()):
+        for row, (key, ylabel) in enumerate((("success", "success rate"), ("return", "return"))):
+            ax = axes[row][j]
+            for learner, d in env["learners"].items():
+                m = np.asarray(d[f"{key}_curve"])
+                se = np.asarray(d[f"{key}_curve_se"])
+                x = np.arange(1, len(m) + 1)
+                color = COLORS.get(learner)
+                ax.plot(x, m, color=color, lw=1.5, label=labels.get(learner, learner))
+                ax.fill_between(x, m - se, m + se, color=color, alpha=0.25, lw=0)
+            ax.set_xlim(1, record["episodes"])
+            ax.grid(alpha=0.3)
+            ax.set_xlabel("episode")
+            ax.set_ylabel(ylabel)
+            if row == 0:  # rare successes (CartPole) stay visible: the top follows the data
+                top = max(max(d["success_curve"]) for d in env["learners"].values())
+                ax.set_ylim(0, min(1.0, max(0.05, 1.15 * top)))
+                ax.set_title(f"{env['gymnax_id']}: {env['success']}", fontsize=10)
+    axes[0][0].legend(loc="upper left", fontsize=8)
+    w = next(iter(envs.values()))["window"]
+    fig.suptitle(
+        f"attention depth beyond the capture task: {w}-episode moving averages, "
+        f"mean ± SE over {record['sets']} sets",
+        fontsize=11,
+    )
+    return save(fig, path)
+
+
+EXPERIMENT = Experiment(
+    name="generalize",
+    summary="sarsa1, sarsa2, proposed on gymnax's MountainCar, CartPole, Acrobot",
+    description=(
+        "Train sarsa1 (positions), sarsa2 (positions and velocities) and proposed (both layers) "
+        "with the capture task's learner parameters on gymnax's MountainCar, CartPole and "
+        "Acrobot, one compiled call each; write generalize.json and generalize.png into --out "
+        "and print final success and return ± SE."
+    ),
+    config=C.GeneralizeExperiment,
+    prepare=prepare,
+    run=run,
+    sizes=(SETS, EPISODES),
+    report=lambda out, record: summary_lines(record),
+    finished=lambda out, cfg: False,  # minutes, not hours: run again
+    requires={"gymnax": "pip install -e '.[gymnax]'"},
+    examples=("jaxattn reproduce generalize --sets 10 --episodes 500 --out results/gen_quick",),
+)

@@ -18,11 +18,11 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
 from jaxattn.app import config as C
+from jaxattn.app.experiment import EPISODES, SETS, Experiment
 from jaxattn.core import estimator as E
 from jaxattn.core import learners as L
 from jaxattn.files import checkpoint as ckpt
@@ -38,34 +38,53 @@ from jaxattn.tasks.guiding.task import (
     table2_mesh,
 )
 from jaxattn.trainer import distributed
-from jaxattn.trainer.train import train
 
 MOVING_AVERAGE = 10  # episodes, the window of success_std and of Fig. 8's left panel
-LABELS = {
-    "sarsa1": "SARSA1 (layer 1: Table II)",
-    "sarsa2": "SARSA2 (layer 2: Table II + estimated Ẏ)",
-    "proposed": "proposed (layers 1 + 2)",
-    "random": "random primitives",
-    "scripted": "scripted guiding (true poses, never learns)",
-}
+LAYER_NAMES = ("Table II", "Table II + estimated Ẏ")
+OTHERS = {"random": "random primitives", "scripted": "scripted guiding (true poses, never learns)"}
 
 
-def build(cfg: C.GuidingExperiment):
-    """``(task, layers, learner params [1, L], names)``."""
+def task_of(cfg: C.GuidingExperiment) -> GuidingTask:
+    """The static guiding task of a config: its Table II mesh and time limit."""
     bins = dict(zip(G.OBSERVATION_NAMES, cfg.task.feature_bins, strict=True))
-    task = GuidingTask(mesh=table2_mesh(bins, cfg.task.ydot_bins), time_limit=cfg.task.time_limit)
-    layers = L.Layers(task.mesh, task.layer_dims, task.n_actions)
-    lc = cfg.learner
-    learners = L.presets(2, lc.alpha, lc.lam, lc.epsilon, lc.gamma, lc.bias)
-    learners["random"] = L.LearnerParams(
-        alpha=jnp.zeros(2, jnp.float32),
-        lam=jnp.zeros(2, jnp.float32),
-        epsilon=jnp.float32(1.0),
-        gamma=jnp.float32(lc.gamma),
-        bias=jnp.float32(0.0),
-    )
-    lparams = jax.tree.map(lambda x: x[None], L.stack_learners(learners))
-    return task, layers, lparams, tuple(learners)
+    return GuidingTask(mesh=table2_mesh(bins, cfg.task.ydot_bins), time_limit=cfg.task.time_limit)
+
+
+def learners(cfg: C.GuidingExperiment, n_layers: int) -> dict[str, L.LearnerParams]:
+    """The learner presets and a ``random`` baseline (random primitives, never learning)."""
+    from jaxattn.app.runs import learner_params
+
+    out = learner_params(cfg.learner, n_layers)
+    out["random"] = L.LearnerParams(
+        alpha=np.zeros(n_layers, np.float32), lam=np.zeros(n_layers, np.float32),
+        epsilon=np.float32(1.0), gamma=np.float32(cfg.learner.gamma), bias=np.float32(0.0),
+    )  # fmt: skip
+    return out
+
+
+def build(cfg: C.GuidingExperiment, table=None):
+    """The :class:`~jaxattn.app.runs.Batch` of a config, with the estimator's ``table`` in the
+    task params (none: a table of NaN, the shapes alone)."""
+    from jaxattn.app.runs import build_batch
+
+    task = task_of(cfg)
+    if table is None:
+        table = np.full((task.layer1_mesh.size, task.n_actions), np.nan, np.float32)
+    return build_batch(task, [cfg], lambda c: task.params(table, env_params(c)), learners)
+
+
+def prepare(cfg: C.GuidingExperiment) -> C.GuidingExperiment:
+    """Check every field of the guiding experiment before anything compiles."""
+    t = cfg.task
+    if not (isinstance(t.feature_bins, tuple) and len(t.feature_bins) == 7):
+        raise C.ConfigError(
+            "task.feature_bins", t.feature_bins, "must have 7 values, one per Table II feature"
+        )
+    C.check_fields(t, "task")
+    C.validate_learner(cfg.learner, allowed_layers=(2,))  # the guiding task has two layers
+    for name in ("estimator", "run", "checkpoint"):
+        C.check_fields(getattr(cfg, name), name)
+    return cfg
 
 
 def snapshot_episodes(episodes: int) -> tuple[int, ...]:
@@ -99,7 +118,7 @@ def estimator_identity(cfg: C.GuidingExperiment) -> dict:
 def estimator_table(cfg: C.GuidingExperiment, folder: Path):
     """Load the pre-learned estimator from ``folder`` if it was made by this config, else fill
     it and save it. Returns ``(table [cells1, A] with NaN where unseen, report dict)``."""
-    task, _, _, _ = build(cfg)
+    task = task_of(cfg)
     ident = estimator_identity(cfg)
     path = Path(folder) / "estimator"
     if path.exists():
@@ -146,10 +165,6 @@ def estimator_table(cfg: C.GuidingExperiment, folder: Path):
     return table, report
 
 
-def identity(cfg: C.GuidingExperiment) -> dict:
-    return {"task": "guiding", "config": C.to_dict(cfg), "sweep": None}
-
-
 def run(
     cfg: C.GuidingExperiment,
     out: Path,
@@ -158,17 +173,20 @@ def run(
     resume: bool = False,
     estimator_dir: Path | None = None,
     diagnose_episodes: int = 0,
+    sweep=None,
 ) -> dict:
     """Pre-learn (or reuse) the estimator, train, then write the files. Returns the metrics.
 
     With ``diagnose_episodes`` > 0 the tables are also snapshotted at a quarter, half and three
     quarters of the episodes, and ``DIR/diagnosis.json`` gets what they do on that many fresh
     episodes per set and policy (:mod:`experiments.guiding_diagnosis`)."""
-    cfg = C.validate_guiding(cfg)
+    from jaxattn.app.runs import train_run
+    from jaxattn.trainer.options import DEFAULT
+
+    cfg = prepare(cfg)
     out = Path(out)
-    ident = identity(cfg)
+    ident = EXPERIMENT.identity(cfg)
     state = prepare_output(out, ident, force=force, resume=resume, total=cfg.run.episodes)
-    task, layers, lparams, names = build(cfg)
     t0 = time.perf_counter()
 
     def estimator():  # process 0 alone reads (or makes) and writes it; every process gets it
@@ -179,8 +197,7 @@ def run(
     table = distributed.on_primary(estimator)
     estimator_s = time.perf_counter() - t0
 
-    tparams = task.params(table, env_params(cfg))
-    tparams = jax.tree.map(lambda x: jnp.asarray(x)[None], tparams)
+    batch = build(cfg, table)
     saver = StateSaver(out, ident, cfg.checkpoint.every, state)
     start = state.trial if state else 0
 
@@ -195,29 +212,20 @@ def run(
         unit="episode",
         disable=not progress,
     ) as bar:
-        result = train(
-            task,
-            layers,
-            tparams,
-            lparams,
-            names,
-            sets=cfg.run.sets,
-            trials=cfg.run.episodes,
-            seed=cfg.run.seed,
-            chunk=cfg.run.chunk,
-            on_chunk=on_chunk,
-            tables=state.tables if state else None,
-            start_trial=start,
+        result = train_run(
+            cfg, batch, on_chunk=on_chunk, tables=state.tables if state else None,
+            start_trial=start, options=DEFAULT,  # -O2: the arena's step is faster at -O2
             snapshot_trials=snapshot_episodes(cfg.run.episodes) if diagnose_episodes else (),
-        )
+        )  # fmt: skip
     # Process 0 writes the files; the others wait for it, and fail if it fails.
-    diagnose = (task, layers, tparams, lparams, diagnose_episodes)
+    diagnose = (*batch[:4], diagnose_episodes)
     return distributed.on_primary(_write, cfg, out, state, result, estimator_s, diagnose)
 
 
 def _write(cfg, out, state, result, estimator_s, diagnose) -> dict:
     from jaxattn.figures import plots
 
+    labels = plots.learner_labels(2, LAYER_NAMES, OTHERS)
     task, layers, tparams, lparams, diagnose_episodes = diagnose
     start = state.trial if state else 0
     success = join_success(state, result.success)
@@ -242,10 +250,33 @@ def _write(cfg, out, state, result, estimator_s, diagnose) -> dict:
         title="guiding task (Fig. 8)",
         xlabel="episode",
         dotted=("random", "scripted"),
-        labels=LABELS,
+        labels=labels,
         band="se",
         hide_in_last=("scripted",),
     )
     rows = summary_rows({"": metrics}, unit="episode")
     write_summary(out, "guiding", None, rows)
     return metrics
+
+
+EXPERIMENT = Experiment(
+    name="guiding",
+    summary="Fig. 8: the guiding task, estimator pre-learning",
+    description=(
+        "Pre-learn the estimator, then train sarsa1, sarsa2, proposed and random primitives on "
+        "the MJX guiding arena; write metrics.json, fig8.png, estimator.json into --out, and "
+        "print final success ± SE."
+    ),
+    config=C.GuidingExperiment,
+    prepare=prepare,
+    run=run,
+    sizes=(SETS, EPISODES),
+    resumable=True,
+    cluster=True,
+    set_example="--set task.time_limit=60 --set learner.epsilon=0.05",
+    examples=(
+        "jaxattn reproduce guiding --sets 4 --episodes 10 --out results/guiding_quick",
+        "jaxattn reproduce guiding --set estimator.hours=1 --out results/guiding_1h",
+        "jaxattn reproduce guiding --resume results/guiding",
+    ),
+)

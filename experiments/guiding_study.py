@@ -28,8 +28,6 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxattn.app import config as C
@@ -62,7 +60,7 @@ def parse_sweep(cfg: C.GuidingExperiment, text: str) -> tuple[str, list]:
 
 
 def with_value(cfg: C.GuidingExperiment, name: str, value) -> C.GuidingExperiment:
-    return C.validate_guiding(C.set_field(cfg, name, value))
+    return guiding.prepare(C.set_field(cfg, name, value))
 
 
 def value_summary(success: np.ndarray, names) -> dict:
@@ -87,14 +85,16 @@ def train_values(cfg: C.GuidingExperiment, cfgs, estimator_dir: Path | None, tab
     """One trainer call for configs that differ only in traced fields: success bool
     [W, sets, runs, episodes], run names, the TrainResult. The estimator is ``cfg``'s (loaded
     from or saved to ``estimator_dir``), or ``table`` if given."""
-    task, layers, _, names = guiding.build(cfg)
+    from jaxattn.app.runs import build_batch
+
+    task = guiding.task_of(cfg)
     if table is None:
         table, _ = guiding.estimator_table(cfg, estimator_dir)
-    lparams = jax.tree.map(lambda *x: jnp.concatenate(x), *[guiding.build(c)[2] for c in cfgs])
-    tparams = [task.params(table, guiding.env_params(c)) for c in cfgs]
-    tparams = jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *tparams)
-    result = train(task, layers, tparams, lparams, names, sets=cfg.run.sets,
-                   trials=cfg.run.episodes, seed=cfg.run.seed, chunk=cfg.run.chunk)  # fmt: skip
+    batch = build_batch(
+        task, cfgs, lambda c: task.params(table, guiding.env_params(c)), guiding.learners
+    )
+    result = train(*batch, sets=cfg.run.sets, trials=cfg.run.episodes, seed=cfg.run.seed,
+                   chunk=cfg.run.chunk)  # fmt: skip
     return result.success, result.run_names, result
 
 
@@ -136,7 +136,7 @@ def _config(args) -> C.GuidingExperiment:
         sets=args.sets if args.sets is not None else cfg.run.sets,
         episodes=args.episodes if args.episodes is not None else cfg.run.episodes,
     )
-    return C.validate_guiding(dataclasses.replace(cfg, run=run))
+    return guiding.prepare(dataclasses.replace(cfg, run=run))
 
 
 def main(argv=None) -> int:

@@ -153,16 +153,17 @@ def _sigma(cfg) -> str:
 
 
 def write_dominance(
-    folder: Path, snapshots: dict[int, tuple], names: tuple[str, ...], cfg, layers
-) -> list[Path]:
+    folder: Path, snapshots: dict[int, tuple], names: tuple[str, ...], cfg, layers,
+    point: str = "",
+) -> list[Path]:  # fmt: skip
     """``dominance.json`` and ``fig4.png`` (of two layers or more; none for one layer); the
-    arguments as :func:`write_outputs`'."""
+    arguments as :func:`write_outputs`' (``point``: the sweep point's name, in the title)."""
     from jaxattn.figures import plots
 
     folder = _checked(folder, snapshots)
     trials = sorted(snapshots)
     paths = []
-    sigma = _sigma(cfg)
+    sigma = _sigma(cfg) + (f" ({point})" if point else "")
     sets = int(snapshots[trials[0]][0].shape[0])
     if layers.n_layers >= 2:
         record = dominance_record(snapshots, names, cfg, layers)
@@ -202,10 +203,11 @@ def write_dominance(
 
 
 def write_policy(
-    folder: Path, snapshots: dict[int, tuple], names: tuple[str, ...], cfg, layers
-) -> list[Path]:
+    folder: Path, snapshots: dict[int, tuple], names: tuple[str, ...], cfg, layers,
+    point: str = "",
+) -> list[Path]:  # fmt: skip
     """``policy.png``: each learner's greedy move at every snapshot; the arguments as
-    :func:`write_outputs`'."""
+    :func:`write_dominance`'."""
     from jaxattn.figures import plots
 
     folder = _checked(folder, snapshots)
@@ -233,7 +235,8 @@ def write_policy(
             rows,
             mesh,
             folder / "policy.png",
-            title=f"Greedy policy of each learner (mean{pooled} over {sets} sets), {_sigma(cfg)}",
+            title=f"Greedy policy of each learner (mean{pooled} over {sets} sets), {_sigma(cfg)}"
+            + (f" ({point})" if point else ""),
         )
     ]
 
@@ -262,7 +265,7 @@ def _layers(cfg):
     from jaxattn.core import learners as L
 
     task = capture_task(cfg.task, cfg.learner.layers)
-    return L.Layers(task.mesh, task.layer_dims, task.n_actions)
+    return L.Layers.of(task)
 
 
 def load_outputs(path) -> Explored:

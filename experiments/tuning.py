@@ -34,6 +34,7 @@ import numpy as np
 from tqdm import tqdm
 
 from jaxattn.app import config as C
+from jaxattn.app.experiment import Experiment
 from jaxattn.core import defaults as D
 from jaxattn.files.outputs import read_json, versions, write_json
 from jaxattn.files.resume import prepare_output
@@ -318,3 +319,47 @@ def summary_lines(record: dict) -> list[str]:
         for label, d in t["differences"].items():
             lines.append(f"    {label}: {d['value']:+.3f} ± {d['se']:.3f}")
     return lines
+
+
+def _prepare(cfg: C.CaptureExperiment) -> C.CaptureExperiment:
+    """Resolve and check a tuning config (its snapshot at the last trial follows run.trials)."""
+    cfg = C.resolve(cfg)
+    if isinstance(cfg.run.trials, int):
+        cfg = C.set_field(cfg, "checkpoint.trials", (cfg.run.trials,))
+    return C.validate(cfg)
+
+
+def _run(cfg, out, sweep=None, progress: bool = True, force: bool = False, resume=False):
+    return run(cfg, out, progress=progress, force=force)
+
+
+_SET_BY_THE_PROTOCOL = "set by the tuning protocol (not settable)"
+EXPERIMENT = Experiment(
+    name="tuning",
+    summary="does the proposed learner's advantage survive tuning α and ε per learner?",
+    description=(
+        "Tune α (every layer) x ε per learner on tuning sets, at σ² = 0.0225 and 0.15 and on "
+        "the depth task (n = 2, σ² = 0.01); retrain each learner at its chosen point on "
+        "disjoint evaluation sets; write tuning.json and tuning.png into --out and print the "
+        "held-out final success ± SE and the paired differences."
+    ),
+    config=default_config,
+    prepare=_prepare,
+    run=_run,
+    fixed={
+        name: _SET_BY_THE_PROTOCOL
+        for name in (
+            "learner.alpha",
+            "learner.epsilon",
+            "learner.layers",
+            "task.sigma2",
+            "task.flip_every",
+            "run.seed",
+            "checkpoint.trials",
+        )
+    },  # fmt: skip
+    report=lambda out, record: summary_lines(record),
+    finished=finished,
+    set_example="--set learner.bias=0.01",
+    examples=("jaxattn reproduce tuning --sets 4 --trials 2000 --out results/tuning_quick",),
+)

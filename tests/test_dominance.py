@@ -21,7 +21,7 @@ PAPER = C.LearnerConfig()  # lam = (1, 1), b = 0.007
 
 def _capture_layers():
     task = CaptureTask()
-    return L.Layers(task.mesh, task.layer_dims, task.n_actions)
+    return L.Layers.of(task)
 
 
 def test_layer1_dominant_everywhere_gives_one():

@@ -33,6 +33,8 @@ class Chain:
 
     n_actions = 3
     max_steps = MAX_STEPS
+    mesh = StateMesh((-0.5, -1.5), (N + 0.5, 1.5), (N + 1, 3))  # x, last move
+    layer_dims = (1, 2)
     references = {"always_right": staticmethod(lambda s, p: jnp.int32(2))}
 
     def draw_trial(self, key, params):
@@ -87,8 +89,7 @@ def _train_beside_numpy(task, epsilon, trials, chunk, episode):
     every run on the trainer's own draws with ``episode(learner, cells_of, u_choice, u_step,
     reference) -> (success, *extra)``, and check that successes are identical and the tables
     equal to float32 rounding. Returns every episode's ``extra``."""
-    mesh = StateMesh((-0.5, -1.5), (N + 0.5, 1.5), (N + 1, 3))
-    layers = L.Layers(mesh, (1, 2), 3)
+    layers = L.Layers.of(Chain())
     pre = L.presets(2, [0.2, 0.3], [1.0, 1.0], epsilon, 0.9, 0.007)
     lparams = jax.tree.map(lambda x: x[None], T.stack_learners(pre))
     tparams = {"unused": jnp.zeros((1,))}

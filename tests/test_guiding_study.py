@@ -76,7 +76,7 @@ def test_scripted_is_a_reference_that_never_learns(trained):
     assert result.tables[0].shape[2] == 4
     # and each episode's outcome is that of the scripted policy alone on the episode's noise
     cfg = tiny_cfg()
-    task, layers, lparams, _ = guiding.build(cfg)
+    task, layers, _, lparams, _ = guiding.build(cfg)
     tparams = task.params(table, guiding.env_params(cfg))
     keys = set_keys(cfg.run.seed, range(SETS))
     task_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(keys)  # the trainer's task stream
@@ -92,7 +92,7 @@ def test_scripted_is_a_reference_that_never_learns(trained):
 def test_reward_decomposition_adds_up_to_the_return(trained):
     (_, _, _), _, table = trained
     cfg = tiny_cfg()
-    task, layers, lparams, _ = guiding.build(cfg)
+    task, layers, _, lparams, _ = guiding.build(cfg)
     tparams = task.params(table, guiding.env_params(cfg))
     keys = set_keys(11, range(SETS))  # (the same shapes as above: no new compile)
     zeros = tuple(np.zeros((SETS, n, task.n_actions), np.float32) for n in layers.sizes)

@@ -122,7 +122,7 @@ def test_layer_split_positions_then_velocities_and_layer2_refines_layer1(name):
     assert all("dot" not in n and "omega" not in n for n in spec.names[:n_pos])
     assert all("dot" in n or "omega" in n for n in spec.names[n_pos:])
 
-    layers = L.Layers(task.mesh, task.layer_dims, task.n_actions)
+    layers = L.Layers.of(task)
     m1, m2 = layers.meshes
     assert m1.cells == task.mesh.cells[:n_pos] and m2 == task.mesh
     rng = np.random.default_rng(0)
@@ -140,7 +140,7 @@ def test_a_set_alone_equals_the_same_set_in_a_batch():
     """Set 2 trained alone (one chunk size) gives the same bits as set 2 of a batch of four
     (another chunk size): success, returns, tables; and the sets differ from each other."""
     task, tp = CC.make("cartpole")
-    layers = L.Layers(task.mesh, task.layer_dims, task.n_actions)
+    layers = L.Layers.of(task)
     pre = L.presets(2, [0.08, 0.08], [1, 1], 0.1, 1.0, 0.007)
     lp = jax.tree.map(lambda x: x[None], stack_learners(pre))
     tp = jax.tree.map(lambda x: x[None], tp)

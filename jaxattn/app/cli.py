@@ -1,20 +1,18 @@
 """``jaxattn``: reproduce the paper's figures, show the arena, benchmark.
 
-    jaxattn reproduce capture [--sets N] [--trials T] [--out DIR] [--set F=V ...]
-                              [--sweep F=V1,V2 [--sweep G=W1,W2 ...]]
-    jaxattn reproduce capture|guiding|depth ... --coordinator HOST:PORT --num-processes N
-                                                --process-id I [--cpu-devices N]
-    jaxattn reproduce guiding [--sets N] [--episodes E] [--out DIR] [--set F=V ...] [--resume DIR]
-    jaxattn reproduce depth [--sets N] [--trials T] [--out DIR] [--set F=V ...] [--no-progress]
-    jaxattn reproduce generalize [--sets N] [--episodes E] [--out DIR]
-    jaxattn reproduce tuning [--sets N] [--trials T] [--out DIR] [--no-progress]
+    jaxattn reproduce NAME [--sets N] [--trials T | --episodes E] [--out DIR] [--set F=V ...]
+                           [--sweep F=V1,V2 [--sweep G=W1,W2 ...]] [--resume DIR] [--force]
+    jaxattn reproduce NAME ... --coordinator HOST:PORT --num-processes N --process-id I
     jaxattn reproduce all [--out DIR]
     jaxattn show guiding [--out DIR]
     jaxattn bench [--quick] [--out DIR]
 
-``jaxattn COMMAND --help`` explains every option and its default. Bad input is one line on stderr
-naming the field, the value and what is allowed (with the fix for the common slips), exit code 2.
-Every reproduce command ends by printing its final success table (``summary.json``).
+``reproduce``'s subcommands are the registered experiments (:mod:`jaxattn.app.experiment`):
+capture, depth, tuning, guiding, generalize, and any registered since; each one's flags, help
+and examples come from its :class:`~jaxattn.app.experiment.Experiment`, and no function here is
+written for one of them. ``jaxattn COMMAND --help`` explains every option and its default. Bad
+input is one line on stderr naming the field, the value and what is allowed (with the fix for
+the common slips), exit code 2. Every reproduce command ends by printing its results table.
 """
 
 from __future__ import annotations
@@ -62,8 +60,8 @@ class _Parser(argparse.ArgumentParser):
 SET_HELP = (
     "set one config field; repeat for more. A list field takes its values comma-separated with "
     "no spaces; a per-layer field (learner.alpha, learner.lam) takes one value per layer, or "
-    "one value for every layer. E.g. --set task.sigma2=0.0225 --set learner.alpha=0.08,0. "
-    "Every field and its default: jaxattn/app/config.py (default: none, the paper's values)"
+    "one value for every layer. E.g. {example}. Fields: {fields} (default: none, the "
+    "experiment's defaults)"
 )
 SWEEP_HELP = (
     "train every value of one traced field in the same compiled call, one subfolder "
@@ -77,20 +75,6 @@ SWEEP_HELP = (
     "sweeps both layers together, --sweep 'learner.alpha=0.08,0;0,0.08' per-layer pairs. "
     "Sweepable: {fields} (default: no sweep)"
 )
-CAPTURE_EXAMPLES = """\
-examples:
-  jaxattn reproduce capture --sets 8 --trials 2000 --out results/quick
-  jaxattn reproduce capture --sweep task.sigma2=0.15,0.0225 --out results/sigma2
-  jaxattn reproduce capture --set learner.epsilon=0.05 --set learner.alpha=0.08,0 --out results/eps
-  jaxattn reproduce capture --sweep 'learner.alpha=0.08;0.04' --sets 20 --out results/alpha
-  jaxattn reproduce capture --resume results/sigma2     # continue (or finish) an interrupted run
-"""
-GUIDING_EXAMPLES = """\
-examples:
-  jaxattn reproduce guiding --sets 4 --episodes 10 --out results/guiding_quick
-  jaxattn reproduce guiding --set estimator.hours=1 --out results/guiding_1h
-  jaxattn reproduce guiding --resume results/guiding
-"""
 
 
 def _use_all_cores(cpu_devices: int | None = None) -> None:
@@ -193,87 +177,47 @@ def _output_args(p, out: str, *, set_help: str | None = None, sweep_help: str | 
         _add_cluster_args(p)
 
 
-def _parser() -> argparse.ArgumentParser:
-    from jaxattn.app.config import (  # plain dataclasses: no jax import
-        SWEEPABLE,
-        GeneralizeRunConfig,
-        GuidingRunConfig,
-        RunConfig,
-    )
-    from jaxattn.core import defaults as D  # plain values: no jax import
+def _experiment_parser(rsub, exp) -> None:
+    """``jaxattn reproduce NAME`` of one registered experiment, from its declaration."""
+    from jaxattn.app import config as C
 
-    cap_run, gd_run, gen_run = RunConfig(), GuidingRunConfig(), GeneralizeRunConfig()
-    depth_sets, depth_trials = D.DEPTH_SETS, D.DEPTH_TRIALS
+    epilog = "examples:\n" + "".join(f"  {line}\n" for line in exp.examples)
+    p = rsub.add_parser(
+        exp.name, help=exp.summary, description=_wrap(exp.description),
+        epilog=epilog if exp.examples else None,
+    )  # fmt: skip
+    cfg = exp.default_config()
+    for size in exp.sizes:
+        default = C.get_field(cfg, size.field)
+        p.add_argument(f"--{size.flag}", type=int, help=f"{size.help} (default {default})")
+    settable = [f for f in C.field_names(cfg) if f not in exp.fixed]
+    set_help = SET_HELP.format(example=exp.set_example, fields=", ".join(settable))
+    if exp.fixed:
+        set_help += f"; not settable: {', '.join(exp.fixed)}"
+    sweep_help = None
+    if exp.sweepable:
+        sweep_help = SWEEP_HELP.format(fields=", ".join(sorted(exp.sweepable)))
+    resume_help = None
+    if exp.resumable:
+        resume_help = (
+            "continue the interrupted run in DIR with its saved config (flags given too must "
+            "not change it); a finished run is left as it is (default: start afresh in --out)"
+        )
+    _output_args(
+        p, str(exp.default_out), set_help=set_help, sweep_help=sweep_help,
+        resume_help=resume_help, cluster=exp.cluster,
+    )  # fmt: skip
+
+
+def _parser() -> argparse.ArgumentParser:
+    from jaxattn.app import experiment
+
     p = _Parser(prog="jaxattn", description=_plain(__doc__.split("\n")[0]))
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
     rep = sub.add_parser("reproduce", help="train and write a figure's files")
     rsub = rep.add_subparsers(dest="experiment", required=True, parser_class=_Parser)
-    cap = rsub.add_parser(
-        "capture",
-        help="Fig. 3 (and Fig. 4) of the paper",
-        description=_wrap(
-            "Train sarsa1, sarsa2 and proposed (and run the two references) on the capture "
-            "task; write metrics.json, fig3.png, fig4.png, dominance.json, policy.png and "
-            "Q-table snapshots into --out, and print final success ± SE."
-        ),
-        epilog=CAPTURE_EXAMPLES,
-    )
-    cap.add_argument("--sets", type=int, help=f"sets (seeds) per learner (default {cap_run.sets})")
-    cap.add_argument("--trials", type=int, help=f"trials per set (default {cap_run.trials})")
-    _output_args(
-        cap, "results/capture", set_help=SET_HELP,
-        sweep_help=SWEEP_HELP.format(fields=", ".join(sorted(SWEEPABLE))),
-        resume_help="continue the interrupted run in DIR with its saved config (flags given too "
-        "must not change it); a finished run is left as it is (default: start afresh in --out)",
-        cluster=True,
-    )  # fmt: skip
-    gd = rsub.add_parser(
-        "guiding",
-        help="Fig. 8: the guiding task, estimator pre-learning",
-        description=_wrap(
-            "Pre-learn the estimator, then train sarsa1, sarsa2, proposed and random primitives "
-            "on the MJX guiding arena; write metrics.json, fig8.png, estimator.json into --out, "
-            "and print final success ± SE."
-        ),
-        epilog=GUIDING_EXAMPLES,
-    )
-    gd.add_argument("--sets", type=int, help=f"sets (seeds) per learner (default {gd_run.sets})")
-    gd.add_argument("--episodes", type=int, help=f"episodes per set (default {gd_run.episodes})")
-    _output_args(
-        gd, "results/guiding", set_help=SET_HELP,
-        resume_help="continue the interrupted run in DIR with its saved config; a finished run "
-        "is left as it is (default: start afresh in --out)",
-        cluster=True,
-    )  # fmt: skip
-    dp = rsub.add_parser("depth", help="when does attentive depth pay? a (σ², n) phase diagram")
-    dp.add_argument("--sets", type=int, help=f"sets (seeds) per cell (default {depth_sets})")
-    dp.add_argument("--trials", type=int, help=f"trials per set (default {depth_trials})")
-    _output_args(
-        dp, "results/depth",
-        set_help=SET_HELP + "; the grid's axes task.sigma2 and task.flip_every are not settable",
-        cluster=True,
-    )  # fmt: skip
-    tn = rsub.add_parser(
-        "tuning",
-        help="does the proposed learner's advantage survive tuning α and ε per learner?",
-        description=_wrap(
-            "Tune α (every layer) x ε per learner on tuning sets, at σ² = 0.0225 and 0.15 and "
-            "on the depth task (n = 2, σ² = 0.01); retrain each learner at its chosen point on "
-            "disjoint evaluation sets; write tuning.json and tuning.png into --out and print the "
-            "held-out final success ± SE and the paired differences."
-        ),
-    )
-    tune_sets, tune_trials = D.TUNING_SETS, D.TUNING_TRIALS
-    tn.add_argument("--sets", type=int, help=f"sets per phase (default {tune_sets})")
-    tn.add_argument("--trials", type=int, help=f"trials per set (default {tune_trials})")
-    _output_args(tn, "results/tuning")
-    gen = rsub.add_parser(
-        "generalize", help="sarsa1, sarsa2, proposed on gymnax's MountainCar, CartPole, Acrobot"
-    )
-    gen.add_argument("--sets", type=int, help=f"sets (seeds) per learner (default {gen_run.sets})")
-    gen.add_argument("--episodes", type=int, help=f"episodes per set (default {gen_run.episodes})")
-    _output_args(gen, "results/generalize")
+    for name in experiment.names():
+        _experiment_parser(rsub, experiment.get(name))
     show = sub.add_parser("show", help="pictures of a task")
     ssub = show.add_subparsers(dest="what", required=True, parser_class=_Parser)
     sg = ssub.add_parser("guiding", help="force field, episodes and camera features of the arena")
@@ -283,25 +227,25 @@ def _parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     sg.add_argument("--no-progress", action="store_true", help=PROGRESS_HELP)
     sub.add_parser("bench", help="throughput benchmarks: jaxattn bench [--quick] [--out DIR]")
+    everything = [experiment.get(n) for n in experiment.BUILTIN]
     allp = rsub.add_parser(
         "all",
         help="every figure, paper scale",
         description=_wrap(
-            "The capture sweep over σ² = 0.15, 0.0225 at paper scale, the depth grid, the "
-            "tuning experiment, the guiding experiment and the generalisation at their default "
-            "sizes (what make reproduce runs). Given again, it continues an interrupted "
-            "experiment and leaves a finished one as it is."
+            f"Every experiment at its default size, in this order: "
+            f"{', '.join(e.name for e in everything)} (what make reproduce runs). Given again, "
+            "it continues an interrupted experiment and leaves a finished one as it is."
         ),
     )
     allp.add_argument(
         "--out", type=Path, default=Path("results"),
-        help="parent folder of capture/, depth/, tuning/, guiding/ and generalize/ "
+        help=f"parent folder of {', '.join(e.name + '/' for e in everything)} "
         "(default: %(default)s)",
     )  # fmt: skip
     allp.add_argument("--no-progress", action="store_true", help=PROGRESS_HELP)
     allp.add_argument(
         "--force", action="store_true",
-        help="start both experiments afresh, overwriting their folders (default: continue them)",
+        help="start every experiment afresh, overwriting its folder (default: continue them)",
     )  # fmt: skip
     return p
 
@@ -353,226 +297,145 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     return args
 
 
-def _capture_config(args, base=None, base_sweep=None):
-    """The config of the command line: ``base`` (default: the defaults) with the flags applied."""
+def _requirements(exp) -> None:
+    """An experiment's optional modules: one line with how to install a missing one."""
+    import importlib.util
+
+    for module, install in exp.requires.items():
+        if importlib.util.find_spec(module) is None:
+            raise UsageError(f"jaxattn reproduce {exp.name}: needs {module}: {install}")
+
+
+def _resumed(exp, out: Path):
+    """``(cfg, sweep)`` saved in the folder ``out`` of a run of ``exp``; a folder that another
+    experiment made, or whose ``config.json`` is missing or unreadable, is one line."""
+    from jaxattn.app import experiment
+    from jaxattn.files.resume import saved_identity
+
+    ident = saved_identity(out)
+    maker = experiment.made_by(ident)
+    if maker != exp.name:
+        if maker in experiment.names() and experiment.get(maker).resumable:
+            hint = f"resume it with: jaxattn reproduce {maker} --resume {out}"
+        elif maker in experiment.names():
+            hint = f"jaxattn reproduce {maker} does not resume; run it again with --force"
+        else:
+            hint = "it cannot be resumed by this command"
+        raise UsageError(f"{out}: made by jaxattn reproduce {maker or '?'}, not {exp.name}; {hint}")
+    return exp.from_identity(ident)
+
+
+def _config(exp, args, base=None, base_sweep=None):
+    """The config and sweep of the command line: ``base`` (default: the experiment's defaults)
+    with --set, the size flags and --sweep applied, checked."""
     from jaxattn.app import config as C
 
-    cfg = base or C.CaptureExperiment()
+    cfg = base if base is not None else exp.config()
+    for a in args.assignments:
+        name = a.partition("=")[0].strip()
+        if name in exp.fixed:
+            raise C.ConfigError(name, a.partition("=")[2], exp.fixed[name])
     cfg = C.apply_sets(cfg, args.assignments)
-    if args.sets is not None:
-        cfg = C.set_field(cfg, "run.sets", args.sets)
-    if args.trials is not None:
-        cfg = C.set_field(cfg, "run.trials", args.trials)
+    for size in exp.sizes:
+        value = getattr(args, size.flag)
+        if value is not None:
+            cfg = C.set_field(cfg, size.field, value)
     sweep = base_sweep
-    if len(args.sweep) == 1:
-        sweep = C.parse_sweep(cfg, args.sweep[0])
-    elif args.sweep:  # a grid: the Cartesian product of the fields' values
-        sweep = C.parse_sweeps(cfg, args.sweep)
-    cfg = C.validate(C.resolve(cfg))
-    return cfg, sweep
+    sweeps = getattr(args, "sweep", [])
+    if len(sweeps) == 1:
+        sweep = C.parse_sweep(cfg, sweeps[0], exp.sweepable)
+    elif sweeps:  # a grid: the Cartesian product of the fields' values
+        sweep = C.parse_sweeps(cfg, sweeps, exp.sweepable)
+    return exp.prepare(cfg), sweep
 
 
-def _finish(out: Path) -> None:
-    """What every reproduce command prints at its end: the summary table (process 0, which
-    wrote it) and the folder."""
+def _report(exp, out: Path, record) -> None:
+    """What every reproduce command prints at its end (process 0, which wrote the files): the
+    experiment's report, else the ``summary.json`` table; then the folder."""
     from jaxattn.files.summary import print_summary, read_summary
-    from jaxattn.trainer import distributed
-
-    summary = read_summary(out) if distributed.is_primary() else None
-    if summary is not None:
-        print_summary(summary["rows"], summary["field"])
-    _print_wrote(out)
-
-
-def _complete(err) -> None:
-    from jaxattn.files.summary import print_summary, read_summary
-
-    print(err)
-    summary = read_summary(err.out)
-    if summary is not None:
-        print_summary(summary["rows"], summary["field"])
-
-
-def _reproduce_capture(args) -> int:
-    from jaxattn.experiments import capture
-    from jaxattn.files.resume import RunComplete, saved_identity
-
-    out = args.resume or args.out
-    if args.resume and args.force:
-        raise UsageError("jaxattn: --resume and --force exclude each other")
-    base = base_sweep = None
-    if args.resume:  # the saved config; flags given too must not change it
-        base, base_sweep = capture.config_from_identity(saved_identity(out))
-    cfg, sweep = _capture_config(args, base, base_sweep)
-    try:
-        capture.run(
-            cfg, out, sweep, progress=not args.no_progress, force=args.force,
-            resume=bool(args.resume),
-        )  # fmt: skip
-    except RunComplete as err:
-        _complete(err)
-        return 0
-    _finish(out)
-    return 0
-
-
-def _print_wrote(out, detail: str = "") -> None:
     from jaxattn.trainer import distributed
 
     if distributed.is_primary():
-        print(f"wrote {out}{detail}")
+        if exp.report is not None:
+            print("\n".join(exp.report(out, record)))
+        else:
+            summary = read_summary(out)
+            if summary is not None:
+                print_summary(summary["rows"], summary["field"])
+        print(f"wrote {out}")
     else:
         n = distributed.process_count()
         print(f"process {distributed.process_index()} of {n}: done; process 0 wrote {out}")
 
 
-def _reproduce_guiding(args) -> int:
-    from jaxattn.app import config as C
-    from jaxattn.experiments import guiding
-    from jaxattn.files.resume import RunComplete, saved_identity
+def _run_experiment(exp, cfg, out: Path, sweep, *, progress: bool, force: bool, resume: bool):
+    """Run one experiment and print its report; the resume of a finished run prints that it is
+    complete, and the report of what it holds."""
+    from jaxattn.files.resume import RunComplete
 
-    out = args.resume or args.out
-    if args.resume and args.force:
-        raise UsageError("jaxattn: --resume and --force exclude each other")
-    cfg = C.GuidingExperiment()
-    if args.resume:  # the saved config; flags given too must not change it
-        cfg = C.from_dict(C.GuidingExperiment, saved_identity(out)["config"])
-    cfg = C.apply_sets(cfg, args.assignments)
-    if args.sets is not None:
-        cfg = C.set_field(cfg, "run.sets", args.sets)
-    if args.episodes is not None:
-        cfg = C.set_field(cfg, "run.episodes", args.episodes)
-    C.validate_guiding(cfg)
     try:
-        guiding.run(
-            cfg, out, progress=not args.no_progress, force=args.force, resume=bool(args.resume)
-        )
+        record = exp.run(cfg, out, sweep=sweep, progress=progress, force=force, resume=resume)
     except RunComplete as err:
-        _complete(err)
-        return 0
-    _finish(out)
-    return 0
+        print(err)
+        record = None
+    _report(exp, out, record)
 
 
-def _depth_config(args):
-    from jaxattn.app import config as C
-    from jaxattn.experiments import depth
+def _reproduce(args) -> int:
+    """``jaxattn reproduce NAME``, for any registered experiment."""
+    from jaxattn.app import experiment
 
-    for a in args.assignments:
-        name = a.partition("=")[0].strip()
-        if name in ("task.sigma2", "task.flip_every"):
-            raise C.ConfigError(
-                name, a.partition("=")[2], "an axis of the depth grid (not settable)"
-            )
-    cfg = C.apply_sets(depth.default_config(), args.assignments)
-    if args.sets is not None:
-        cfg = C.set_field(cfg, "run.sets", args.sets)
-    if args.trials is not None:
-        cfg = C.set_field(cfg, "run.trials", args.trials)
-        cfg = C.set_field(cfg, "checkpoint.trials", (args.trials,))
-    return C.validate(C.resolve(cfg))
-
-
-def _reproduce_depth(args) -> int:
-    from jaxattn.experiments import depth
-
-    rec = depth.run(_depth_config(args), args.out, progress=not args.no_progress, force=args.force)
-    t = rec["timing"]
-    ran = f"compile {t['compile_s']:.1f} s, train {t['run_s']:.1f} s, {t['chunk_backend']}"
-    _print_wrote(args.out, f" ({ran}, {t['device']})")
-    return 0
-
-
-def _reproduce_tuning(args) -> int:
-    from jaxattn.app import config as C
-    from jaxattn.experiments import tuning
-
-    cfg = tuning.default_config()
-    if args.sets is not None:
-        cfg = C.set_field(cfg, "run.sets", args.sets)
-    if args.trials is not None:
-        cfg = C.set_field(cfg, "run.trials", args.trials)
-        cfg = C.set_field(cfg, "checkpoint.trials", (args.trials,))
-    cfg = C.validate(C.resolve(cfg))
-    record = tuning.run(cfg, args.out, progress=not args.no_progress, force=args.force)
-    print("\n".join(tuning.summary_lines(record)))
-    _print_wrote(args.out)
-    return 0
-
-
-def _needs_gymnax() -> None:
-    import importlib.util
-
-    if importlib.util.find_spec("gymnax") is None:
-        raise UsageError("jaxattn: this command needs gymnax: pip install -e '.[gymnax]'")
-
-
-def _reproduce_generalize(args) -> int:
-    from jaxattn.app import config as C
-
-    _needs_gymnax()
-    cfg = C.GeneralizeExperiment()
-    if args.sets is not None:
-        cfg = C.set_field(cfg, "run.sets", args.sets)
-    if args.episodes is not None:
-        cfg = C.set_field(cfg, "run.episodes", args.episodes)
-    C.validate_generalize(cfg)
-    from jaxattn.experiments import generalize
-
-    record = generalize.run(cfg, args.out, progress=not args.no_progress, force=args.force)
-    print("\n".join(generalize.summary_lines(record)))
-    print(f"wrote {args.out}")
+    exp = experiment.get(args.experiment)
+    _requirements(exp)
+    resume = getattr(args, "resume", None)
+    if resume and args.force:
+        raise UsageError("jaxattn: --resume and --force exclude each other")
+    out = resume or args.out
+    base = base_sweep = None
+    if resume:  # the saved config; flags given too must not change it
+        base, base_sweep = _resumed(exp, out)
+    cfg, sweep = _config(exp, args, base, base_sweep)
+    _run_experiment(
+        exp, cfg, out, sweep, progress=not args.no_progress, force=args.force,
+        resume=bool(resume),
+    )  # fmt: skip
     return 0
 
 
 def _reproduce_all(args) -> int:
-    """Every figure at paper scale. Re-running continues each experiment from its train state
-    (or restarts one stopped before its first save) and leaves a finished one as it is; a folder
-    holding another config's run is refused unless --force."""
-    _needs_gymnax()  # before hours of work, not after
-    from jaxattn.app import config as C
-    from jaxattn.experiments import capture, depth, generalize, guiding, tuning
-    from jaxattn.files.resume import RunComplete, can_resume
+    """Every project experiment at its default size. Given again, it continues each resumable
+    experiment from its train state (or restarts one stopped before its first save), and
+    leaves a finished one as it is; a folder holding another config's run is refused unless
+    --force."""
+    from jaxattn.app import experiment
+    from jaxattn.files.resume import can_resume
 
-    def resuming(out):  # something to continue, else start afresh (nothing finished is lost)
-        return not args.force and can_resume(out)
-
-    def resumable(name, run, cfg, **extra):
-        out = args.out / name
-        resume = resuming(out)
-        try:
-            run(cfg, out, progress=not args.no_progress, force=not resume, resume=resume, **extra)
-        except RunComplete as err:
-            _complete(err)
-            return
-        _finish(out)
-
-    resumable("capture", capture.run, C.CaptureExperiment(), sweep=("task.sigma2", [0.15, 0.0225]))
-    out, cfg = args.out / "depth", depth.default_config()
-    if args.force or not depth.finished(out, cfg):  # a finished grid is not trained again
-        depth.run(cfg, out, progress=not args.no_progress, force=True)
-    print(f"wrote {out}")
-    out, cfg = args.out / "tuning", tuning.default_config()
-    if args.force or not tuning.finished(out, cfg):  # a finished tuning is not run again
-        tuning.run(cfg, out, progress=not args.no_progress, force=True)
-    print(f"wrote {out}")
-    resumable("guiding", guiding.run, C.GuidingExperiment())
-    generalize.run(
-        C.GeneralizeExperiment(),
-        args.out / "generalize",
-        progress=not args.no_progress,
-        force=True,  # minutes, not hours: no train state to continue
-    )
-    print(f"wrote {args.out / 'generalize'}")
+    everything = [experiment.get(name) for name in experiment.BUILTIN]
+    for exp in everything:  # before hours of work, not after
+        _requirements(exp)
+    for exp in everything:
+        out, cfg = args.out / exp.name, exp.default_config()
+        sweep = exp.in_all.get("sweep")
+        if exp.resumable:
+            resume = not args.force and can_resume(out)
+            _run_experiment(
+                exp, cfg, out, sweep, progress=not args.no_progress, force=not resume,
+                resume=resume,
+            )  # fmt: skip
+        elif args.force or exp.finished is None or not exp.finished(out, cfg):
+            _run_experiment(exp, cfg, out, sweep, progress=not args.no_progress, force=True,
+                            resume=False)  # fmt: skip
+        else:
+            print(f"{out}: finished; left as it is")
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["bench"]:  # the benchmark runner sets its own flags before jax starts
-        from jaxattn.benchmarks import run as bench_run
+        import importlib
 
-        return bench_run.main(argv[1:])
+        return importlib.import_module("jaxattn.benchmarks.run").main(argv[1:])
     from jaxattn.trainer import distributed
 
     worker = distributed.worker_cluster()  # a process of a multi-process run (supervised)
@@ -629,22 +492,17 @@ def _run(argv: list[str], worker=None) -> int:
             distributed.join(worker)
         elif args.command == "reproduce":
             _start_backend()
-        if args.command == "reproduce" and args.experiment == "capture":
-            return _reproduce_capture(args)
-        if args.command == "reproduce" and args.experiment == "guiding":
-            return _reproduce_guiding(args)
-        if args.command == "reproduce" and args.experiment == "depth":
-            return _reproduce_depth(args)
-        if args.command == "reproduce" and args.experiment == "generalize":
-            return _reproduce_generalize(args)
-        if args.command == "reproduce" and args.experiment == "tuning":
-            return _reproduce_tuning(args)
         if args.command == "reproduce" and args.experiment == "all":
             return _reproduce_all(args)
+        if args.command == "reproduce":
+            return _reproduce(args)
         if args.command == "show" and args.what == "guiding":
-            from jaxattn.experiments import show_guiding
+            import importlib
 
-            for path in show_guiding.main(args.out, progress=not args.no_progress):
+            from jaxattn.app.experiment import SHOW
+
+            show = importlib.import_module(SHOW[args.what])
+            for path in show.main(args.out, progress=not args.no_progress):
                 print(f"wrote {path}")
             return 0
         raise UsageError(f"jaxattn: unknown command {args.command}")
@@ -695,7 +553,7 @@ def _io_message(err: OSError, args) -> str:
         what = str(name)
     where = f"{out}: " if out is not None else ""
     again = "then run the command again"
-    if out is not None and "resume" in vars(args):  # capture, guiding
+    if out is not None and "resume" in vars(args):  # a resumable experiment
         again = f"then continue the run: jaxattn reproduce {args.experiment} --resume {out}"
     elif getattr(args, "experiment", None) == "all":
         again = f"then continue: jaxattn reproduce all --out {out}"

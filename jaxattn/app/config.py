@@ -192,18 +192,20 @@ _REWARD = {"lo": -1e6, "hi": 1e6, "text": "must be a finite number"}
 class GuidingConfig:
     """The guiding learning task (docs/spec.md §3; its meshes are chosen in the guiding task)."""
 
-    # s of simulated time per episode (chosen by the guiding study: docs/results/guiding.md)
+    # docs/spec.md §3: the library's GuidingParams and GuidingTask read the same defaults
     time_limit: float = bounded(
-        30.0, lo=1, hi=3600, text="must be a number of seconds in [1, 3600]"
-    )
+        D.GUIDING_TIME_LIMIT, lo=1, hi=3600, text="must be a number of seconds in [1, 3600]"
+    )  # s of simulated time per episode (chosen by the guiding study)
     # bins over [0, 1] of the 7 Table II features (neck yaw; guided robot's image centre, cos,
-    # sin; cage's image centre, left edge, right edge); each detectable one also gets a bin
-    # of its own for "not detected" (chosen by the guiding study: docs/results/guiding.md)
-    feature_bins: tuple[int, ...] = bounded((1, 3, 1, 1, 3, 1, 1), each=True, **_BINS)
-    ydot_bins: int = bounded(3, **_BINS)  # bins of the estimator's prediction over [0, 1] (chosen)
-    reward_overlap: float = bounded(0.1, **_REWARD)  # guided robot and cage overlap (paper)
-    reward_toward: float = bounded(1.0, **_REWARD)  # from an overlap, moving toward it (paper)
-    reward_success: float = bounded(10.0, **_REWARD)  # guided robot in the cage, seen (paper)
+    # sin; cage's image centre, left edge, right edge), each detectable one with a bin of its
+    # own for "not detected" (chosen by the guiding study)
+    feature_bins: tuple[int, ...] = bounded(
+        tuple(D.GUIDING_FEATURE_BINS.values()), each=True, **_BINS
+    )
+    ydot_bins: int = bounded(D.GUIDING_YDOT_BINS, **_BINS)  # the estimator's prediction (chosen)
+    reward_overlap: float = bounded(D.GUIDING_REWARDS["reward_overlap"], **_REWARD)  # (paper)
+    reward_toward: float = bounded(D.GUIDING_REWARDS["reward_toward"], **_REWARD)  # (paper)
+    reward_success: float = bounded(D.GUIDING_REWARDS["reward_success"], **_REWARD)  # (paper)
 
 
 _SEED = {"lo": 0, "hi": 2**32 - 1, "integer": True}
@@ -426,7 +428,7 @@ def apply_sets(cfg, assignments: list[str]):
     return cfg
 
 
-def parse_sweep(cfg, text: str) -> tuple[str, list]:
+def parse_sweep(cfg, text: str, sweepable=None) -> tuple[str, list]:
     """``FIELD=V1,V2,...`` -> (field, values).
 
     A per-layer field (``learner.alpha``, ``learner.lam``) separates its sweep values with
@@ -434,17 +436,19 @@ def parse_sweep(cfg, text: str) -> tuple[str, list]:
     together, 0.05 then 0.08; ``learner.alpha=0.08,0;0,0.08`` sweeps per-layer tuples), or
     brackets its tuples (``learner.alpha=[0.08,0],[0,0.08]``). ``learner.alpha=0.05,0.08``
     could mean either, so it is refused with that hint. The whole list may be bracketed too
-    (``task.flip_every=[1,2]``).
+    (``task.flip_every=[1,2]``). ``sweepable``: the fields a sweep may change (default:
+    :data:`SWEEPABLE`, the capture task's and the learners' traced fields).
     """
+    sweepable = SWEEPABLE if sweepable is None else sweepable
     name, eq, rest = text.partition("=")
     name = name.strip()
     if not eq:
         raise ConfigError("--sweep", text, "expected FIELD=V1,V2,...")
     if name not in field_names(cfg):
         raise _unknown(cfg, name, text)
-    if name not in SWEEPABLE:
+    if name not in sweepable:
         raise ConfigError(
-            name, rest, f"not sweepable (static shape); sweepable: {', '.join(sorted(SWEEPABLE))}"
+            name, rest, f"not sweepable (static shape); sweepable: {', '.join(sorted(sweepable))}"
         )
     per_layer = name.startswith("learner.") and isinstance(get_field(cfg, name), tuple)
     if per_layer and "," in rest and ";" not in rest and "[" not in rest:
@@ -465,11 +469,11 @@ def parse_sweep(cfg, text: str) -> tuple[str, list]:
     return name, values
 
 
-def parse_sweeps(cfg, texts) -> list[tuple[str, list]]:
+def parse_sweeps(cfg, texts, sweepable=None) -> list[tuple[str, list]]:
     """Several ``--sweep FIELD=V1,V2,...`` (:func:`parse_sweep` each) -> ``[(field, values)]``,
     the axes of a grid whose points are the Cartesian product of the values (first field
     outermost). A field given twice is refused."""
-    axes = [parse_sweep(cfg, t) for t in texts]
+    axes = [parse_sweep(cfg, t, sweepable) for t in texts]
     names = [name for name, _ in axes]
     for i, name in enumerate(names):
         if name in names[:i]:
@@ -527,7 +531,7 @@ def _check(ok: bool, name: str, value, allowed: str):
         raise ConfigError(name, value, allowed)
 
 
-def _validate_learner(lc: LearnerConfig, allowed_layers=(1, 2, 3)) -> None:
+def validate_learner(lc: LearnerConfig, allowed_layers=(1, 2, 3)) -> None:
     """The learner's fields: their ranges, and the rules that tie them to ``layers``."""
     _check(
         isinstance(lc.layers, int)
@@ -548,30 +552,6 @@ def _validate_learner(lc: LearnerConfig, allowed_layers=(1, 2, 3)) -> None:
     check_fields(lc, "learner")
 
 
-def validate_guiding(cfg: GuidingExperiment) -> GuidingExperiment:
-    """Check every field of the guiding experiment before anything compiles."""
-    t = cfg.task
-    _check(
-        isinstance(t.feature_bins, tuple) and len(t.feature_bins) == 7,
-        "task.feature_bins",
-        t.feature_bins,
-        "must have 7 values, one per Table II feature",
-    )
-    check_fields(t, "task")
-    _validate_learner(cfg.learner, allowed_layers=(2,))  # the guiding task has two layers
-    check_fields(cfg.estimator, "estimator")
-    check_fields(cfg.run, "run")
-    check_fields(cfg.checkpoint, "checkpoint")
-    return cfg
-
-
-def validate_generalize(cfg: GeneralizeExperiment) -> GeneralizeExperiment:
-    """Check every field of the generalisation experiment before anything compiles."""
-    _validate_learner(cfg.learner)
-    check_fields(cfg.run, "run")
-    return cfg
-
-
 def validate(cfg: CaptureExperiment) -> CaptureExperiment:
     """Check every field (types, ranges, combinations) before anything compiles: the ranges
     declared beside the fields (:class:`Range`), then the rules that tie fields together."""
@@ -589,7 +569,7 @@ def validate(cfg: CaptureExperiment) -> CaptureExperiment:
         v = getattr(t, name)
         ok = isinstance(v, tuple | list) and len(v) == 2 and all(_finite(x) for x in v)
         _check(ok and v[0] < v[1], f"task.{name}", v, _INTERVAL)
-    _validate_learner(cfg.learner)
+    validate_learner(cfg.learner)
     check_fields(r, "run")
     for tr in c.trials:
         _check(

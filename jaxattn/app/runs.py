@@ -11,6 +11,7 @@ from __future__ import annotations
 import itertools
 import os
 from collections.abc import Sequence
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -134,8 +135,80 @@ def check_memory(est: dict[str, int], points: int) -> None:
     )
 
 
-def build_capture(cfg: C.CaptureExperiment, sweep: tuple[str, Sequence] | None = None):
-    """``(task, layers, tparams [W], lparams [W, L], learner names)`` for a config and sweep.
+class Batch(NamedTuple):
+    """What the trainer takes, built from configs: the static ``task`` and its ``layers``;
+    ``tparams`` (leaves [W, ...]) and ``lparams`` (leaves [W, L, ...]), one row per config (a
+    sweep value or grid point); the learners' ``names``."""
+
+    task: Any
+    layers: L.Layers
+    tparams: Any
+    lparams: L.LearnerParams
+    names: tuple[str, ...]
+
+
+def build_batch(task, cfgs: Sequence, task_params, learners=None) -> Batch:
+    """The one builder of a batch: ``task`` (static, shared by every config), the traced
+    ``task_params(cfg)`` of each config of ``cfgs`` and its learners ``learners(cfg, n_layers)``
+    (default: :func:`learner_params` of ``cfg.learner``), stacked along the sweep axis W."""
+    learners = learners or (lambda c, n: learner_params(c.learner, n))
+    layers = L.Layers.of(task)
+    # NumPy throughout: the trainer puts them on its devices. Eager jnp stacking compiles a
+    # small program per leaf, and even jnp.asarray compiles one per dtype and shape.
+    tparams = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]),
+                           *[task_params(c) for c in cfgs])  # fmt: skip
+    lps = [learners(c, layers.n_layers) for c in cfgs]
+    lparams = jax.tree.map(
+        lambda *xs: np.stack([np.asarray(x) for x in xs]), *map(L.stack_learners, lps)
+    )
+    return Batch(task, layers, tparams, lparams, tuple(lps[0]))
+
+
+def check_static(cfg, cfgs: Sequence, sweepable) -> None:
+    """Refuse configs that differ from ``cfg`` in a field outside ``sweepable`` (a static
+    field: one compiled call trains them all)."""
+    for c in cfgs:
+        static = [
+            f
+            for f in C.field_names(cfg)
+            if f not in sweepable and C.get_field(c, f) != C.get_field(cfg, f)
+        ]
+        if static:
+            raise ValueError(f"train_configs: {static[0]} differs between configs (static)")
+
+
+def batch_memory(batch: Batch, *, sets: int, trials: int, chunk: int, snapshots: int = 0,
+                 start_trial: int = 0) -> dict[str, int]:  # fmt: skip
+    """:func:`estimate_memory` of training ``batch``'s runs on ``sets`` sets."""
+    return estimate_memory(
+        batch.layers, points=_points(batch), sets=sets, learners=len(batch.names),
+        runs=len(batch.names) + len(batch.task.references), trials=trials - start_trial,
+        chunk=min(chunk, trials), steps=batch.task.max_steps, snapshots=snapshots,
+    )  # fmt: skip
+
+
+def _points(batch: Batch) -> int:
+    """The sweep values (grid points) of a batch: the length of its W axis."""
+    return int(np.shape(jax.tree.leaves(batch.lparams)[0])[0])
+
+
+def train_batch(batch: Batch, *, sets: int, trials: int, seed: int, chunk: int,
+                snapshot_trials=(), **kwargs) -> TrainResult:  # fmt: skip
+    """Train ``batch`` in one compiled call (:func:`jaxattn.trainer.train.train`), refused
+    first (:class:`GridTooLarge`) when its memory estimate is above :func:`memory_limit`.
+    ``kwargs`` go to ``train`` (``set_ids``, ``on_chunk``, ``tables``, ``start_trial``, ...)."""
+    n_sets = len(kwargs["set_ids"]) if kwargs.get("set_ids") is not None else sets
+    start = kwargs.get("start_trial", 0)
+    est = batch_memory(batch, sets=n_sets, trials=trials, chunk=chunk,
+                       snapshots=len(snapshot_trials), start_trial=start)  # fmt: skip
+    check_memory(est, _points(batch))
+    kwargs.setdefault("options", CompileOptions(cpu_compiler_options=FAST_CPU_COMPILE))
+    return train(*batch, sets=sets, trials=trials, seed=seed, chunk=chunk,
+                 snapshot_trials=snapshot_trials, **kwargs)  # fmt: skip
+
+
+def build_capture(cfg: C.CaptureExperiment, sweep: tuple[str, Sequence] | None = None) -> Batch:
+    """The :class:`Batch` of a capture config and sweep.
 
     The sweep may only change traced fields (``config.SWEEPABLE``): the static task and mesh
     are those of ``cfg``.
@@ -143,20 +216,12 @@ def build_capture(cfg: C.CaptureExperiment, sweep: tuple[str, Sequence] | None =
     return build_configs(cfg, sweep_configs(cfg, sweep))
 
 
-def build_configs(cfg: C.CaptureExperiment, cfgs: Sequence[C.CaptureExperiment]):
+def build_configs(cfg: C.CaptureExperiment, cfgs: Sequence[C.CaptureExperiment]) -> Batch:
     """:func:`build_capture` for any list of configs that differ from ``cfg`` only in traced
     fields (a grid over several fields, e.g. ``jaxattn reproduce depth``'s sigma2 x n): one
     sweep value per config, all trained in one compiled call."""
     task = capture_task(cfg.task, cfg.learner.layers)
-    layers = L.Layers(task.mesh, task.layer_dims, task.n_actions)
-    tps = [capture_params(c.task) for c in cfgs]
-    # NumPy throughout: the trainer puts them on its devices. Eager jnp stacking compiles a
-    # small program per leaf, and even jnp.asarray compiles one per dtype and shape.
-    tparams = jax.tree.map(lambda *xs: np.stack(xs), *tps)
-    lps = [learner_params(c.learner, layers.n_layers) for c in cfgs]
-    names = tuple(lps[0])
-    lparams = jax.tree.map(lambda *xs: np.stack(xs), *map(L.stack_learners, lps))
-    return task, layers, tparams, lparams, names
+    return build_batch(task, cfgs, lambda c: capture_params(c.task))
 
 
 def train_capture(
@@ -176,35 +241,26 @@ def train_configs(
 ) -> TrainResult:
     """Train the configs ``cfgs`` (traced variations of ``cfg``, see :func:`build_configs`) as
     the sweep values of one compiled call; sets, trials, seed and snapshots are ``cfg``'s.
-    A call whose memory estimate (:func:`train_memory`) is above :func:`memory_limit` is
-    refused before anything compiles (:class:`GridTooLarge`)."""
+    A call whose memory estimate is above :func:`memory_limit` is refused before anything
+    compiles (:class:`GridTooLarge`)."""
     cfg = C.validate(C.resolve(cfg))
     for c in cfgs:
         C.validate(c)
-        static = [
-            f
-            for f in C.field_names(cfg)
-            if f not in C.SWEEPABLE and C.get_field(c, f) != C.get_field(cfg, f)
-        ]
-        if static:
-            raise ValueError(f"train_configs: {static[0]} differs between configs (static)")
-    task, layers, tparams, lparams, names = build_configs(cfg, cfgs)
-    kwargs.setdefault("chunk", cfg.run.chunk)
-    check_memory(train_memory(cfg, len(cfgs), task, layers, len(names), kwargs), len(cfgs))
-    kwargs.setdefault("backend", cfg.run.backend)
-    kwargs.setdefault("snapshot_trials", cfg.checkpoint.trials)
-    kwargs.setdefault("options", CompileOptions(cpu_compiler_options=FAST_CPU_COMPILE))
-    return train(
-        task,
-        layers,
-        tparams,
-        lparams,
-        names,
-        sets=cfg.run.sets,
-        trials=cfg.run.trials,
-        seed=cfg.run.seed,
-        **kwargs,
-    )
+    check_static(cfg, cfgs, C.SWEEPABLE)
+    return train_run(cfg, build_configs(cfg, cfgs), **kwargs)
+
+
+def train_run(cfg, batch: Batch, **kwargs) -> TrainResult:
+    """:func:`train_batch` with the sizes, seed, chunk, backend and snapshots of ``cfg``'s
+    ``run`` (``trials`` or ``episodes``) and ``checkpoint`` sections; ``kwargs`` override them."""
+    run = cfg.run
+    kwargs.setdefault("chunk", run.chunk)
+    if hasattr(run, "backend"):
+        kwargs.setdefault("backend", run.backend)
+    checkpoint = getattr(cfg, "checkpoint", None)
+    kwargs.setdefault("snapshot_trials", getattr(checkpoint, "trials", ()))
+    trials = run.trials if hasattr(run, "trials") else run.episodes
+    return train_batch(batch, sets=run.sets, trials=trials, seed=run.seed, **kwargs)
 
 
 def train_memory(cfg, points: int, task, layers: L.Layers, learners: int, kwargs) -> dict:

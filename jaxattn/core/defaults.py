@@ -32,6 +32,29 @@ CAPTURE_TASK = {
     "ydot_cells": 6,  # (chosen)
 }
 
+# -- the guiding task (docs/spec.md §3) ---------------------------------------------------------
+# GuidingParams (jaxattn.tasks.guiding.env), GuidingTask and its mesh (jaxattn.tasks.guiding.task)
+# and the experiment's GuidingConfig take these
+GUIDING_TIME_LIMIT = 30.0  # s of simulated time per episode (chosen by the guiding study)
+# bins over [0, 1] of the 7 Table II features, in Table II's order; each feature that can go
+# undetected also gets a bin of its own for "not detected" (chosen by the guiding study: coarse,
+# so the tables can be learned from a few hundred episodes)
+GUIDING_FEATURE_BINS = {
+    "neck_yaw": 1,
+    "other_image_x": 3,
+    "other_cos": 1,
+    "other_sin": 1,
+    "cage_image_x": 3,
+    "cage_left_edge_x": 1,
+    "cage_right_edge_x": 1,
+}
+GUIDING_YDOT_BINS = 3  # bins of the estimator's prediction over [0, 1] (chosen)
+GUIDING_REWARDS = {  # (paper)
+    "reward_overlap": 0.1,  # the guided robot and the cage overlap in the image
+    "reward_toward": 1.0,  # from an overlap, the guiding robot moves toward the guided one
+    "reward_success": 10.0,  # the guided robot is in the cage, and seen there
+}
+
 # -- runs (docs/spec.md §2) ---------------------------------------------------------------------
 SETS = 100  # independent sets a figure (paper)
 TRIALS = 20_000  # trials a set (paper)

@@ -68,6 +68,12 @@ class Layers:
         if self.n_actions < 1:
             raise ValueError("layers: n_actions must be >= 1")
 
+    @classmethod
+    def of(cls, task) -> Layers:
+        """A task's layers: its ``mesh``, ``layer_dims`` and ``n_actions`` (the task protocol,
+        :class:`jaxattn.trainer.protocol.Task`)."""
+        return cls(task.mesh, task.layer_dims, task.n_actions)
+
     @property
     def n_layers(self) -> int:
         return len(self.dims)

@@ -30,25 +30,30 @@ COLORS = {
     "random": "tab:gray",
     "scripted": "black",
 }
-LABELS = {
-    "sarsa1": "SARSA1 (layer 1: Δx, Δy)",
-    "sarsa2": "SARSA2 (layer 2: Δx, Δy, ẏ)",
-    "sarsa3": "SARSA3 (layer 3: Δx, Δy, ẏ, ẏ_prev)",
-    "proposed": "proposed (layers 1 + 2)",
-    "proposed2": "proposed2 (layers 1 + 2)",
+# What the capture task's layers see (the labels' default)
+CAPTURE_LAYERS = ("Δx, Δy", "Δx, Δy, ẏ", "Δx, Δy, ẏ, ẏ_prev")
+REFERENCES = {
     "reference1": "reference 1: follow y(t)",
     "reference2": "reference 2: follow y(t) + u",
     "random": "random policy",
 }
 
 
-def learner_labels(n_layers: int) -> dict[str, str]:
-    """:data:`LABELS` with ``proposed`` naming the layers it uses when there are K of them."""
-    layers = " + ".join(str(k + 1) for k in range(n_layers))
-    return dict(LABELS, proposed=f"proposed (layers {layers})")
+def learner_labels(n_layers: int, layer_names=CAPTURE_LAYERS, others=None) -> dict[str, str]:
+    """Every figure's legend label of each run: ``sarsaK`` with what its layer sees
+    (``layer_names[K - 1]``), ``proposed`` with the K layers it adds, ``proposed2`` with
+    layers 1 + 2, and the reference policies (``others`` adds or replaces entries)."""
+    labels = {f"sarsa{k + 1}": f"SARSA{k + 1} (layer {k + 1}: {name})"
+              for k, name in enumerate(layer_names)}  # fmt: skip
+    labels["proposed"] = f"proposed (layers {' + '.join(str(k + 1) for k in range(n_layers))})"
+    labels["proposed2"] = "proposed2 (layers 1 + 2)"
+    return labels | REFERENCES | (others or {})
 
 
-def _save(fig, path, tight: bool = True) -> Path:
+LABELS = learner_labels(2)  # the capture task's, K = 2
+
+
+def save(fig, path, tight: bool = True) -> Path:
     """Write ``fig`` (atomically) and close it. ``tight`` crops to the drawn content, which
     draws the figure twice; a figure laid out on a fixed grid with its own margins skips it. A
     write that fails (a full disk) leaves no partial file."""
@@ -149,7 +154,7 @@ def _curve_panels(curves, n, windows, path, title, xlabel, dotted, labels,
                   spread=", mean ± std over sets", hide_in_last=()) -> Path:  # fmt: skip
     """:func:`_curve_figure`, written to ``path``."""
     fig = _curve_figure(curves, n, windows, title, xlabel, dotted, labels, spread, hide_in_last)
-    return _save(fig, path, tight=False)  # constrained layout keeps the legend in the figure
+    return save(fig, path, tight=False)  # constrained layout keeps the legend in the figure
 
 
 def success_curves(
@@ -237,7 +242,7 @@ def sweep_summary(
     ax.set_title(title or f"final success against {field}, mean ± SE over sets", fontsize=11)
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=3, frameon=False)
     ax.grid(alpha=0.3, axis="y")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 SHORT = {"task.sigma2": "σ²", "task.u0": "u₀", "task.robot_radius": "R", "task.move": "Δ",
@@ -308,7 +313,7 @@ def sweep_grid(axes, final: dict[str, list[float]], path, se=None, title: str = 
             ax.set_ylabel(QUANTITIES.get(axes[0][0], axes[0][0]), fontsize=8)
     fig.colorbar(im, ax=grid, location="right", shrink=0.8, label="final success")
     fig.suptitle(title or "final success over the grid, mean ± SE over sets", fontsize=10)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def tuning_maps(record: dict, path) -> Path:
@@ -353,7 +358,7 @@ def tuning_maps(record: dict, path) -> Path:
         f"α = {record['paper_point']['alpha']:g}, ε = {record['paper_point']['epsilon']:g}",
         fontsize=10,
     )  # fmt: skip
-    return _save(fig, path)
+    return save(fig, path)
 
 
 # -- Q-tables: dominance (Fig. 4), greedy policies, table slices -----------------------------
@@ -477,7 +482,7 @@ def dominance_maps(
     )  # fmt: skip
     if title:
         fig.suptitle(_fill(title, n))
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def dominance_rows(rows, mesh, path, robot_radius: float | None = None, title: str = "") -> Path:
@@ -509,7 +514,7 @@ def dominance_rows(rows, mesh, path, robot_radius: float | None = None, title: s
     )  # fmt: skip
     if title:
         fig.suptitle(_fill(title, nc))
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def policy_maps(
@@ -572,7 +577,7 @@ def policy_maps(
     bar.set_label(f"{value_label} ({over}; dark grey: untouched)")
     if title:
         fig.suptitle(title, y=1 - 0.2 / height)
-    return _save(fig, path, tight=False)  # the fixed grid has its margins
+    return save(fig, path, tight=False)  # the fixed grid has its margins
 
 
 def policy_row(
@@ -606,7 +611,7 @@ def policy_row(
     bar.set_label(_fill(f"{value_label}; dark grey: untouched", n), fontsize=9)
     if title:
         fig.suptitle(_fill(title, n), fontsize=11)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def q_slices(tables, meshes, path, action_names=("left", "stay", "right"), title="") -> Path:
@@ -653,7 +658,7 @@ def q_slices(tables, meshes, path, action_names=("left", "stay", "right"), title
         bar.ax.tick_params(labelsize=7)
     if title:
         fig.suptitle(title)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def success_curves_from_metrics(
@@ -681,113 +686,3 @@ def success_curves_from_metrics(
         ]
 
     return _curve_panels(curves, n, windows, path, title, xlabel, dotted, None)
-
-
-# -- the depth phase diagram (jaxattn reproduce depth) ----------------------------------------
-
-
-def depth_diagram(record: dict, path, threshold: float = 3.0) -> Path:
-    """Heatmaps over (σ², n) of ``depth.json``'s paired differences, and beside them the gap
-    between the references (reference 2 − reference 1, which bounds what knowing u can give).
-
-    Each cell shows ``value ± SE``; a black frame and bold text mark ``|value| > threshold·SE``.
-    The three learner differences share one diverging colour scale (red: the first learner is
-    better); the reference gap has its own.
-    """
-    from matplotlib.patches import Rectangle
-
-    cells = record["cells"]
-    sig = sorted({c["sigma2"] for c in cells})
-    ns = sorted({c["n"] for c in cells})
-    labels = [k for k in cells[0]["differences"] if not k.startswith("reference")]
-    gap_label = next(k for k in cells[0]["differences"] if k.startswith("reference"))
-
-    def grid(label, key):
-        g = np.full((len(ns), len(sig)), np.nan)
-        for c in cells:
-            g[ns.index(c["n"]), sig.index(c["sigma2"])] = c["differences"][label][key]
-        return g
-
-    panels = [(label, grid(label, "value"), grid(label, "se")) for label in labels]
-    gap = (gap_label, grid(gap_label, "value"), grid(gap_label, "se"))
-    lim = max(1e-3, float(np.nanmax([np.nanmax(np.abs(v)) for _, v, _ in panels])))
-    fig, axes = plt.subplots(
-        1, len(panels) + 1, figsize=(4.4 * (len(panels) + 1), 3.6), layout="constrained"
-    )
-    for ax, (label, v, se) in zip(axes, panels + [gap], strict=True):
-        is_gap = label == gap_label
-        if is_gap:
-            im = ax.imshow(v, cmap="Greys", vmin=0.0, vmax=max(1e-3, float(np.nanmax(v))))
-        else:
-            im = ax.imshow(v, cmap="RdBu_r", vmin=-lim, vmax=lim)
-        for i in range(len(ns)):
-            for j in range(len(sig)):
-                if np.isnan(v[i, j]):
-                    continue
-                strong = abs(v[i, j]) > threshold * se[i, j]
-                dark = abs(v[i, j]) > 0.6 * (float(np.nanmax(v)) if is_gap else lim)
-                ax.text(
-                    j,
-                    i,
-                    f"{v[i, j]:+.3f}\n±{se[i, j]:.3f}",
-                    ha="center",
-                    va="center",
-                    fontsize=7.5,
-                    fontweight="bold" if strong else "normal",
-                    color="white" if dark else "black",
-                )
-                if strong and not is_gap:
-                    ax.add_patch(
-                        Rectangle((j - 0.47, i - 0.47), 0.94, 0.94, fill=False, ec="k", lw=1.8)
-                    )
-        ax.set_xticks(range(len(sig)), [f"{s:g}" for s in sig], fontsize=8)
-        ax.set_yticks(range(len(ns)), [str(n) for n in ns])
-        ax.set_xlabel("σ² [m²] (agent's noise)")
-        ax.set_ylabel("n (flip period of u)")
-        ax.set_title(label + (" (bound)" if is_gap else ""), fontsize=10)
-        fig.colorbar(im, ax=ax, location="bottom", shrink=0.8, label="final success difference")
-    fig.suptitle(
-        f"When does attentive depth pay? {record['sets']} sets × {record['trials']:,} trials a "
-        f"cell; framed, bold: |difference| > {threshold:g} SE (paired over sets)",
-        fontsize=10,
-    )
-    return _save(fig, path)
-
-
-def generalize_curves(record: dict, path) -> Path:
-    """``generalize.png`` from ``generalize.json``: one column per environment, success (top) and
-    return (bottom) against episodes, set-mean moving averages ± one standard error across
-    sets."""
-    envs = record["environments"]
-    fig, axes = plt.subplots(
-        2, len(envs), figsize=(5.0 * len(envs), 7.2), squeeze=False, layout="constrained"
-    )
-    for j, env in enumerate(envs.values()):
-        for row, (key, ylabel) in enumerate((("success", "success rate"), ("return", "return"))):
-            ax = axes[row][j]
-            for learner, d in env["learners"].items():
-                m = np.asarray(d[f"{key}_curve"])
-                se = np.asarray(d[f"{key}_curve_se"])
-                x = np.arange(1, len(m) + 1)
-                color = COLORS.get(learner)
-                label = {"sarsa1": "SARSA1 (layer 1: positions)",
-                         "sarsa2": "SARSA2 (layer 2: + velocities)",
-                         "proposed": "proposed (layers 1 + 2)"}.get(learner, learner)  # fmt: skip
-                ax.plot(x, m, color=color, lw=1.5, label=label)
-                ax.fill_between(x, m - se, m + se, color=color, alpha=0.25, lw=0)
-            ax.set_xlim(1, record["episodes"])
-            ax.grid(alpha=0.3)
-            ax.set_xlabel("episode")
-            ax.set_ylabel(ylabel)
-            if row == 0:  # rare successes (CartPole) stay visible: the top follows the data
-                top = max(max(d["success_curve"]) for d in env["learners"].values())
-                ax.set_ylim(0, min(1.0, max(0.05, 1.15 * top)))
-                ax.set_title(f"{env['gymnax_id']}: {env['success']}", fontsize=10)
-    axes[0][0].legend(loc="upper left", fontsize=8)
-    w = next(iter(envs.values()))["window"]
-    fig.suptitle(
-        f"attention depth beyond the capture task: {w}-episode moving averages, "
-        f"mean ± SE over {record['sets']} sets",
-        fontsize=11,
-    )
-    return _save(fig, path)

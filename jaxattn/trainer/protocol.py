@@ -32,12 +32,18 @@ class Task(Protocol):
     """A task the trainer can run (:func:`jaxattn.trainer.train.train`).
 
     Attributes:
+      mesh: the :class:`jaxattn.core.mesh.StateMesh` over every observation dimension.
+      layer_dims: for each of its layers, how many leading observation dimensions it sees
+        (``tuple[int, ...]``, strictly increasing, the last ``mesh.ndim``): with ``mesh`` and
+        ``n_actions``, the task's :class:`jaxattn.core.learners.Layers` (``Layers.of(task)``).
       n_actions: the number of discrete actions, ``int``.
       max_steps: the most steps an episode lasts (its time limit), ``int``.
       references: name -> policy ``(state, params) -> int32 []``: fixed policies that act
         without learning beside the learners (an empty mapping if there are none).
     """
 
+    mesh: Any
+    layer_dims: tuple[int, ...]
     n_actions: int
     max_steps: int
     references: Mapping[str, Callable[[State, Params], Array]]
@@ -81,6 +87,8 @@ class KernelTask(Task, Protocol):
 
 
 TASK_MEMBERS = (
+    "mesh",
+    "layer_dims",
     "n_actions",
     "max_steps",
     "references",
@@ -108,6 +116,5 @@ def check_task(task, where: str = "train") -> None:
         kind = "method" if name in CALLABLES else "attribute"
         raise TypeError(
             f"{where}: task {type(task).__name__} has no {kind} {name!r} of the task protocol "
-            "(jaxattn.trainer.protocol.Task: n_actions, max_steps, references, draw_trial, "
-            "reset_from_noise, step_from_noise, observe)"
+            f"(jaxattn.trainer.protocol.Task: {', '.join(TASK_MEMBERS)})"
         )

@@ -26,8 +26,8 @@ Rewards (docs/spec.md §3, paper values), one per primitive, the largest that ap
   guided robot at the start exceeds ``toward_threshold``, 0.05 m, chosen);
 - 0.1 when the guided robot and the cage overlap in the image after the primitive;
 - 0 otherwise.
-The episode also ends once its simulated time reaches ``time_limit`` (150 s, chosen);
-``info["truncated"]`` marks that case.
+The episode also ends once its simulated time reaches ``time_limit`` (30 s, chosen:
+docs/spec.md §3); ``info["truncated"]`` marks that case.
 """
 
 from __future__ import annotations
@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from jaxattn.core import defaults as D
 from jaxattn.tasks.guiding import guided as guided_lib
 from jaxattn.tasks.guiding import primitives as prim
 from jaxattn.tasks.guiding import sensing
@@ -86,11 +87,11 @@ class GuidingParams:
     guided: guided_lib.GuidedParams = dataclasses.field(default_factory=guided_lib.GuidedParams)
     guide: prim.GuideParams = dataclasses.field(default_factory=prim.GuideParams)
     fov_half: float = 1.0  # rad: 2 rad field of view (paper)
-    time_limit: float = 150.0  # s of simulated time per episode (chosen)
+    time_limit: float = D.GUIDING_TIME_LIMIT  # s of simulated time per episode (chosen)
     toward_threshold: float = 0.05  # m (chosen)
-    reward_overlap: float = 0.1  # paper
-    reward_toward: float = 1.0  # paper
-    reward_success: float = 10.0  # paper
+    reward_overlap: float = D.GUIDING_REWARDS["reward_overlap"]  # paper
+    reward_toward: float = D.GUIDING_REWARDS["reward_toward"]  # paper
+    reward_success: float = D.GUIDING_REWARDS["reward_success"]  # paper
     geometry: ArenaGeometry = struct.field(pytree_node=False, default=GEOMETRY)
     physics: PhysicsConfig = struct.field(pytree_node=False, default_factory=PhysicsConfig)
     control_substeps: int = struct.field(pytree_node=False, default=2)  # 0.1 s control period

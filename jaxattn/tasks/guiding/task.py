@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from jaxattn.core import defaults as D
 from jaxattn.core import estimator as E
 from jaxattn.core.mesh import StateMesh, cell_index
 from jaxattn.tasks import guiding as G
@@ -38,19 +39,11 @@ from jaxattn.tasks.guiding.env import make_template
 from jaxattn.tasks.guiding.model import QPOS
 from jaxattn.tasks.guiding.sensing import wrap_angle
 
-# Bins over [0, 1] of each Table II feature (chosen: coarse, so the tables can be learned from a
-# few hundred episodes; see the README). 0 bins means the feature is always detected.
-FEATURE_BINS = {
-    "neck_yaw": 2,
-    "other_image_x": 3,
-    "other_cos": 2,
-    "other_sin": 2,
-    "cage_image_x": 3,
-    "cage_left_edge_x": 1,
-    "cage_right_edge_x": 1,
-}
+# Bins over [0, 1] of each Table II feature (0 bins: the feature is always detected) and of
+# the estimator's prediction, each plus one for "not detected" (docs/spec.md §3)
+FEATURE_BINS = dict(D.GUIDING_FEATURE_BINS)
 ALWAYS_DETECTED = ("neck_yaw",)
-YDOT_BINS = 3  # bins of the estimator's prediction over [0, 1] (plus "not detected")
+YDOT_BINS = D.GUIDING_YDOT_BINS
 
 
 def feature_range(name: str, bins: int) -> tuple[float, float, int]:
@@ -92,7 +85,7 @@ class GuidingTask:
     """Static configuration of the guiding learning task."""
 
     mesh: StateMesh = table2_mesh()
-    time_limit: float = 150.0  # s, must equal the env params' time_limit (checked in params())
+    time_limit: float = D.GUIDING_TIME_LIMIT  # s, equal to the env params' (checked in params())
     name: str = "guiding"
 
     n_actions = G.N_ACTIONS
