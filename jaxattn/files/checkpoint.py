@@ -121,10 +121,11 @@ def _remove_partial(tmp: Path) -> None:
             p.unlink(missing_ok=True)
 
 
-def save(path, arrays: dict, meta: dict) -> Path:
+def save(path, arrays: dict, meta: dict, keep: Path | None = None) -> Path:
     """Write ``arrays`` (a nested dict of arrays) and ``meta`` to the checkpoint folder ``path``.
 
-    An existing checkpoint at ``path`` is replaced only once the new one is complete. A write
+    An existing checkpoint at ``path`` is replaced only once the new one is complete (and kept
+    as ``keep``, replacing what was there, if given). A write
     that fails for want of space or permission raises one :class:`OSError` naming ``path``; it
     leaves the existing checkpoint as it was and removes what it had written.
     """
@@ -155,12 +156,13 @@ def save(path, arrays: dict, meta: dict) -> Path:
     if path.exists():
         import shutil
 
-        old = path.with_name(path.name + ".old")
+        old = Path(keep).absolute() if keep is not None else path.with_name(path.name + ".old")
         if old.exists():
             shutil.rmtree(old)
         path.rename(old)
         tmp.rename(path)
-        shutil.rmtree(old)
+        if keep is None:
+            shutil.rmtree(old)
     else:
         tmp.rename(path)
     return path
@@ -202,9 +204,7 @@ def load(path, expect_config: dict | None = None) -> Checkpoint:
         )
         arrays, meta = restored["state"], restored["meta"]
     except Exception as err:  # orbax raises many kinds; all mean "cannot be read"
-        raise CheckpointError(
-            f"{path}: unreadable checkpoint ({type(err).__name__}: {err})"
-        ) from None
+        raise CheckpointError(f"{path}: unreadable checkpoint ({_first_line(err)})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a jaxattn checkpoint of format {FORMAT}")
     arrays = _to_numpy(arrays)
@@ -234,9 +234,14 @@ def read_meta(path) -> dict:
         meta = _checkpointer().restore(path, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
         return meta["meta"]
     except Exception as err:  # orbax raises many kinds; all mean "cannot be read"
-        raise CheckpointError(
-            f"{path}: unreadable checkpoint ({type(err).__name__}: {err})"
-        ) from None
+        raise CheckpointError(f"{path}: unreadable checkpoint ({_first_line(err)})") from None
+
+
+def _first_line(err: BaseException) -> str:
+    """An exception as one line: its type and the first line of its message (orbax's are
+    long)."""
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0][:300]}" if text else type(err).__name__
 
 
 def _to_numpy(tree):

@@ -46,6 +46,13 @@ def state_path(out: Path) -> Path:
     return Path(out).joinpath(*STATE_DIR)
 
 
+def previous_state_path(out: Path) -> Path:
+    """The train state saved before the newest one, kept so that a resume can fall back to
+    it when the newest cannot be read."""
+    path = state_path(out)
+    return path.with_name(path.name + ".previous")
+
+
 def _resumable(out: Path) -> Path | None:
     """The train state of ``out`` if it has one; ``None`` if it only has ``config.json`` (a run
     stopped before its first save, which resumes from trial 0); else a one-line error."""
@@ -73,16 +80,32 @@ def saved_identity(out: Path) -> dict:
     """The identity (config, sweep) of the run in ``out``: its train state's, or the
     ``config.json`` it wrote before compiling (read by process 0 of a multi-process run, which
     alone has the folder, and handed to all)."""
-    from jaxattn.files import checkpoint as ckpt
     from jaxattn.trainer import distributed
 
     def read():
-        path = _resumable(out)
-        if path is None:
-            return json.loads((Path(out) / IDENTITY).read_text())["identity"]
-        return ckpt.read_meta(path)["identity"]
+        _resumable(out)
+        return read_identity(out)
 
     return distributed.on_primary(read)
+
+
+def read_identity(out: Path) -> dict:
+    """The identity in ``out/config.json``; a folder without one, or with one that cannot be
+    read, is one line (:class:`OutputError`): what made the folder cannot be told."""
+    path = Path(out) / IDENTITY
+    why = "is missing"
+    if path.exists():
+        try:
+            ident = json.loads(path.read_text())["identity"]
+            if isinstance(ident, dict) and "config" in ident:
+                return ident
+            why = "holds no run identity"
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            why = f"is unreadable ({type(err).__name__})"
+    raise OutputError(
+        f"{path} {why}: what made this folder, and with which config, cannot be told; "
+        f"start afresh with --force or another --out"
+    )
 
 
 def write_identity(out: Path, ident: dict) -> Path:
@@ -114,13 +137,13 @@ def _prepare_output(
     out = Path(out)
     if resume:
         path = _resumable(out)
+        saved_ident = read_identity(out)
+        if saved_ident != ident:
+            diff = ckpt.first_difference(saved_ident, ident)
+            raise OutputError(f"{out}: cannot resume with a different config ({diff})")
         if path is None:
-            saved_ident = json.loads((out / IDENTITY).read_text())["identity"]
-            if saved_ident != ident:
-                diff = ckpt.first_difference(saved_ident, ident)
-                raise OutputError(f"{out}: cannot resume with a different config ({diff})")
             return None
-        saved = ckpt.load(path)
+        saved = _load_state(out)
         if saved.meta.get("identity") != ident:
             diff = ckpt.first_difference(saved.meta.get("identity"), ident)
             raise OutputError(f"{out}: cannot resume with a different config ({diff})")
@@ -150,11 +173,29 @@ def _prepare_output(
     return None
 
 
+def _load_state(out: Path):
+    """The newest train state that can be read: the newest, else the one before it (a
+    :class:`~jaxattn.files.checkpoint.CheckpointError` in one line when neither can)."""
+    from jaxattn.files import checkpoint as ckpt
+
+    try:
+        return ckpt.load(state_path(out))
+    except ckpt.CheckpointError as newest:
+        previous = previous_state_path(out)
+        if not previous.exists():
+            raise
+        try:
+            return ckpt.load(previous)
+        except ckpt.CheckpointError:
+            raise ckpt.CheckpointError(f"{newest} (and the one before it)") from None
+
+
 class StateSaver:
     """Saves the resumable train state every ``every`` trials (0: at most once a minute)."""
 
     def __init__(self, out: Path, ident: dict, every: int, state: SavedState | None):
         self.path, self.ident, self.every = state_path(out), ident, every
+        self.previous = previous_state_path(out)
         self.prior = state
         self.last_trial = state.trial if state else 0
         self.last_time = time.monotonic()
@@ -192,7 +233,9 @@ class StateSaver:
                 "tables": {f"layer{k + 1}": t for k, t in enumerate(tables)},
                 "success_bits": np.packbits(success, axis=-1),
             }
-            ckpt.save(self.path, arrays, meta)
+            ckpt.save(
+                self.path, arrays, meta, keep=self.path.with_name(self.path.name + ".previous")
+            )
 
         if writes is None:
             write()
