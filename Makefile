@@ -31,6 +31,7 @@ reproduce: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/lint-imports --no-cache
 
 # pytest exits 5 when it collects no test: that is a failure of the suite here too,
 # but it is reported as such instead of a bare exit code. The suite runs on one worker per

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -31,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxattn.app import config as C
-from jaxattn.core.analysis import success_metrics
+from jaxattn.core.analysis import final_window, success_metrics
 from jaxattn.files.outputs import versions, write_json
 from jaxattn.trainer.train import train
 
@@ -66,7 +65,7 @@ def with_value(cfg: C.GuidingExperiment, name: str, value) -> C.GuidingExperimen
 def value_summary(success: np.ndarray, names) -> dict:
     """Per sweep value: final success, scripted's, learnability, paired differences."""
     final = success_metrics(success, names, 10)["final_success"]
-    last = max(1, math.ceil(success.shape[-1] / 10))
+    last = final_window(success.shape[-1])
     learners = [n for n in names if n.startswith("sarsa") or n == "proposed"]
     pairs = {
         f"{a}-{b}": paired(success[:, names.index(a), -last:], success[:, names.index(b), -last:])

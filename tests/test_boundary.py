@@ -307,3 +307,52 @@ def test_every_config_field_declares_its_range_or_is_a_named_special_rule():
 )
 def test_a_range_says_what_is_allowed(bound, value, message):
     assert bound.problem(value) == message
+
+
+def _learner_defaults_agree(lc: C.LearnerConfig) -> None:
+    pre = L.presets(lc.layers)["proposed"]
+    assert np.float32(lc.epsilon) == pre.epsilon and np.float32(lc.bias) == pre.bias
+    assert np.float32(lc.gamma) == pre.gamma
+    np.testing.assert_array_equal(np.float32(lc.alpha), pre.alpha)
+    np.testing.assert_array_equal(np.float32(lc.lam), pre.lam)
+
+
+def _capture_defaults_agree(cfg) -> None:
+    from jaxattn.tasks.capture import CaptureParams
+
+    params, task = CaptureParams(), CaptureTask()
+    for name in dataclasses.asdict(params):
+        if name not in ("sigma2", "flip_every"):  # the depth and tuning grids' axes
+            assert getattr(cfg.task, name) == getattr(params, name), name
+    for name in ("start_gap", "speed", "dt", "dx_range", "dx_cells", "dy_cells", "ydot_range",
+                 "ydot_cells"):  # fmt: skip
+        assert getattr(cfg.task, name) == getattr(task, name), name
+
+
+def _guiding_defaults_agree(cfg) -> None:
+    from jaxattn.tasks import guiding as G
+    from jaxattn.tasks.guiding.task import FEATURE_BINS, YDOT_BINS, GuidingTask, table2_mesh
+
+    env, task = G.GuidingParams(), GuidingTask()
+    assert cfg.task.time_limit == env.time_limit == task.time_limit == 30.0
+    for name in ("reward_overlap", "reward_toward", "reward_success"):
+        assert getattr(cfg.task, name) == getattr(env, name), name
+    assert cfg.task.feature_bins == tuple(FEATURE_BINS[n] for n in G.OBSERVATION_NAMES)
+    assert list(FEATURE_BINS) == list(G.OBSERVATION_NAMES)
+    assert cfg.task.ydot_bins == YDOT_BINS
+    bins = dict(zip(G.OBSERVATION_NAMES, cfg.task.feature_bins, strict=True))
+    assert table2_mesh(bins, cfg.task.ydot_bins) == task.mesh
+
+
+@pytest.mark.parametrize("name", ["capture", "depth", "tuning", "guiding", "generalize"])
+def test_every_experiments_defaults_are_the_library_objects_defaults(name):
+    """ "The task with its defaults" is one thing: each experiment's default config holds the
+    defaults of the library objects it builds (docs/spec.md)."""
+    from jaxattn.app import experiment
+
+    cfg = experiment.get(name).default_config()
+    _learner_defaults_agree(cfg.learner)
+    if hasattr(cfg, "task") and isinstance(cfg.task, C.CaptureConfig):
+        _capture_defaults_agree(cfg)
+    elif hasattr(cfg, "task"):
+        _guiding_defaults_agree(cfg)

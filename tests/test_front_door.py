@@ -36,7 +36,7 @@ def _figures(monkeypatch) -> list:
         kept.append(fig)
         return Path(path)
 
-    monkeypatch.setattr(plots, "_save", keep)
+    monkeypatch.setattr(plots, "save", keep)
     return kept
 
 
@@ -190,6 +190,7 @@ def test_resume_with_a_changed_flag_names_saved_and_given(tmp_path, capsys):
     assert "expected" not in err
     saved = tmp_path / "saved"  # with a train state
     saved.mkdir()
+    resume.write_identity(saved, ident)
     ckpt.save(
         resume.state_path(saved), {"tables": {"layer1": np.zeros((1, 1, 1, 2, 3), np.float32)}},
         {"kind": "train_state", "trial": 5, "identity": ident},

@@ -6,8 +6,8 @@ import json
 import numpy as np
 import pytest
 
+from jaxattn.app import batch, runs
 from jaxattn.app import config as C
-from jaxattn.app import runs
 from jaxattn.app.cli import main
 from jaxattn.app.runs import train_capture
 from jaxattn.experiments import capture
@@ -82,15 +82,17 @@ def test_grid_folders_summary_and_table(tmp_path, capsys):
 def test_grid_point_names_and_identity_round_trip():
     cfg = _cfg()
     one = ("learner.alpha", [(0.04, 0.04), (0.08, 0.0)])
-    assert capture.point_name(one, 1) == "learner.alpha=0.08,0"  # one field: as before
+    # one field is named as a grid's point is
+    assert batch.point_name(one, 0) == "learner.alpha=0.04"
+    assert batch.point_name(one, 1) == "learner.alpha=[0.08,0]"
     grid = [("learner.alpha", [(0.04, 0.04), (0.08, 0.0)]), ("task.sigma2", [0.15, 0.0225])]
-    names = [capture.point_name(grid, w) for w in range(4)]
+    names = [batch.point_name(grid, w) for w in range(4)]
     assert names == ["learner.alpha=0.04,task.sigma2=0.15", "learner.alpha=0.04,task.sigma2=0.0225",
                      "learner.alpha=[0.08,0],task.sigma2=0.15",
                      "learner.alpha=[0.08,0],task.sigma2=0.0225"]  # fmt: skip
     for sweep in (None, one, grid):
         ident = json.loads(json.dumps(capture.identity(cfg, sweep)))
-        back_cfg, back = capture.config_from_identity(ident)
+        back_cfg, back = capture.EXPERIMENT.from_identity(ident)
         assert back_cfg == cfg
         assert runs.as_grid(back) == runs.as_grid(sweep)
     # one field keeps its saved form (runs saved before grids resume)

@@ -17,15 +17,15 @@ from jaxattn.tasks.guiding.task import GuidingTask, table2_mesh
 
 def test_not_detected_has_its_own_bin():
     mesh = table2_mesh()
-    # neck yaw is always detected: 2 bins over [0, 1]; the others get bin 0 for -1
-    assert mesh.cells == (2, 4, 3, 3, 4, 2, 2, 4)
+    # neck yaw is always detected: 1 bin over [0, 1]; the others get bin 0 for -1
+    assert mesh.cells == (1, 4, 2, 2, 4, 2, 2, 4)
     obs = jnp.float32([0.3, -1, -1, -1, -1, -1, -1, -1])
     idx = np.unravel_index(int(cell_index(mesh, obs)), mesh.cells)
     assert idx == (0, 0, 0, 0, 0, 0, 0, 0)
     for v, want in ((0.0, 1), (0.33, 1), (0.34, 2), (0.66, 2), (0.67, 3), (1.0, 3)):
         obs = jnp.float32([0.9, v, 0.0, 1.0, v, 0.0, 1.0, v])
         idx = np.unravel_index(int(cell_index(mesh, obs)), mesh.cells)
-        assert idx == (1, want, 1, 2, want, 1, 1, want), (v, idx)
+        assert idx == (0, want, 1, 1, want, 1, 1, want), (v, idx)
 
 
 def test_layer2_cells_refine_layer1_cells():

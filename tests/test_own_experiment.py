@@ -122,8 +122,7 @@ def test_set_sweep_and_a_resume_to_the_same_numbers(tmp_path, capsys, monkeypatc
     argv = ["reproduce", "walk", "--no-progress", "--set", "learner.bias=0.01",
             "--sweep", "task.slip=0.1,0.3", "--sweep", "learner.epsilon=0.05,0.2"]  # fmt: skip
     assert main(argv + ["--out", str(tmp_path / "whole")]) == 0
-    points = ["task.slip=0.1,learner.epsilon=0.05", "task.slip=0.1,learner.epsilon=0.2",
-              "task.slip=0.3,learner.epsilon=0.05", "task.slip=0.3,learner.epsilon=0.2"]  # fmt: skip
+    points = [f"task.slip={s},learner.epsilon={e}" for s in (0.1, 0.3) for e in (0.05, 0.2)]
     for point in points:
         m = _metrics(tmp_path / "whole" / point)
         assert m["config"]["learner"]["bias"] == 0.01 and m["trials"] == 60

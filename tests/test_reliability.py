@@ -132,6 +132,61 @@ def test_truncated_train_state_is_refused(tmp_path, capsys):
     assert "unreadable checkpoint" in err or "corrupt" in err, err
 
 
+def _truncate_largest_array(state: Path) -> None:
+    data = sorted(
+        (p for p in state.rglob("*") if p.is_file() and "/d/" in str(p)), key=os.path.getsize
+    )
+    data[-1].write_bytes(data[-1].read_bytes()[: data[-1].stat().st_size // 2])
+
+
+def test_a_corrupt_newest_train_state_resumes_from_the_one_before(tmp_path, capsys):
+    """The train state before the newest is kept: with the newest truncated, a resume starts
+    from the one before and ends with the numbers of the whole run."""
+    args = ["--sets", "2", "--trials", "400", "--set", "run.chunk=100",
+            "--set", "checkpoint.every=100"]  # fmt: skip
+    out = tmp_path / "c"
+    assert main(R + [str(out)] + args) == 0
+    state = out / "checkpoints" / "train_state"
+    assert ckpt.read_meta(state)["trial"] == 400
+    assert ckpt.read_meta(state.with_name("train_state.previous"))["trial"] == 300
+    whole = _metrics_without_timing(out / "metrics.json")
+    _truncate_largest_array(state)
+    (out / "summary.json").unlink()  # an interrupted run: its summary is the last file
+    assert main(["reproduce", "capture", "--no-progress", "--resume", str(out)]) == 0
+    assert _metrics_without_timing(out / "metrics.json") == whole
+    _truncate_largest_array(state.with_name("train_state.previous"))
+    _truncate_largest_array(state)
+    capsys.readouterr()
+    assert main(["reproduce", "capture", "--no-progress", "--resume", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "(and the one before it)" in err and err.count("\n") == 1, err
+
+
+def test_resume_needs_the_folders_config_json_and_its_own_experiment(tmp_path, capsys):
+    out = tmp_path / "a"
+    assert main(_small(tmp_path, "a")) == 0
+    # another experiment's command names the one that made the folder
+    assert main(["reproduce", "guiding", "--resume", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err == (
+        f"error: {out}: made by jaxattn reproduce capture, not guiding; resume it with: "
+        f"jaxattn reproduce capture --resume {out}\n"
+    )
+    assert main(["reproduce", "depth", "--resume", str(out)]) == 2  # depth does not resume
+    assert "unrecognized arguments: --resume" in capsys.readouterr().err
+    # a finished run whose config.json is missing or unreadable is refused, not "complete"
+    (out / "config.json").write_text("{not json")
+    assert main(["reproduce", "capture", "--resume", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "config.json is unreadable (JSONDecodeError): what made this folder" in err
+    assert err.count("\n") == 1
+    (out / "config.json").unlink()
+    assert main(["reproduce", "capture", "--resume", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "config.json is missing: what made this folder, and with which config, cannot be " \
+           "told; start afresh with --force or another --out" in err  # fmt: skip
+
+
 def _metrics_without_timing(path: Path) -> dict:
     m = json.loads(path.read_text())
     m.pop("timing")

@@ -85,7 +85,7 @@ def test_a_fresh_train_call_compiles_two_programs():
     ``jnp.asarray`` calls had compiled one small program each; each costs more on a GPU)."""
     code = (
         "import logging, jax\n"
-        "from jaxattn import config as C\n"
+        "from jaxattn.app import config as C\n"
         "from jaxattn.app.runs import train_capture\n"
         "seen = []\n"
         "class H(logging.Handler):\n"

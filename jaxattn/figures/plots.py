@@ -17,7 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxattn.core.analysis import moving_average  # noqa: E402
+from jaxattn.core.analysis import mean_se, moving_average  # noqa: E402
 
 COLORS = {
     "sarsa1": "tab:blue",
@@ -190,7 +190,7 @@ def success_curves(
             ma = moving_average(success[:, i], w)  # [sets, T]; expanding for its first w - 1
             s = ma.std(0)
             if band == "se":
-                s = ma.std(0, ddof=1) / np.sqrt(n_sets) if n_sets > 1 else 0 * s
+                s = mean_se(ma)[1] if n_sets > 1 else 0 * s
             out.append((name, ma.mean(0), s))
         return out
 
