@@ -1,10 +1,17 @@
 """jaxattn: attentive-depth switching learners and tasks in JAX.
 
-The library is pure: it never prints, plots or touches files unless asked. Progress bars live
-in :mod:`jaxattn.app.cli` and ``experiments/``; a results folder's files are written by
-:mod:`jaxattn.files.outputs`, :mod:`jaxattn.files.resume` and :mod:`jaxattn.files.summary`, and
-figures by
-:mod:`jaxattn.figures.plots`, each only when the command or an experiment calls them.
+The package's folders are its layers (docs/design.md, "Layers"): :mod:`jaxattn.core` (meshes,
+learners, the algorithm, draws, analysis), :mod:`jaxattn.tasks`, :mod:`jaxattn.trainer` (the
+batched trainer), :mod:`jaxattn.files` (a run's folder), :mod:`jaxattn.figures` and
+:mod:`jaxattn.app` (configs, the experiments' registry, the command line). The library is pure:
+it never prints, plots or touches files unless asked.
+
+Importing it caps XLA's x86-64 CPU code generation at one instruction set, so that a run's
+numbers are the same on every such CPU (:mod:`jaxattn.trainer.host`).
 """
 
+from jaxattn.trainer.host import pin_cpu_isa as _pin_cpu_isa
+
 __version__ = "0.1.0"
+
+_pin_cpu_isa()

@@ -78,23 +78,10 @@ SWEEP_HELP = (
 
 
 def _use_all_cores(cpu_devices: int | None = None) -> None:
-    """Expose every CPU core (or ``cpu_devices``, from ``--cpu-devices``) as a JAX device (the
-    trainer spreads sets over devices), and turn off XLA CPU's concurrency-optimised scheduler,
-    under which vmapped MJX rollouts of 2,048 or more worlds hung after compiling with jax
-    0.10.2 (README, "The jax 0.10.2 hang"); must run before jax is imported. A user's own
-    XLA_FLAGS settings win, except over ``--cpu-devices``."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if cpu_devices is not None:
-        flags = " ".join(
-            f for f in flags.split() if "xla_force_host_platform_device_count" not in f
-        )
-        flags = f"{flags} --xla_force_host_platform_device_count={cpu_devices}"
-    if "xla_force_host_platform_device_count" not in flags:
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-        flags = f"{flags} --xla_force_host_platform_device_count={n or 1}"
-    if "xla_cpu_enable_concurrency_optimized_scheduler" not in flags:
-        flags = f"{flags} --xla_cpu_enable_concurrency_optimized_scheduler=false"
-    os.environ["XLA_FLAGS"] = flags.strip()
+    """The process's XLA flags (:func:`jaxattn.trainer.host.configure`); before JAX starts."""
+    from jaxattn.trainer import host
+
+    host.configure(cpu_devices)
 
 
 def _start_backend() -> None:

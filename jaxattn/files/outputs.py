@@ -101,6 +101,7 @@ def versions() -> dict:
     import numpy
 
     import jaxattn
+    from jaxattn.trainer.host import cpu_isa
 
     return {
         "python": platform.python_version(),
@@ -108,6 +109,7 @@ def versions() -> dict:
         "jaxlib": jaxlib.__version__,
         "numpy": numpy.__version__,
         "jaxattn": jaxattn.__version__,
+        "cpu_isa": cpu_isa(),  # the instruction set XLA compiled CPU code for
     }
 
 

@@ -1,0 +1,65 @@
+"""The XLA flags of a process, set before JAX starts its backend (no JAX import here).
+
+* **One CPU instruction set.** XLA compiles for the host's instruction set, and the guiding
+  arena's physics amplifies the last bits in which two instruction sets differ, so the same
+  commit gave other guiding numbers on another x86-64 CPU. :data:`CPU_ISA` caps XLA's CPU code
+  generation at AVX2 (``--xla_cpu_max_isa``), which every x86-64 CPU the project targets has:
+  the numbers are then bit for bit the same on any of them. ``import jaxattn`` sets it
+  (:func:`pin_cpu_isa`) unless ``XLA_FLAGS`` already names an instruction set; it takes effect
+  if no JAX computation ran before (docs/design.md, "The same numbers on every CPU").
+* **Every core a device** and XLA CPU's concurrency-optimised scheduler off
+  (:func:`configure`, what the command line does).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import re
+
+CPU_ISA = "AVX2"  # x86-64 CPU code generation, capped (XLA's --xla_cpu_max_isa)
+ISA_FLAG = "xla_cpu_max_isa"
+DEVICES_FLAG = "xla_force_host_platform_device_count"
+SCHEDULER_FLAG = "xla_cpu_enable_concurrency_optimized_scheduler"
+
+
+def is_x86_64() -> bool:
+    return platform.machine().lower() in ("x86_64", "amd64")
+
+
+def with_cpu_isa(flags: str) -> str:
+    """``flags`` (XLA_FLAGS) with the instruction set capped at :data:`CPU_ISA` on an x86-64
+    machine, unless they name one already."""
+    if ISA_FLAG in flags or not is_x86_64():
+        return flags
+    return f"{flags} --{ISA_FLAG}={CPU_ISA}".strip()
+
+
+def pin_cpu_isa() -> None:
+    """Cap this process's XLA CPU code generation at :data:`CPU_ISA` (:func:`with_cpu_isa`)."""
+    os.environ["XLA_FLAGS"] = with_cpu_isa(os.environ.get("XLA_FLAGS", ""))
+
+
+def cpu_isa() -> str:
+    """The instruction set XLA compiles CPU code for in this process: the ``XLA_FLAGS`` cap,
+    else ``"host"`` (the host's own, off x86-64 or where a user set none)."""
+    found = re.search(rf"--{ISA_FLAG}=(\S+)", os.environ.get("XLA_FLAGS", ""))
+    return found.group(1) if found else "host"
+
+
+def configure(cpu_devices: int | None = None) -> None:
+    """Expose every CPU core (or ``cpu_devices``) as a JAX device (the trainer spreads sets
+    over devices), turn off XLA CPU's concurrency-optimised scheduler, under which vmapped MJX
+    rollouts of 2,048 or more worlds hung after compiling with jax 0.10.2 (README, "The jax
+    0.10.2 hang"), and cap the instruction set (:func:`with_cpu_isa`); must run before JAX
+    starts its backend. A user's own XLA_FLAGS settings win, except over ``cpu_devices``."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if cpu_devices is not None:
+        flags = " ".join(f for f in flags.split() if DEVICES_FLAG not in f)
+        flags = f"{flags} --{DEVICES_FLAG}={cpu_devices}"
+    if DEVICES_FLAG not in flags:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        flags = f"{flags} --{DEVICES_FLAG}={n or 1}"
+    if SCHEDULER_FLAG not in flags:
+        flags = f"{flags} --{SCHEDULER_FLAG}=false"
+    os.environ["XLA_FLAGS"] = with_cpu_isa(flags.strip())
