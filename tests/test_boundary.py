@@ -147,6 +147,31 @@ def test_train_refuses_params_it_cannot_read(lparams, message):
         _chain(lparams=lparams, names=("proposed",))
 
 
+@pytest.mark.parametrize(
+    ("sizes", "message"),
+    [
+        ({"sets": 0}, "sets = 0: must be a whole number >= 1"),
+        ({"trials": 0}, "trials = 0: must be a whole number >= 1"),
+        ({"trials": -5}, "trials = -5: must be a whole number >= 1"),
+        ({"trials": 2.5}, "trials = 2.5: must be a whole number >= 1"),
+        ({"sets": True}, "sets = True: must be a whole number >= 1"),
+        ({"chunk": 0}, "chunk = 0: must be None or a whole number >= 1"),
+        ({"start_trial": 9}, r"start_trial = 9: must be a whole number in \[0, trials=8\]"),
+        ({"seed": -1}, r"seed = -1: must be a whole number in \[0, 2\*\*32\)"),
+        ({"set_ids": []}, r"set_ids = \[\]: must be one or more distinct whole numbers >= 0"),
+        ({"set_ids": [1, 1]}, "set_ids = \\[1, 1\\]: must be one or more distinct"),
+        ({"snapshot_trials": (9,)}, r"snapshot_trials = \(9,\): each must be a whole number in"),
+    ],
+)
+def test_train_refuses_impossible_sizes_in_one_line(sizes, message):
+    """What the command line refuses, the library refuses too, before anything compiles."""
+    kwargs = {"sets": 2, "trials": 8} | sizes
+    task, layers, tparams, _, _ = build_capture(C.CaptureExperiment())
+    with pytest.raises(ValueError, match="^train: " + message) as err:
+        T.train(task, layers, tparams, L.presets(numpy=True), **kwargs)
+    assert "\n" not in str(err.value)
+
+
 def test_train_refuses_learner_params_of_another_depth():
     pre = L.presets(3, numpy=True)
     with pytest.raises(ValueError, match=r"^train: lparams.alpha must be \[W, L, K\] = "

@@ -328,6 +328,41 @@ def _check_observation(task, layers: Layers, tparams) -> None:
         )
 
 
+def _whole(x) -> bool:
+    return isinstance(x, int | np.integer) and not isinstance(x, bool | np.bool_)
+
+
+def check_sizes(*, sets, trials, seed, set_ids, chunk, start_trial, snapshot_trials) -> None:
+    """Refuse, in one line naming the argument and what is allowed, sizes no run can have:
+    ``sets`` and ``trials`` whole numbers >= 1, ``chunk`` None or >= 1, ``start_trial`` in
+    ``[0, trials]``, ``seed`` in ``[0, 2**32)``, ``set_ids`` distinct whole numbers >= 0 (one or
+    more), ``snapshot_trials`` whole numbers in ``[0, trials]``."""
+
+    def refuse(name, value, allowed):
+        raise ValueError(f"train: {name} = {value!r}: {allowed}")
+
+    for name, value in (("sets", sets), ("trials", trials)):
+        if not _whole(value) or value < 1:
+            refuse(name, value, "must be a whole number >= 1")
+    if chunk is not None and (not _whole(chunk) or chunk < 1):
+        refuse("chunk", chunk, "must be None or a whole number >= 1")
+    if not _whole(start_trial) or not 0 <= start_trial <= trials:
+        refuse("start_trial", start_trial, f"must be a whole number in [0, trials={trials}]")
+    if not _whole(seed) or not 0 <= seed < 2**32:
+        refuse("seed", seed, "must be a whole number in [0, 2**32)")
+    if set_ids is not None:
+        ids = list(set_ids)
+        if not ids or any(not _whole(i) or i < 0 for i in ids) or len(set(ids)) != len(ids):
+            refuse("set_ids", set_ids, "must be one or more distinct whole numbers >= 0")
+    for t in snapshot_trials:
+        if not _whole(t) or not 0 <= t <= trials:
+            refuse(
+                "snapshot_trials",
+                tuple(snapshot_trials),
+                f"each must be a whole number in [0, trials={trials}]",
+            )
+
+
 def schedule(start_trial: int, trials: int, chunk: int, snapshot_trials=()) -> list:
     """The chunks of a run, ``(first trial, trials)``: at most ``chunk`` trials each, split so
     that every snapshot trial ends a chunk."""
@@ -547,10 +582,12 @@ def train(
         imports, say) runs beside it instead of slowing the tracing.
 
     Rewards of any numeric dtype are cast to float32. Inputs the trainer cannot run are refused
-    in one line naming the argument (:func:`check_inputs`).
+    in one line naming the argument (:func:`check_sizes`, :func:`check_inputs`).
 
     Returns a :class:`TrainResult`; ``success`` covers trials ``start_trial .. trials - 1``.
     """
+    check_sizes(sets=sets, trials=trials, seed=seed, set_ids=set_ids, chunk=chunk,
+                start_trial=start_trial, snapshot_trials=snapshot_trials)  # fmt: skip
     tparams, lparams, names = check_inputs(task, layers, tparams, lparams, learner_names)
     set_ids = list(range(sets)) if set_ids is None else list(set_ids)
     n_sweep, n_learners = (int(n) for n in lparams.epsilon.shape)
