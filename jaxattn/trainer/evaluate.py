@@ -1,0 +1,398 @@
+"""Evaluation: trained tables played without learning, on trials no training run draws.
+
+:func:`evaluate` plays given tables (any :func:`jaxattn.trainer.train.train` result's, or any of
+the same layout) on fresh trials of the same sets, by default greedily (epsilon = 0) with
+learning off (alpha = 0), for any task of the task protocol (:class:`jaxattn.trainer.protocol.Task`)
+and either chunk path. It *is* :func:`~jaxattn.trainer.train.train`, started from the given tables
+at trial :data:`EVAL_TRIAL0`, so a played trial follows every rule of the algorithm
+(:mod:`jaxattn.core.algorithm`): greedy ties are still broken at random, a task's actions that
+last several steps still last them, and alpha = 0 adds exactly 0 to every entry (the tables come
+back bit for bit).
+
+**Which trials.** Every draw of the trainer is keyed by ``(seed, set id, stream, trial)``
+(:mod:`jaxattn.core.draws`). An evaluation plays trials ``EVAL_TRIAL0 + e``, e = 0 .. trials - 1,
+of the given sets: ``EVAL_TRIAL0`` = 2**30 is above every trial a training run reaches (a run's
+trials are at most 10**8, ``RunConfig.trials``), so no evaluation trial is a training trial, and
+every learner of a set meets the same evaluation trials (common random numbers: paired
+differences between learners, or between tables of one learner, are paired on the trials).
+
+**One learner or many.** The trainer keys a learner's choice uniforms by its position in the
+batch. An evaluation therefore plays every (sweep value, learner) as a sweep value of its own
+with one learner, so that every played table draws the same choice uniforms (those of learner 0)
+and a learner's result is the same alone or beside any others (tested). The task's references
+are played separately, once per sweep value (``references=True``), beside one table-less
+learner whose result is dropped.
+
+**Measures.** ``measures`` maps a name to a per-step quantity
+``f(state, action, next_state, reward, done, success, params) -> number``, summed over each
+trial's steps (those before its end, as the return is). With learning off the reward enters no
+table, so a trial played with the measure in the reward's place is the same trial bit for bit:
+each measure is one more play of every table, in the same compiled call (the returns of those
+plays are the measure). A task's own parameters can be varied the same way: the sweep axis of
+``tparams`` is evaluated like any other.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxattn.core.draws import set_keys, task_draws
+from jaxattn.core.learners import Layers
+from jaxattn.trainer.options import DEFAULT, CompileOptions
+from jaxattn.trainer.train import Progress, TrainResult, check_inputs, train
+
+EVAL_TRIAL0 = 2**30  # the first evaluation trial; training runs stay below it
+_LAST_TRIAL = 2**31 - 1  # trial indices are int32
+
+
+def evaluation_trials(trials: int, trial0: int = EVAL_TRIAL0) -> range:
+    """The trial indices an evaluation of ``trials`` trials plays (their draws' trial key)."""
+    return range(trial0, trial0 + trials)
+
+
+@dataclass
+class Evaluation:
+    """What :func:`evaluate` returns (host NumPy arrays).
+
+    success: bool [W, S, R, trials], R the learners then (``references=True``) the task's
+      references, named ``run_names``; trial e is trial ``trial0 + e`` of its set.
+    returns: float32 like ``success``, each trial's return (``record_returns`` or measures).
+    measures: name -> float32 like ``success``, each trial's sum of that measure.
+    tables: the learners' tables after the evaluation, [W, S, L, cells_k, A] per layer: the
+      given ones bit for bit with learning off.
+
+    By name: :meth:`success_of`, :meth:`per_set` (each set's success over every evaluation
+    trial), :meth:`final_success` (its mean over sets), :meth:`measure_of`.
+    """
+
+    success: np.ndarray
+    run_names: tuple[str, ...]
+    trial0: int
+    tables: tuple
+    returns: np.ndarray | None = None
+    measures: dict[str, np.ndarray] = field(default_factory=dict)
+    compile_s: float = 0.0
+    run_s: float = 0.0
+    device: str = ""
+    chunk_backend: str = "xla"
+
+    def _index(self, name: str) -> int:
+        if name not in self.run_names:
+            raise KeyError(f"{name!r}: not a run of this evaluation ({', '.join(self.run_names)})")
+        return self.run_names.index(name)
+
+    def success_of(self, name: str) -> np.ndarray:
+        """``name``'s per-trial success: bool [W, S, trials]."""
+        return self.success[:, :, self._index(name)]
+
+    def per_set(self, name: str) -> np.ndarray:
+        """``name``'s success rate of each set over every evaluation trial, float64 [W, S]
+        (learning is off, so every trial plays the same policy: no window)."""
+        s = self.success_of(name)
+        return s.sum(axis=-1, dtype=np.float64) / s.shape[-1]
+
+    def final_success(self, name: str) -> np.ndarray:
+        """``name``'s success rate per sweep value, float64 [W]: :meth:`per_set`'s mean over
+        sets."""
+        return self.per_set(name).mean(axis=1)
+
+    def returns_of(self, name: str) -> np.ndarray:
+        """``name``'s per-trial returns, float32 [W, S, trials]."""
+        if self.returns is None:
+            raise KeyError("no returns: evaluate with record_returns=True")
+        return self.returns[:, :, self._index(name)]
+
+    def measure_of(self, measure: str, name: str) -> np.ndarray:
+        """``name``'s per-trial sum of ``measure``, float32 [W, S, trials]."""
+        return self.measures[measure][:, :, self._index(name)]
+
+
+class _Played:
+    """``task`` as an evaluation plays it: with its references or without, and, with
+    ``measures``, each play's reward replaced by one of them. Without measures the task's
+    params pass unchanged (the fused kernel can run it); with them the params are
+    ``{"task": params, "measure": int32}`` (0: the reward itself, m: measure m)."""
+
+    def __init__(self, task, references: bool, measures: tuple[Callable, ...] = ()):
+        self._task = task
+        self._measures = tuple(measures)
+        refs = dict(task.references) if references else {}
+        if self._measures:
+            refs = {n: functools.partial(_on_task_params, f) for n, f in refs.items()}
+            decides = getattr(task, "decides", None)
+            if decides is not None:
+                self.decides = functools.partial(_on_task_params, decides)
+        self.references = refs
+
+    def __getattr__(self, name):  # everything else is the task's
+        if name.startswith("__") or (name == "features" and self._measures):
+            raise AttributeError(name)
+        return getattr(self._task, name)
+
+    def _tp(self, params):
+        return params["task"] if self._measures else params
+
+    def draw_trial(self, key, params):
+        return self._task.draw_trial(key, self._tp(params))
+
+    def reset_from_noise(self, reset_noise, params):
+        return self._task.reset_from_noise(reset_noise, self._tp(params))
+
+    def observe(self, state, params):
+        return self._task.observe(state, self._tp(params))
+
+    def step_from_noise(self, state, action, noise, params):
+        tp = self._tp(params)
+        new, reward, done, success = self._task.step_from_noise(state, action, noise, tp)
+        if not self._measures:
+            return new, reward, done, success
+        reward = jnp.asarray(reward, jnp.float32)
+        values = [reward] + [
+            jnp.asarray(f(state, action, new, reward, done, success, tp), jnp.float32)
+            for f in self._measures
+        ]
+        return new, jnp.stack(values)[params["measure"]], done, success
+
+
+def _on_task_params(fn, state, params):
+    return fn(state, params["task"])
+
+
+def _check_tables(tables, layers: Layers, n_sweep: int, n_sets: int, n_learners: int) -> tuple:
+    tables = tuple(np.asarray(t, np.float32) for t in tables)
+    want = [(n_sweep, n_sets, n_learners, size, layers.n_actions) for size in layers.sizes]
+    got = [t.shape for t in tables]
+    if got != want:
+        raise ValueError(
+            f"evaluate: tables must be one array [W, S, L, cells_k, A] per layer, {want}; got {got}"
+        )
+    if not all(np.isfinite(t).all() for t in tables):
+        raise ValueError("evaluate: tables hold inf or NaN")
+    return tables
+
+
+def _played_params(lparams, epsilon: float | None, learning: bool):
+    """Learner params [W, L] as played: epsilon replaced (None: kept), alpha 0 without
+    learning."""
+    lp = jax.tree.map(np.asarray, lparams)
+    if epsilon is not None:
+        if not 0.0 <= float(epsilon) <= 1.0:
+            raise ValueError(f"evaluate: epsilon must be in [0, 1] or None, got {epsilon!r}")
+        lp = lp._replace(epsilon=np.full_like(lp.epsilon, epsilon, np.float32))
+    if not learning:
+        lp = lp._replace(alpha=np.zeros_like(lp.alpha))
+    return lp
+
+
+def _slots(x, n_sweep: int, n_learners: int, copies: int):
+    """[W, L, ...] -> [copies * W * L, 1, ...]: every (copy, sweep value, learner) a sweep
+    value of its own with one learner, copy outermost."""
+    x = np.asarray(x).reshape((n_sweep * n_learners, 1) + np.shape(x)[2:])
+    return np.concatenate([x] * copies) if copies > 1 else x
+
+
+def _slot_tables(t, copies: int):
+    """Tables [W, S, L, cells, A] -> [copies * W * L, S, 1, cells, A] (:func:`_slots`' order)."""
+    n_sweep, n_sets, n_learners = t.shape[:3]
+    x = np.moveaxis(t, 2, 1).reshape((n_sweep * n_learners, n_sets, 1) + t.shape[3:])
+    return np.concatenate([x] * copies) if copies > 1 else x
+
+
+def _unslot(x, copies: int, n_sweep: int, n_learners: int):
+    """[copies * W * L, S, 1, ...] -> [copies, W, S, L, ...]."""
+    x = x.reshape((copies, n_sweep, n_learners) + x.shape[1:2] + x.shape[3:])
+    return np.moveaxis(x, 2, 3)
+
+
+def evaluate(
+    task,
+    layers: Layers,
+    tparams,
+    tables,
+    lparams,
+    learner_names: Sequence[str] | None = None,
+    *,
+    sets: int,
+    trials: int,
+    seed: int = 0,
+    set_ids: Sequence[int] | None = None,
+    epsilon: float | None = 0.0,
+    learning: bool = False,
+    references: bool = False,
+    record_returns: bool = False,
+    measures: Mapping[str, Callable] | None = None,
+    trial0: int = EVAL_TRIAL0,
+    chunk: int | None = None,
+    devices: Sequence[Any] | None = None,
+    backend: str = "auto",
+    options: CompileOptions = DEFAULT,
+    on_chunk: Callable[[Progress], None] | None = None,
+) -> Evaluation:
+    """Play ``tables`` on ``trials`` evaluation trials of every set (see the module docstring).
+
+    Args:
+      task, layers, tparams, lparams, learner_names: as :func:`jaxattn.trainer.train.train`
+        takes them (``tparams`` leaves [W, ...], ``lparams`` [W, L, ...], or without the W
+        axis, or the mapping of :func:`jaxattn.core.learners.presets`).
+      tables: tuple over layers of float32 [W, S, L, cells_k, A] (``TrainResult.tables``).
+      sets, set_ids, seed: the sets, as they were trained (``set_ids`` default ``range(sets)``).
+      trials: evaluation trials per set, ``trial0 .. trial0 + trials - 1``.
+      epsilon: every learner's exploration rate while evaluated (default 0: greedy, ties broken
+        at random); None keeps each learner's own.
+      learning: False (default): alpha = 0, the tables stay as they are.
+      references: also play the task's references on the same trials (their names follow the
+        learners' in ``run_names``).
+      record_returns: also return each trial's return.
+      measures: name -> ``f(state, action, next_state, reward, done, success, params)``, a
+        per-step number summed over each trial (learning off only; one more play each).
+      chunk, devices, backend, options, on_chunk: as for ``train`` (``on_chunk``'s trial
+        counts evaluation trials).
+
+    Returns an :class:`Evaluation`.
+    """
+    tparams, lparams, names = check_inputs(task, layers, tparams, lparams, learner_names)
+    n_sweep, n_learners = (int(n) for n in lparams.epsilon.shape)
+    set_ids = list(range(sets)) if set_ids is None else list(set_ids)
+    tables = _check_tables(tables, layers, n_sweep, len(set_ids), n_learners)
+    measures = dict(measures or {})
+    if learning and measures:
+        raise ValueError("evaluate: measures need learning off (the reward is replaced)")
+    if not isinstance(trials, int | np.integer) or trials < 1:
+        raise ValueError(f"evaluate: trials must be an integer >= 1, got {trials!r}")
+    if trial0 < 0 or trial0 + trials - 1 > _LAST_TRIAL:
+        raise ValueError(
+            f"evaluate: trials {trial0} .. {trial0 + trials - 1} must lie in 0 .. {_LAST_TRIAL}"
+        )
+    copies = 1 + len(measures)
+    lp = _played_params(lparams, epsilon, learning)
+    common = dict(
+        sets=len(set_ids), trials=trial0 + trials, start_trial=trial0, seed=seed,
+        set_ids=set_ids, chunk=chunk, devices=devices, backend=backend, options=options,
+        record_returns=record_returns or bool(measures),
+        on_chunk=None if on_chunk is None else _shifted(on_chunk, trial0),
+    )  # fmt: skip
+
+    def slot_tparams(n_per_sweep: int):
+        tp = jax.tree.map(lambda x: np.repeat(np.asarray(x), n_per_sweep, axis=0), tparams)
+        if not measures:
+            return tp
+        index = np.repeat(np.arange(copies, dtype=np.int32), n_sweep * n_per_sweep)
+        return {"task": jax.tree.map(lambda x: np.concatenate([x] * copies), tp),
+                "measure": index}  # fmt: skip
+
+    played = _Played(task, references=False, measures=tuple(measures.values()))
+    result = train(
+        played, layers, slot_tparams(n_learners),
+        jax.tree.map(lambda x: _slots(x, n_sweep, n_learners, copies), lp), ("played",),
+        tables=tuple(_slot_tables(t, copies) for t in tables), **common,
+    )  # fmt: skip
+    success = _unslot(result.success, copies, n_sweep, n_learners)[0]
+    returns = None
+    if result.returns is not None:
+        returns = _unslot(result.returns, copies, n_sweep, n_learners)
+    out_tables = tuple(
+        _unslot(t[: n_sweep * n_learners], 1, n_sweep, n_learners)[0] for t in result.tables
+    )
+    run_names = tuple(names)
+    compile_s, run_s = result.compile_s, result.run_s
+    if references and task.references:
+        ref = _references(task, layers, tparams, lp, n_sweep, copies, measures, common)
+        run_names += tuple(task.references)
+        shape = (copies, n_sweep) + ref.success.shape[1:]  # [copies, W, S, 1 + P, trials]
+        success = np.concatenate([success, ref.success.reshape(shape)[0, :, :, 1:]], 2)
+        if returns is not None:
+            returns = np.concatenate([returns, ref.returns.reshape(shape)[:, :, :, 1:]], 3)
+        compile_s, run_s = compile_s + ref.compile_s, run_s + ref.run_s
+    return Evaluation(
+        success=success,
+        run_names=run_names,
+        trial0=trial0,
+        tables=out_tables,
+        returns=None if returns is None or not record_returns else returns[0],
+        measures={m: returns[1 + i] for i, m in enumerate(measures)},
+        compile_s=compile_s,
+        run_s=run_s,
+        device=result.device,
+        chunk_backend=result.chunk_backend,
+    )
+
+
+def _references(task, layers, tparams, lp, n_sweep, copies, measures, common) -> TrainResult:
+    """The task's references on the evaluation trials: one sweep value per (copy, sweep
+    value), beside one learner with zero tables (learner 0's params, greedy, not learning)."""
+    one = jax.tree.map(lambda x: x[:, :1], lp)
+    one = one._replace(epsilon=np.zeros_like(one.epsilon), alpha=np.zeros_like(one.alpha))
+    tp = jax.tree.map(lambda x: np.asarray(x), tparams)
+    if measures:
+        index = np.repeat(np.arange(copies, dtype=np.int32), n_sweep)
+        tp = {"task": jax.tree.map(lambda x: np.concatenate([x] * copies), tp), "measure": index}
+    n_sets = common["sets"]
+    zeros = tuple(np.zeros((copies * n_sweep, n_sets, 1, size, layers.n_actions), np.float32)
+                  for size in layers.sizes)  # fmt: skip
+    played = _Played(task, references=True, measures=tuple(measures.values()))
+    lps = jax.tree.map(lambda x: _slots(x, n_sweep, 1, copies), one)
+    return train(played, layers, tp, lps, ("none",), tables=zeros, **common)
+
+
+def _shifted(on_chunk, trial0: int):
+    """``on_chunk`` seeing the evaluation trials done (not the trial index)."""
+
+    def call(p: Progress):
+        on_chunk(Progress(trial=p.trial - trial0, tables=p.tables, success=p.success))
+
+    return call
+
+
+def evaluate_result(
+    result: TrainResult,
+    task,
+    layers: Layers,
+    tparams,
+    lparams,
+    *,
+    trials: int,
+    seed: int,
+    set_ids: Sequence[int] | None = None,
+    learners: Sequence[str] | None = None,
+    **kwargs,
+) -> Evaluation:
+    """:func:`evaluate` of a :func:`~jaxattn.trainer.train.train` result's final tables:
+    ``task``, ``layers``, ``tparams``, ``lparams``, ``seed`` and ``set_ids`` as ``train`` got
+    them; ``learners`` (default: all) names the learners to play. ``kwargs`` go to
+    :func:`evaluate` (``epsilon``, ``references``, ...)."""
+    n_learners = result.tables[0].shape[2]
+    names = tuple(result.run_names[:n_learners])
+    tparams, lparams, names = check_inputs(task, layers, tparams, lparams, names)
+    keep = list(range(n_learners)) if learners is None else [names.index(n) for n in learners]
+    if result.success.shape[-1] > kwargs.get("trial0", EVAL_TRIAL0):
+        raise ValueError("evaluate_result: the run's trials reach the evaluation trials")
+    n_sets = result.success.shape[1]
+    return evaluate(
+        task, layers, tparams, tuple(t[:, :, keep] for t in result.tables),
+        jax.tree.map(lambda x: np.asarray(x)[:, keep], lparams), [names[i] for i in keep],
+        sets=n_sets, set_ids=set_ids, trials=trials, seed=seed, **kwargs,
+    )  # fmt: skip
+
+
+def start_states(task, tparams, *, seed: int, set_ids: Sequence[int], trials: int,
+                 trial0: int = EVAL_TRIAL0):  # fmt: skip
+    """The task's state at the start of each evaluation trial, leaves [S, trials, ...], for
+    ``tparams`` without a sweep axis: the states every run of a set starts those trials in."""
+
+    @jax.jit
+    def states(keys, tp):
+        def one(key, trial):
+            reset, _ = task_draws(task, key, trial, tp)
+            return task.reset_from_noise(reset, tp)
+
+        ts = jnp.asarray(trial0, jnp.int32) + jnp.arange(trials, dtype=jnp.int32)
+        return jax.vmap(lambda k: jax.vmap(lambda t: one(k, t))(ts))(keys)
+
+    return jax.tree.map(np.asarray, states(set_keys(seed, list(set_ids)), tparams))
