@@ -269,3 +269,52 @@ def test_killed_before_the_first_save_resumes_from_trial_0(tmp_path):
     (tmp_path / "k2").mkdir()
     write_identity(tmp_path / "k2", saved)
     assert main(["reproduce", "capture", "--resume", str(tmp_path / "k2"), "--trials", "7"]) == 2
+
+
+def _examples():
+    from jaxattn.app import experiment
+
+    for name in experiment.names():
+        exp = experiment.get(name)
+        for line in exp.examples:
+            yield name, line
+
+
+CHEAP = {"capture": ["--sets", "2", "--trials", "20"], "depth": ["--sets", "2", "--trials", "20"]}
+
+
+@pytest.mark.parametrize(("name", "line"), list(_examples()), ids=lambda x: str(x)[:60])
+def test_every_help_example_parses_and_the_cheap_ones_run(name, line, tmp_path, capsys):
+    """Each example of each `--help` epilog is a command the parser takes as written (quotes
+    and comments as a shell reads them); those of the quick experiments run at a tiny size."""
+    import shlex
+
+    argv = shlex.split(line, comments=True)
+    assert argv[:3] == ["jaxattn", "reproduce", name]
+    args = _parser().parse_args(argv[1:])
+    assert args.experiment == name
+    if name not in CHEAP or "--resume" in argv:
+        return
+    out = ["--out", str(tmp_path / "out")]  # the last --out wins: nothing lands in results/
+    assert main(argv[1:] + CHEAP[name] + out + ["--no-progress"]) == 0, capsys.readouterr().err
+
+
+def test_every_set_example_in_the_help_is_accepted():
+    """The `--set` example of each experiment's help applies to its own defaults."""
+    import shlex
+
+    from jaxattn.app import experiment
+
+    for name in experiment.names():
+        exp = experiment.get(name)
+        words = shlex.split(exp.set_example)
+        assignments = [w for w in words if w != "--set"]
+        assert len(assignments) == words.count("--set") >= 1, name
+        exp.prepare(C.apply_sets(exp.config(), assignments))
+        assert exp.set_example in next(
+            a.help for a in _subparsers_of(name)._actions if "--set" in a.option_strings
+        )
+
+
+def _subparsers_of(name):
+    return dict(_subparsers(_parser()))[("reproduce", name)]
