@@ -41,11 +41,12 @@ def build(cfg: C.CaptureExperiment, cfgs):
 
 def outputs():
     from jaxattn.app.batch import Outputs
+    from jaxattn.figures.plots import CAPTURE_LAYERS
 
     return Outputs(
         curves="fig3.png", window=2000,  # the paper's Fig. 3 left: a 2000-trial average
         title=title, per_folder=(f"{QTABLES}:write_dominance", f"{QTABLES}:write_policy"),
-        modules=(QTABLES,),
+        modules=(QTABLES,), layer_names=CAPTURE_LAYERS,
     )  # fmt: skip
 
 

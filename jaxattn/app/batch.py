@@ -48,13 +48,15 @@ class Outputs:
     is one point of a sweep, see :func:`point_title`); ``per_folder``: ``"module:function"``
     names called in a figure worker as ``function(folder, snapshots, names, cfg, layers,
     point)`` (``snapshots``: trial -> tables of that folder; ``point``: its sweep point's name,
-    ``""`` without a sweep); ``modules``: what a figure worker imports first."""
+    ``""`` without a sweep); ``modules``: what a figure worker imports first; ``layer_names``:
+    what each layer sees, for the legend (:func:`jaxattn.figures.plots.learner_labels`)."""
 
     curves: str = "curves.png"
     window: int = 2000
     title: Callable[[object, bool], str] = lambda cfg, swept: ""
     per_folder: tuple[str, ...] = ()
     modules: tuple[str, ...] = ()
+    layer_names: tuple[str, ...] = ()
 
 
 def point_value(v) -> str:
@@ -219,7 +221,7 @@ def _write(job: _Run, result, writes, figures) -> dict:
     records, by_value = {}, {}
     finals = {name: [] for name in result.run_names}
     errors = {name: [] for name in result.run_names}
-    labels = learner_labels(job.batch.layers.n_layers)
+    labels = learner_labels(job.batch.layers.n_layers, job.outputs.layer_names)
     for w, c in enumerate(job.cfgs):
         folder = sweep_folder(job.out, job.sweep, w)
         folder.mkdir(parents=True, exist_ok=True)
