@@ -27,7 +27,7 @@ def title(cfg: C.CaptureExperiment, swept: bool = False) -> str:
 def fig3(success, names, path: Path, cfg: C.CaptureExperiment, swept: bool = False) -> Path:
     """``fig3.png`` of one config, as the experiment draws it (the notebook uses it too)."""
     from jaxattn.app.batch import curves
-    from jaxattn.figures.plots import learner_labels
+    from jaxattn.figures.labels import learner_labels
 
     return curves(success, names, path, title(cfg, swept), learner_labels(cfg.learner.layers))
 
@@ -41,7 +41,7 @@ def build(cfg: C.CaptureExperiment, cfgs):
 
 def outputs():
     from jaxattn.app.batch import Outputs
-    from jaxattn.figures.plots import CAPTURE_LAYERS
+    from jaxattn.figures.labels import CAPTURE_LAYERS
 
     return Outputs(
         curves="fig3.png", window=2000,  # the paper's Fig. 3 left: a 2000-trial average

@@ -189,7 +189,8 @@ def generalize_curves(record: dict, path) -> Path:
     sets."""
     import matplotlib.pyplot as plt
 
-    from jaxattn.figures.plots import COLORS, learner_labels, save
+    from jaxattn.figures.labels import COLORS, learner_labels
+    from jaxattn.figures.plots import save
 
     labels = learner_labels(2, LAYER_NAMES)
     envs = record["environments"]

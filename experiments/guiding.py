@@ -224,8 +224,9 @@ def run(
 
 def _write(cfg, out, state, result, estimator_s, diagnose) -> dict:
     from jaxattn.figures import plots
+    from jaxattn.figures.labels import learner_labels
 
-    labels = plots.learner_labels(2, LAYER_NAMES, OTHERS)
+    labels = learner_labels(2, LAYER_NAMES, OTHERS)
     task, layers, tparams, lparams, diagnose_episodes = diagnose
     start = state.trial if state else 0
     success = join_success(state, result.success)

@@ -214,7 +214,7 @@ def _write(job: _Run, result, writes, figures) -> dict:
     ``figures`` (:class:`jaxattn.figures.figure_workers.FigureWorkers`), ``metrics.json`` and
     the summary last, once every figure and every checkpoint of ``writes`` is on disk (a run is
     complete when its summary exists)."""
-    from jaxattn.figures.plots import learner_labels
+    from jaxattn.figures.labels import learner_labels
 
     start = job.state.trial if job.state else 0
     success = join_success(job.state, result.success)
