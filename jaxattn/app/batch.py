@@ -49,7 +49,7 @@ class Outputs:
     names called in a figure worker as ``function(folder, snapshots, names, cfg, layers,
     point)`` (``snapshots``: trial -> tables of that folder; ``point``: its sweep point's name,
     ``""`` without a sweep); ``modules``: what a figure worker imports first; ``layer_names``:
-    what each layer sees, for the legend (:func:`jaxattn.figures.plots.learner_labels`)."""
+    what each layer sees, for the legend (:func:`jaxattn.figures.labels.learner_labels`)."""
 
     curves: str = "curves.png"
     window: int = 2000
