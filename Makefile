@@ -2,6 +2,8 @@
 #   make reproduce   - every figure of the paper, into results/
 #   make test        - lint, then the test suite (the documentation's -W build among its tests)
 #   make docs        - the documentation site, into build/docs/
+#   make notebook    - JupyterLab on notebooks/explore_qtables.ipynb
+#   make browser     - Debian's Chromium, in which the tests open the documentation site
 #
 # On a machine with an NVIDIA GPU, add GPU=cuda12 (or cuda13, after the CUDA major version of
 # the driver): the same commands then install CUDA-enabled jax at the version pyproject pins,
@@ -14,7 +16,7 @@ BIN    := $(VENV)/bin
 EXTRAS := dev$(comma)gymnax$(comma)docs$(if $(GPU),$(comma)$(GPU))
 STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
-.PHONY: venv reproduce test lint docs bench clean
+.PHONY: venv reproduce test lint docs bench notebook browser clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -49,6 +51,22 @@ docs: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/jaxattn bench --out results/bench
+
+# The notebook in JupyterLab, from the project's venv with the dev and notebook extras.
+NOTEBOOK_STAMP := $(VENV)/.notebook-installed
+$(NOTEBOOK_STAMP): $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[dev,notebook]'
+	@touch $(NOTEBOOK_STAMP)
+
+notebook: $(NOTEBOOK_STAMP)
+	$(BIN)/jupyter lab notebooks/explore_qtables.ipynb
+
+# tests/test_site.py opens every page of the site in headless Chromium, Debian's package (as
+# root, else through sudo). Without it the test fails in CI and is skipped elsewhere.
+SUDO := $(if $(filter 0,$(shell id -u)),,sudo)
+browser:
+	$(SUDO) apt-get update -qq
+	DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq chromium
 
 clean:
 	rm -rf $(VENV) results build *.egg-info

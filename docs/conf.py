@@ -2,16 +2,19 @@
 
 The pages are MyST Markdown; the notebook is rendered by myst-nb with its stored outputs (it is
 never executed here); the command-line page is generated from ``jaxattn.app.cli._parser()`` and the
-API reference from the docstrings, so neither can drift from the code.
+API reference from the docstrings, so neither can drift from the code. The three extensions of
+this folder show the parser's text as typed (cli_page), render the docstrings' plain-text layout
+(plain_docstrings) and serve MathJax from the site itself (offline_math).
 """
 
 import os
-import re
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))  # a checkout documents itself, installed or not
+sys.path.insert(0, str(HERE))  # and its own extensions, the docs/*.py beside this file
 # Importing jaxattn.app.cli must not touch a GPU or start threads of XLA's CPU pool.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
@@ -26,7 +29,14 @@ extensions = [
     "sphinx.ext.napoleon",  # the docstrings' Google-style "Args:" / "Returns:" sections
     "sphinx.ext.viewcode",
     "sphinxarg.ext",  # the CLI page, from the argparse parser itself
+    "cli_page",  # ... with every option, help text and example as typed (docs/cli_page.py)
+    "plain_docstrings",  # the docstrings' plain-text lists and blocks (docs/plain_docstrings.py)
+    "offline_math",  # MathJax from the site itself; titles' maths as text (docs/offline_math.py)
 ]
+
+# Text is shown as typed: no curly quotes, no en dash for "--" (an option is `--set`, a value
+# 'learner.alpha=0.08;0.04' with its straight quotes).
+smartquotes = False
 
 root_doc = "index"
 exclude_patterns = ["_build", "Thumbs.db", ".DS_Store", "**.ipynb_checkpoints"]
@@ -48,6 +58,7 @@ autodoc_default_options = {"members": True, "undoc-members": False, "show-inheri
 napoleon_google_docstring = True
 napoleon_numpy_docstring = False
 napoleon_use_rtype = False
+napoleon_use_ivar = True  # a dataclass's "Attributes:" as fields, not a second attribute entry
 
 html_theme = "sphinx_book_theme"
 html_title = "jaxattn"
@@ -55,64 +66,8 @@ html_theme_options = {
     "show_toc_level": 2,
     "navigation_with_keys": False,
 }
-napoleon_use_ivar = True  # a dataclass's "Attributes:" as fields, not a second attribute entry
-
-# The package's docstrings are written to be read as plain text (``help()``, an editor): lists
-# follow their introducing line directly, continuation lines are indented, and |x| means an
-# absolute value. reStructuredText reads each of those differently (a block quote, a
-# substitution), so the docstrings are made into the reStructuredText they mean before they
-# are rendered, after napoleon has turned their Google-style sections into fields.
-_LIST_ITEM = re.compile(r"^(\s*)([-*+]|\d+\.) \S")
-_BARS = re.compile(r"(?<![\\|`])\|(?=[^\s|`])([^|`]*?[^\s|`\\])\|(?![|_`])")
-
-
-def _indent(line: str) -> int:
-    return len(line) - len(line.lstrip())
-
-
-def _escape_bars(line: str) -> str:
-    parts = line.split("``")  # the odd parts are inline literals: left as they are
-    return "``".join(p if i % 2 else _BARS.sub(r"\\|\1\\|", p) for i, p in enumerate(parts))
-
-
-def plain_text_to_rst(lines: list[str]) -> list[str]:
-    out: list[str] = []
-    item_indent = None  # the indentation of the list item being continued, if any
-    literal_indent = None  # inside a literal block (after "::") deeper than this
-    for line in lines:
-        if not line.strip():
-            out.append(line)
-            continue
-        ind = _indent(line)
-        if literal_indent is not None:
-            if ind > literal_indent:
-                out.append(line)
-                continue
-            literal_indent = None
-        prev = out[-1] if out else ""
-        prev_blank = not prev.strip()
-        item = _LIST_ITEM.match(line)
-        structural = prev.lstrip().startswith((":", "..")) or prev.rstrip().endswith("::")
-        if item:
-            if not prev_blank and item_indent is None and not structural:
-                out.append("")  # a list needs a blank line before it
-            item_indent = ind
-        elif item_indent is not None:
-            if ind <= item_indent:
-                if not prev_blank:
-                    out.append("")  # and one after it
-                item_indent = None
-        elif not prev_blank and not structural and ind > _indent(prev):
-            line = " " * _indent(prev) + line.lstrip()  # a continuation line, not a block
-        if line.rstrip().endswith("::"):
-            literal_indent = _indent(line)
-        out.append(_escape_bars(line))
-    return out
-
-
-def _process_docstring(app, what, name, obj, options, lines):
-    lines[:] = plain_text_to_rst(lines)
-
-
-def setup(app):
-    app.connect("autodoc-process-docstring", _process_docstring, priority=600)
+# The light/dark mode a first visit starts in (left empty, the theme logs a console error).
+html_context = {"default_mode": "auto"}
+# Code blocks wrap at the page's width instead of being cut (docs/_static/wrap.css).
+html_static_path = ["_static"]
+html_css_files = ["wrap.css"]

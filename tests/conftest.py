@@ -1,8 +1,12 @@
+import fcntl
 import os
 import shutil
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
+
+import pytest
 
 # Tests see one CPU device unless a test asks for more in a subprocess.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -21,3 +25,26 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["JAXATTN_TEST_CACH
 def pytest_unconfigure(config):
     if os.environ.get("JAXATTN_TEST_CACHE_OWNER") == str(os.getpid()):
         shutil.rmtree(os.environ["JAXATTN_TEST_CACHE"], ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def docs_site() -> Path:
+    """The site built as `make docs` builds it (-W: any warning fails), once per test session:
+    into the session's cache folder, so that the xdist workers share it (the first builds, under
+    a lock; test_docs.py and test_site.py read it)."""
+    root = Path(os.environ["JAXATTN_TEST_CACHE"]) / "docs"
+    root.mkdir(exist_ok=True)
+    out = root / "html"
+    with open(root / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (root / "built").exists():
+            shutil.rmtree(out, ignore_errors=True)
+            cmd = [sys.executable, "-m", "sphinx", "-W", "--keep-going", "-E", "-q", "-b", "html"]
+            docs = Path(__file__).resolve().parents[1] / "docs"
+            env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+            run = subprocess.run(
+                [*cmd, str(docs), str(out)], capture_output=True, text=True, env=env, timeout=540
+            )
+            assert run.returncode == 0, run.stderr[-4000:]
+            (root / "built").touch()
+    return out

@@ -3,10 +3,7 @@ every option of the parser, the specification has every section the code cites, 
 guide's one-transition example learns, and every relative link of the Markdown pages resolves."""
 
 import argparse
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -21,16 +18,10 @@ PAGES = [ROOT / "README.md", ROOT / "BENCHMARKS.md", *sorted(DOCS.rglob("*.md"))
 
 
 @pytest.fixture(scope="module")
-def html(tmp_path_factory) -> Path:
-    """The site built as `make docs` builds it (-W: any warning fails), into a fresh folder."""
-    out = tmp_path_factory.mktemp("docs")
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    cmd = [sys.executable, "-m", "sphinx", "-W", "--keep-going", "-E", "-q", "-b", "html"]
-    run = subprocess.run(
-        [*cmd, str(DOCS), str(out)], capture_output=True, text=True, env=env, timeout=540
-    )
-    assert run.returncode == 0, run.stderr[-4000:]
-    return out
+def html(docs_site) -> Path:
+    """The site built as `make docs` builds it (-W: any warning fails), once a session
+    (conftest.py; tests/test_site.py opens the same pages in a browser)."""
+    return docs_site
 
 
 def _parsers(parser, prog="jaxattn"):
