@@ -16,28 +16,24 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import jax
 import numpy as np
 from tqdm import tqdm
 
 from jaxattn.app import config as C
 from jaxattn.app.experiment import EPISODES, SETS, Experiment
-from jaxattn.core import estimator as E
-from jaxattn.core import learners as L
 from jaxattn.files import checkpoint as ckpt
 from jaxattn.files.outputs import metrics_record, versions, write_json
 from jaxattn.files.resume import StateSaver, join_success, prepare_output
 from jaxattn.files.summary import summary_rows, write_summary
-from jaxattn.tasks import guiding as G
-from jaxattn.tasks.guiding.task import (
-    GuidingTask,
-    estimator_quality,
-    fit_estimator,
-    random_primitives,
-    table2_mesh,
-)
 from jaxattn.trainer import distributed
+
+# The arena and the learners import JAX: imported where used, so that the command line reads
+# this module's EXPERIMENT without importing JAX.
+if TYPE_CHECKING:
+    from jaxattn.core import learners as L
+    from jaxattn.tasks.guiding.task import GuidingTask
 
 MOVING_AVERAGE = 10  # episodes, the window of success_std and of Fig. 8's left panel
 LAYER_NAMES = ("Table II", "Table II + estimated Ẏ")
@@ -46,6 +42,9 @@ OTHERS = {"random": "random primitives", "scripted": "scripted guiding (true pos
 
 def task_of(cfg: C.GuidingExperiment) -> GuidingTask:
     """The static guiding task of a config: its Table II mesh and time limit."""
+    from jaxattn.tasks import guiding as G
+    from jaxattn.tasks.guiding.task import GuidingTask, table2_mesh
+
     bins = dict(zip(G.OBSERVATION_NAMES, cfg.task.feature_bins, strict=True))
     return GuidingTask(mesh=table2_mesh(bins, cfg.task.ydot_bins), time_limit=cfg.task.time_limit)
 
@@ -53,6 +52,7 @@ def task_of(cfg: C.GuidingExperiment) -> GuidingTask:
 def learners(cfg: C.GuidingExperiment, n_layers: int) -> dict[str, L.LearnerParams]:
     """The learner presets and a ``random`` baseline (random primitives, never learning)."""
     from jaxattn.app.runs import learner_params
+    from jaxattn.core import learners as L
 
     out = learner_params(cfg.learner, n_layers)
     out["random"] = L.LearnerParams(
@@ -92,7 +92,10 @@ def snapshot_episodes(episodes: int) -> tuple[int, ...]:
     return tuple(sorted({episodes * k // 4 for k in (1, 2, 3)} - {0, episodes}))
 
 
-def env_params(cfg: C.GuidingExperiment) -> G.GuidingParams:
+def env_params(cfg: C.GuidingExperiment):
+    """The arena's :class:`~jaxattn.tasks.guiding.GuidingParams` of a config."""
+    from jaxattn.tasks import guiding as G
+
     t = cfg.task
     return G.GuidingParams(
         time_limit=t.time_limit,
@@ -104,6 +107,8 @@ def env_params(cfg: C.GuidingExperiment) -> G.GuidingParams:
 
 def estimator_segments(cfg: C.GuidingExperiment) -> int:
     """Segments (1 s) per world so that all worlds together run ``hours`` of simulated time."""
+    from jaxattn.tasks import guiding as G
+
     seconds = G.segment_seconds(env_params(cfg))
     return math.ceil(cfg.estimator.hours * 3600 / (seconds * cfg.estimator.worlds) - 1e-9)
 
@@ -118,6 +123,12 @@ def estimator_identity(cfg: C.GuidingExperiment) -> dict:
 def estimator_table(cfg: C.GuidingExperiment, folder: Path):
     """Load the pre-learned estimator from ``folder`` if it was made by this config, else fill
     it and save it. Returns ``(table [cells1, A] with NaN where unseen, report dict)``."""
+    import jax
+
+    from jaxattn.core import estimator as E
+    from jaxattn.tasks import guiding as G
+    from jaxattn.tasks.guiding.task import estimator_quality, fit_estimator, random_primitives
+
     task = task_of(cfg)
     ident = estimator_identity(cfg)
     path = Path(folder) / "estimator"

@@ -318,3 +318,12 @@ def test_every_set_example_in_the_help_is_accepted():
 
 def _subparsers_of(name):
     return dict(_subparsers(_parser()))[("reproduce", name)]
+
+
+def test_the_command_line_is_built_without_importing_jax():
+    """Every experiment module declares its EXPERIMENT without importing JAX (its heavy imports
+    sit in its functions), so `jaxattn ... --help` and a bad flag answer at once."""
+    code = ("import sys\nfrom jaxattn.app.cli import _parser\n_parser()\n"
+            "print(sorted(m for m in ('jax', 'matplotlib', 'orbax') if m in sys.modules))")  # fmt: skip
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert run.stdout.strip() == "[]"
