@@ -323,7 +323,9 @@ def _subparsers_of(name):
 def test_the_command_line_is_built_without_importing_jax():
     """Every experiment module declares its EXPERIMENT without importing JAX (its heavy imports
     sit in its functions), so `jaxattn ... --help` and a bad flag answer at once."""
-    code = ("import sys\nfrom jaxattn.app.cli import _parser\n_parser()\n"
-            "print(sorted(m for m in ('jax', 'matplotlib', 'orbax') if m in sys.modules))")  # fmt: skip
+    code = (
+        "import sys\nfrom jaxattn.app.cli import _parser\n_parser()\n"
+        "print(sorted(m for m in ('jax', 'matplotlib', 'orbax') if m in sys.modules))"
+    )
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert run.stdout.strip() == "[]"
