@@ -109,12 +109,36 @@ def test_relative_links_resolve(page):
 def test_readme_is_a_front_door():
     text = (ROOT / "README.md").read_text()
     assert len(text.splitlines()) <= 250
-    # the two set-up commands open its set-up
-    setup = text.split("## Set-up", 1)[1]
-    first = re.search(r"```sh\n(.*?)```", setup, re.S).group(1)
-    assert [line.split()[:2] for line in first.splitlines()] == [
-        ["make", x] for x in ("reproduce", "test")
-    ]
+    # its set-up in a newcomer's order: install, the command from the venv, the first command,
+    # the two commands that do everything, the GPU variant
+    setup = text.split("## Set-up", 1)[1].split("\n## ", 1)[0]
+    blocks = [b.splitlines() for b in re.findall(r"```sh\n(.*?)```", setup, re.S)]
+    assert [line.split()[:2] for line in blocks[0]] == [["make", "venv"]]
+    assert blocks[1][0] == "source .venv/bin/activate" and ".venv/bin/jaxattn" in setup
+    assert blocks[1][1].startswith("jaxattn reproduce capture --sets 10")
+    assert [line.split()[:2] for line in blocks[2]] == [["make", x] for x in ("reproduce", "test")]
+    assert blocks[3][0] == "make reproduce GPU=cuda12"
+    assert "make notebook" in text
+
+
+def _experiments() -> list[str]:
+    (reproduce,) = [p for prog, p in _parsers(cli._parser()) if prog == "jaxattn reproduce"]
+    (sub,) = [a for a in reproduce._actions if isinstance(a, argparse._SubParsersAction)]
+    return [name for name in sub.choices if name != "all"]
+
+
+def test_the_front_door_lists_every_experiment():
+    """The README's command line and documentation list and the getting-started page name every
+    experiment `reproduce all` runs, with its results page."""
+    readme = (ROOT / "README.md").read_text()
+    guide = (DOCS / "getting-started.md").read_text()
+    assert "tuning" in _experiments()
+    for name in _experiments():
+        assert f"jaxattn reproduce {name} " in readme, name
+    for page in sorted((DOCS / "results").glob("*.md")):
+        assert f"(docs/results/{page.name})" in readme, page.name
+        assert f"(results/{page.name})" in guide, page.name
+    assert "jaxattn reproduce tuning" in guide
 
 
 def _transition_example() -> str:

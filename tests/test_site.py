@@ -216,12 +216,17 @@ def _error(event: dict) -> str | None:
 
 
 @pytest.fixture(scope="module")
-def pages(docs_site, tmp_path_factory) -> dict[str, dict]:
+def browser_binary() -> str:
+    return _chromium()  # before the site is built: a missing browser fails (or skips) at once
+
+
+@pytest.fixture(scope="module")
+def pages(browser_binary, docs_site, tmp_path_factory) -> dict[str, dict]:
     """Every page of the site (its theme's own fragments aside), as the browser reports it."""
     from websockets.sync.client import connect
 
     profile = tmp_path_factory.mktemp("chromium-profile")
-    with chromium(_chromium(), profile) as url, connect(url, max_size=None) as socket:
+    with chromium(browser_binary, profile) as url, connect(url, max_size=None) as socket:
         browser = Browser(socket)
         return {
             page.relative_to(docs_site).as_posix(): browser.open(page.as_uri())
