@@ -52,18 +52,23 @@ docs: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/jaxattn bench --out results/bench
 
-# The notebook in JupyterLab, from the project's venv with the dev and notebook extras.
+IS_ROOT := $(filter 0,$(shell id -u))
+
+# The notebook in JupyterLab, from the project's venv with the dev and notebook extras. Its
+# kernel starts in the repository's root, as in the tests, so that its paths (results/...) are
+# the README's; as root (a container) JupyterLab needs --allow-root.
 NOTEBOOK_STAMP := $(VENV)/.notebook-installed
 $(NOTEBOOK_STAMP): $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[dev,notebook]'
 	@touch $(NOTEBOOK_STAMP)
 
 notebook: $(NOTEBOOK_STAMP)
-	$(BIN)/jupyter lab notebooks/explore_qtables.ipynb
+	$(BIN)/jupyter lab notebooks/explore_qtables.ipynb \
+	    --MappingKernelManager.root_dir=$(CURDIR) $(if $(IS_ROOT),--allow-root)
 
 # tests/test_site.py opens every page of the site in headless Chromium, Debian's package (as
 # root, else through sudo). Without it the test fails in CI and is skipped elsewhere.
-SUDO := $(if $(filter 0,$(shell id -u)),,sudo)
+SUDO := $(if $(IS_ROOT),,sudo)
 browser:
 	$(SUDO) apt-get update -qq
 	DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq chromium
