@@ -153,3 +153,15 @@ def test_set_sweep_and_a_resume_to_the_same_numbers(tmp_path, capsys, monkeypatc
     err = capsys.readouterr().err
     assert f"made by jaxattn reproduce walk, not capture; resume it with: jaxattn reproduce " \
            f"walk --resume {out}" in err and err.count("\n") == 1  # fmt: skip
+
+
+def test_the_docs_page_shows_this_code():
+    """docs/adding-an-experiment.md walks through the experiment of this file, line for line."""
+    from pathlib import Path
+
+    page = (Path(__file__).parents[1] / "docs" / "adding-an-experiment.md").read_text()
+    block = page.split("```python\n", 1)[1].split("```", 1)[0]
+    here = {line.replace("  # fmt: skip", "") for line in Path(__file__).read_text().splitlines()}
+    shown = [line for line in block.splitlines() if line.strip()]
+    assert len(shown) > 60
+    assert [line for line in shown if line not in here] == ["experiment.register(WALK)"]
