@@ -136,6 +136,11 @@ def test_epsilon_zero_takes_the_greedy_action_in_every_step():
                                       ev.returns_of("proposed") == 1.0)  # fmt: skip
         # the reference always moves right: it reaches the end in 3 steps unless it slips
         assert ev.measure_of("steps", "always_right").min() == 3
+    refs = E.evaluate_references(task, layers, tp, sets=4, trials=30, measures=measures)
+    assert refs.run_names == ("always_right",) and refs.tables == ()
+    np.testing.assert_array_equal(refs.success, out[0.0].success[:, :, 1:])
+    np.testing.assert_array_equal(refs.measure_of("steps", "always_right"),
+                                  out[0.0].measure_of("steps", "always_right"))  # fmt: skip
     # without measures the same trials (the plays with measures are extra ones)
     plain = E.evaluate(task, layers, tp, tables, lp, sets=4, trials=30, epsilon=0.5)
     np.testing.assert_array_equal(plain.success, out[0.5].success[:, :, :1])

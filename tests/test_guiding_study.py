@@ -1,19 +1,18 @@
-"""The scripted reference, the rollout diagnosis and the sweep of the guiding task.
+"""The scripted reference, the diagnosis (tables played by the evaluation) and the sweep of
+the guiding task.
 
 One module-scoped tiny training (2 sets, 2 episodes of 30 s, a traced sweep of two learner
-configs in one trainer call), one run of one of its values alone, and one rollout of frozen
-tables (3 MJX compiles in all).
+configs in one trainer call), one run of one of its values alone, and the diagnosis's policies
+played by the evaluation on the training episodes and on fresh ones (the same programs).
 """
 
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxattn.app import config as C
-from jaxattn.core.draws import set_keys
 from jaxattn.experiments import guiding, guiding_diagnosis, guiding_study
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding.task import scripted_action
@@ -64,9 +63,34 @@ def test_scripted_action_by_hand():
     assert int(scripted_action(state, env)) == 5  # facing away: search for the target
 
 
-@pytest.mark.timeout(1200)
-def test_scripted_is_a_reference_that_never_learns(trained):
+def _policies(names, result, batch):
+    """The policies the diagnosis plays of the learning config's final tables (no snapshots):
+    each learner's behaviour and greedy policy, then random primitives on zero tables."""
+    lps = {n: jax.tree.map(lambda x, i=i: np.asarray(x)[0, i], batch.lparams)
+           for i, n in enumerate(batch.names)}  # fmt: skip
+    out = []
+    for n in ("sarsa1", "sarsa2", "proposed"):
+        final = tuple(t[0, :, names.index(n)] for t in result.tables)
+        out += [(final, lps[n]), (final, lps[n]._replace(epsilon=np.float32(0.0)))]
+    zeros = tuple(np.zeros((SETS,) + t.shape[3:], np.float32) for t in result.tables)
+    return out + [(zeros, lps["random"])]
+
+
+@pytest.fixture(scope="module")
+def replayed(trained):
+    """The diagnosis's policies played on the training episodes (trial 0 on), 4 of them."""
     (success, names, result), _, table = trained
+    batch = guiding.build(tiny_cfg(), table)
+    tp = jax.tree.map(lambda x: np.asarray(x)[0], batch.tparams)
+    stats, refs = guiding_diagnosis.play(batch.task, batch.layers, tp,
+                                         _policies(names, result, batch), seed=3, sets=SETS,
+                                         episodes=4, trial0=0)  # fmt: skip
+    return stats, refs, tp
+
+
+@pytest.mark.timeout(1200)
+def test_scripted_is_a_reference_that_never_learns(trained, replayed):
+    (success, names, result), _, _ = trained
     i = names.index("scripted")
     assert names == ("sarsa1", "sarsa2", "proposed", "random", "scripted")
     # the same episodes whether the learners learn (value 0) or not (value 1) ...
@@ -74,44 +98,51 @@ def test_scripted_is_a_reference_that_never_learns(trained):
     assert success[:, :, i].any()  # ... and it succeeds (within 30 s) in some of them
     # its tables are not even kept: only the L learners' are
     assert result.tables[0].shape[2] == 4
-    # and each episode's outcome is that of the scripted policy alone on the episode's noise
-    cfg = tiny_cfg()
-    task, layers, _, lparams, _ = guiding.build(cfg)
-    tparams = task.params(table, guiding.env_params(cfg))
-    keys = set_keys(cfg.run.seed, range(SETS))
-    task_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(keys)  # the trainer's task stream
-    zeros = tuple(np.zeros((SETS, n, task.n_actions), np.float32) for n in layers.sizes)
-    lp = jax.tree.map(lambda x: jnp.repeat(x[0, 3:4], SETS, 0), lparams)  # random: epsilon 1
-    stats = guiding_diagnosis.rollout(
-        task, layers, tparams, zeros, lp, np.ones(SETS, np.int32), task_keys, keys, 4
-    )
-    np.testing.assert_array_equal(stats["counts"][:, :EPISODES, 2] > 0, success[0, :, i])
+    # and each episode's outcome is that of the scripted policy alone, played by the evaluation
+    # on the same trials (the first two of the replay are the training's)
+    _, refs, _ = replayed
+    np.testing.assert_array_equal(refs["scripted"]["counts"][:, :EPISODES, 2] > 0,
+                                  success[0, :, i])  # fmt: skip
 
 
 @pytest.mark.timeout(1200)
-def test_reward_decomposition_adds_up_to_the_return(trained):
-    (_, _, _), _, table = trained
-    cfg = tiny_cfg()
-    task, layers, _, lparams, _ = guiding.build(cfg)
-    tparams = task.params(table, guiding.env_params(cfg))
-    keys = set_keys(11, range(SETS))  # (the same shapes as above: no new compile)
-    zeros = tuple(np.zeros((SETS, n, task.n_actions), np.float32) for n in layers.sizes)
-    lp = jax.tree.map(lambda x: jnp.repeat(x[0, 3:4], SETS, 0), lparams)
-    policy = np.array([1, 0], np.int32)  # scripted, random primitives
-    stats = guiding_diagnosis.rollout(task, layers, tparams, zeros, lp, policy, keys, keys, 4)
-    d = guiding_diagnosis.decomposition(stats, tparams.env)
-    # the return accumulated from the arena's rewards equals the sum of its classified parts
-    np.testing.assert_allclose(d["parts"].sum(-1), d["return"], rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(d["parts"][..., 0], 0.1 * stats["counts"][..., 0], rtol=1e-6)
-    assert stats["counts"][..., 2].max() <= 1  # success ends the episode
-    assert (stats["counts"][..., :2] > 0).any()  # the 0.1 and 1 rewards both occur here
-    assert (stats["counts"][..., 2] > 0).any()
-    # time in overlap and episode length are whole segments (1 s), at most the episode's length
-    assert np.all(stats["overlap_s"] <= stats["seconds"])
-    np.testing.assert_allclose(stats["seconds"] % 1.0, 0.0, atol=1e-5)
-    # random primitives decide in cells; their action shares add up to their decisions
-    np.testing.assert_array_equal(stats["actions"].sum(-1), stats["decisions"].sum(-1))
-    assert stats["visited"].sum(-1).min() >= 1
+def test_reward_decomposition_adds_up_to_the_return(replayed):
+    stats, refs, tp = replayed
+    for s in (stats[-1], refs["scripted"]):  # random primitives, scripted
+        d = guiding_diagnosis.decomposition(s, tp.env)
+        # the return accumulated from the arena's rewards equals the sum of its classified parts
+        np.testing.assert_allclose(d["parts"].sum(-1), d["return"], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(d["parts"][..., 0], 0.1 * s["counts"][..., 0], rtol=1e-6)
+        assert s["counts"][..., 2].max() <= 1  # success ends the episode
+        # time in overlap and episode length are whole segments (1 s), at most the episode's
+        assert np.all(s["overlap_s"] <= s["seconds"])
+        np.testing.assert_allclose(s["seconds"] % 1.0, 0.0, atol=1e-5)
+        assert s["decisions"].min() >= 1 and np.all(s["decisions"] <= s["seconds"])
+        assert np.all(s["start_guided_cage_m"] > 0) and np.all(s["start_robots_m"] >= 0.4)
+    both = np.concatenate([stats[-1]["counts"], refs["scripted"]["counts"]])
+    assert (both[..., :2] > 0).any(axis=(0, 1)).all()  # the 0.1 and 1 rewards both occur
+    assert (refs["scripted"]["counts"][..., 2] > 0).any()
+
+
+@pytest.mark.timeout(1200)
+def test_the_diagnosis_plays_fresh_episodes_of_every_policy(trained, replayed):  # noqa: ARG001
+    """diagnosis.json's numbers on 4 evaluation episodes (trials no training reaches), by the
+    same programs as the replay (compiled once: the compilation cache)."""
+    (success, names, result), _, table = trained
+    batch = guiding.build(tiny_cfg(), table)
+    d = guiding_diagnosis.diagnosis(batch.task, batch.layers, batch.tparams, batch.lparams,
+                                    names, result, success[0], 4, 3)  # fmt: skip
+    assert d["eval_episodes_per_set"] == 4 and d["sets"] == SETS and d["snapshots"] == []
+    assert set(d["policies"]) == set(names)
+    for n in ("sarsa1", "sarsa2", "proposed"):
+        p = d["policies"][n]
+        assert {"behaviour", "greedy", "table_change"} <= set(p)
+        assert 0 <= p["greedy"]["success"]["mean"] <= 1
+        shares = [v for v in p["behaviour"]["return_share"].values() if v is not None]
+        assert not shares or abs(sum(shares) - 1) < 1e-6
+    assert "success_by_start" in d["policies"]["scripted"]
+    assert set(d["paired_greedy_success"]) == {"proposed-sarsa1", "proposed-sarsa2",
+                                               "sarsa1-sarsa2"}  # fmt: skip
 
 
 @pytest.mark.timeout(1200)

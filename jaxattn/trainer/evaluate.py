@@ -20,8 +20,9 @@ differences between learners, or between tables of one learner, are paired on th
 batch. An evaluation therefore plays every (sweep value, learner) as a sweep value of its own
 with one learner, so that every played table draws the same choice uniforms (those of learner 0)
 and a learner's result is the same alone or beside any others (tested). The task's references
-are played separately, once per sweep value (``references=True``), beside one table-less
-learner whose result is dropped.
+are played separately, once per sweep value (``references=True``, or
+:func:`evaluate_references` alone), beside one learner with zero tables whose result is
+dropped.
 
 **Measures.** ``measures`` maps a name to a per-step quantity
 ``f(state, action, next_state, reward, done, success, params) -> number``, summed over each
@@ -44,7 +45,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxattn.core.draws import set_keys, task_draws
-from jaxattn.core.learners import Layers
+from jaxattn.core.learners import Layers, LearnerParams
+from jaxattn.trainer import protocol
 from jaxattn.trainer.options import DEFAULT, CompileOptions
 from jaxattn.trainer.train import Progress, TrainResult, check_inputs, train
 
@@ -264,32 +266,13 @@ def evaluate(
     measures = dict(measures or {})
     if learning and measures:
         raise ValueError("evaluate: measures need learning off (the reward is replaced)")
-    if not isinstance(trials, int | np.integer) or trials < 1:
-        raise ValueError(f"evaluate: trials must be an integer >= 1, got {trials!r}")
-    if trial0 < 0 or trial0 + trials - 1 > _LAST_TRIAL:
-        raise ValueError(
-            f"evaluate: trials {trial0} .. {trial0 + trials - 1} must lie in 0 .. {_LAST_TRIAL}"
-        )
     copies = 1 + len(measures)
     lp = _played_params(lparams, epsilon, learning)
-    common = dict(
-        sets=len(set_ids), trials=trial0 + trials, start_trial=trial0, seed=seed,
-        set_ids=set_ids, chunk=chunk, devices=devices, backend=backend, options=options,
-        record_returns=record_returns or bool(measures),
-        on_chunk=None if on_chunk is None else _shifted(on_chunk, trial0),
-    )  # fmt: skip
-
-    def slot_tparams(n_per_sweep: int):
-        tp = jax.tree.map(lambda x: np.repeat(np.asarray(x), n_per_sweep, axis=0), tparams)
-        if not measures:
-            return tp
-        index = np.repeat(np.arange(copies, dtype=np.int32), n_sweep * n_per_sweep)
-        return {"task": jax.tree.map(lambda x: np.concatenate([x] * copies), tp),
-                "measure": index}  # fmt: skip
-
+    common = _common(trials, trial0, seed, set_ids, record_returns or bool(measures), chunk,
+                     devices, backend, options, on_chunk)  # fmt: skip
     played = _Played(task, references=False, measures=tuple(measures.values()))
     result = train(
-        played, layers, slot_tparams(n_learners),
+        played, layers, _slot_tparams(tparams, n_learners, copies),
         jax.tree.map(lambda x: _slots(x, n_sweep, n_learners, copies), lp), ("played",),
         tables=tuple(_slot_tables(t, copies) for t in tables), **common,
     )  # fmt: skip
@@ -303,12 +286,11 @@ def evaluate(
     run_names = tuple(names)
     compile_s, run_s = result.compile_s, result.run_s
     if references and task.references:
-        ref = _references(task, layers, tparams, lp, n_sweep, copies, measures, common)
-        run_names += tuple(task.references)
-        shape = (copies, n_sweep) + ref.success.shape[1:]  # [copies, W, S, 1 + P, trials]
-        success = np.concatenate([success, ref.success.reshape(shape)[0, :, :, 1:]], 2)
+        ref = _references(task, layers, tparams, measures, common)
+        run_names += ref.run_names
+        success = np.concatenate([success, ref.success], 2)
         if returns is not None:
-            returns = np.concatenate([returns, ref.returns.reshape(shape)[:, :, :, 1:]], 3)
+            returns = np.concatenate([returns, ref.all_returns], 3)
         compile_s, run_s = compile_s + ref.compile_s, run_s + ref.run_s
     return Evaluation(
         success=success,
@@ -324,21 +306,117 @@ def evaluate(
     )
 
 
-def _references(task, layers, tparams, lp, n_sweep, copies, measures, common) -> TrainResult:
+def _common(trials, trial0, seed, set_ids, record_returns, chunk, devices, backend, options,
+            on_chunk) -> dict:  # fmt: skip
+    """``train``'s arguments of an evaluation, its trial range checked."""
+    if not isinstance(trials, int | np.integer) or trials < 1:
+        raise ValueError(f"evaluate: trials must be an integer >= 1, got {trials!r}")
+    if trial0 < 0 or trial0 + trials - 1 > _LAST_TRIAL:
+        raise ValueError(
+            f"evaluate: trials {trial0} .. {trial0 + trials - 1} must lie in 0 .. {_LAST_TRIAL}"
+        )
+    return dict(
+        sets=len(set_ids), trials=trial0 + trials, start_trial=trial0, seed=seed,
+        set_ids=set_ids, chunk=chunk, devices=devices, backend=backend, options=options,
+        record_returns=record_returns,
+        on_chunk=None if on_chunk is None else _shifted(on_chunk, trial0),
+    )  # fmt: skip
+
+
+def _slot_tparams(tparams, n_per_sweep: int, copies: int):
+    """Task params [W] -> [copies * W * n_per_sweep] (:func:`_slots`' order), with each copy's
+    measure index when there are measures (``copies`` > 1)."""
+    tp = jax.tree.map(lambda x: np.repeat(np.asarray(x), n_per_sweep, axis=0), tparams)
+    if copies == 1:
+        return tp
+    n = jax.tree.leaves(tp)[0].shape[0]
+    return {"task": jax.tree.map(lambda x: np.concatenate([x] * copies), tp),
+            "measure": np.repeat(np.arange(copies, dtype=np.int32), n)}  # fmt: skip
+
+
+@dataclass
+class _Refs:
+    success: np.ndarray  # [W, S, P, trials]
+    all_returns: np.ndarray | None  # [copies, W, S, P, trials]
+    run_names: tuple
+    compile_s: float
+    run_s: float
+    device: str
+    chunk_backend: str
+
+
+def _references(task, layers: Layers, tparams, measures: dict, common: dict) -> _Refs:
     """The task's references on the evaluation trials: one sweep value per (copy, sweep
-    value), beside one learner with zero tables (learner 0's params, greedy, not learning)."""
-    one = jax.tree.map(lambda x: x[:, :1], lp)
-    one = one._replace(epsilon=np.zeros_like(one.epsilon), alpha=np.zeros_like(one.alpha))
-    tp = jax.tree.map(lambda x: np.asarray(x), tparams)
-    if measures:
-        index = np.repeat(np.arange(copies, dtype=np.int32), n_sweep)
-        tp = {"task": jax.tree.map(lambda x: np.concatenate([x] * copies), tp), "measure": index}
-    n_sets = common["sets"]
-    zeros = tuple(np.zeros((copies * n_sweep, n_sets, 1, size, layers.n_actions), np.float32)
-                  for size in layers.sizes)  # fmt: skip
+    value), beside one learner with zero tables that neither explores nor learns (its result
+    is dropped)."""
+    n_sweep = int(np.shape(jax.tree.leaves(tparams)[0])[0])
+    copies = 1 + len(measures)
+    k = layers.n_layers
+    none = LearnerParams(alpha=np.zeros((n_sweep, 1, k), np.float32),
+                         lam=np.ones((n_sweep, 1, k), np.float32),
+                         epsilon=np.zeros((n_sweep, 1), np.float32),
+                         gamma=np.ones((n_sweep, 1), np.float32),
+                         bias=np.zeros((n_sweep, 1), np.float32))  # fmt: skip
+    zeros = tuple(np.zeros((copies * n_sweep, common["sets"], 1, size, layers.n_actions),
+                           np.float32) for size in layers.sizes)  # fmt: skip
     played = _Played(task, references=True, measures=tuple(measures.values()))
-    lps = jax.tree.map(lambda x: _slots(x, n_sweep, 1, copies), one)
-    return train(played, layers, tp, lps, ("none",), tables=zeros, **common)
+    lps = jax.tree.map(lambda x: _slots(x, n_sweep, 1, copies), none)
+    r = train(played, layers, _slot_tparams(tparams, 1, copies), lps, ("none",), tables=zeros,
+              **common)  # fmt: skip
+    shape = (copies, n_sweep) + r.success.shape[1:]  # [copies, W, S, 1 + P, trials]
+    return _Refs(
+        success=r.success.reshape(shape)[0, :, :, 1:],
+        all_returns=None if r.returns is None else r.returns.reshape(shape)[:, :, :, 1:],
+        run_names=r.run_names[1:], compile_s=r.compile_s, run_s=r.run_s, device=r.device,
+        chunk_backend=r.chunk_backend,
+    )  # fmt: skip
+
+
+def evaluate_references(
+    task,
+    layers: Layers,
+    tparams,
+    *,
+    sets: int,
+    trials: int,
+    seed: int = 0,
+    set_ids: Sequence[int] | None = None,
+    record_returns: bool = False,
+    measures: Mapping[str, Callable] | None = None,
+    trial0: int = EVAL_TRIAL0,
+    chunk: int | None = None,
+    devices: Sequence[Any] | None = None,
+    backend: str = "auto",
+    options: CompileOptions = DEFAULT,
+    on_chunk: Callable[[Progress], None] | None = None,
+) -> Evaluation:
+    """The task's references alone on the evaluation trials: what ``evaluate(...,
+    references=True)`` adds to its learners, with the same arguments; ``tparams`` leaves
+    [W, ...] (all scalar: one sweep value). ``Evaluation.tables`` is empty."""
+    protocol.check_task(task, "evaluate_references")
+    if not task.references:
+        raise ValueError(f"evaluate_references: task {type(task).__name__} has no references")
+    leaves = jax.tree.leaves(tparams)
+    if leaves and all(np.ndim(x) == 0 for x in leaves):
+        tparams = jax.tree.map(lambda x: np.asarray(x)[None], tparams)
+    set_ids = list(range(sets)) if set_ids is None else list(set_ids)
+    measures = dict(measures or {})
+    common = _common(trials, trial0, seed, set_ids, record_returns or bool(measures), chunk,
+                     devices, backend, options, on_chunk)  # fmt: skip
+    ref = _references(task, layers, tparams, measures, common)
+    returns = ref.all_returns
+    return Evaluation(
+        success=ref.success,
+        run_names=ref.run_names,
+        trial0=trial0,
+        tables=(),
+        returns=None if returns is None or not record_returns else returns[0],
+        measures={m: returns[1 + i] for i, m in enumerate(measures)},
+        compile_s=ref.compile_s,
+        run_s=ref.run_s,
+        device=ref.device,
+        chunk_backend=ref.chunk_backend,
+    )
 
 
 def _shifted(on_chunk, trial0: int):
@@ -387,12 +465,13 @@ def start_states(task, tparams, *, seed: int, set_ids: Sequence[int], trials: in
     ``tparams`` without a sweep axis: the states every run of a set starts those trials in."""
 
     @jax.jit
-    def states(keys, tp):
+    def states(keys, tp, first):
         def one(key, trial):
             reset, _ = task_draws(task, key, trial, tp)
             return task.reset_from_noise(reset, tp)
 
-        ts = jnp.asarray(trial0, jnp.int32) + jnp.arange(trials, dtype=jnp.int32)
+        ts = first + jnp.arange(trials, dtype=jnp.int32)
         return jax.vmap(lambda k: jax.vmap(lambda t: one(k, t))(ts))(keys)
 
-    return jax.tree.map(np.asarray, states(set_keys(seed, list(set_ids)), tparams))
+    out = states(set_keys(seed, list(set_ids)), tparams, np.int32(trial0))
+    return jax.tree.map(np.asarray, out)
