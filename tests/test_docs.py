@@ -71,6 +71,28 @@ def test_the_cli_page_has_every_option_of_the_parsers(html):
     assert not missing, missing
 
 
+def test_the_cli_page_shows_help_as_typed(html):
+    """Every help text as `--help` prints it (no smart quotes or dashes), each default once,
+    every examples epilog a code block of its lines."""
+    import html as entities
+
+    page = entities.unescape((html / "cli.html").read_text())
+    text = " ".join(re.sub(r"<[^>]+>", " ", page).split())
+    for prog, parser in [*_parsers(cli._parser()), ("jaxattn bench", bench_run._parser())]:
+        formatter = parser._get_formatter()
+        for action in parser._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue  # -h, which the page leaves out
+            if action.help and action.help != argparse.SUPPRESS:
+                helped = " ".join(formatter._expand_help(action).split())
+                assert helped in text, (prog, action.dest, helped)
+        if parser.epilog and parser.epilog.startswith("examples:"):
+            for line in parser.epilog.splitlines()[1:]:
+                assert f"\n{line.strip()}\n" in page or f">{line.strip()}\n" in page, line
+    for item in re.findall(r"<dt><kbd>(.*?)</dd>", page, re.S):  # the help's or the page's
+        assert item.count("Default:") + ("(default" in item) <= 1, item
+
+
 def test_the_api_reference_documents_the_trainer(html):
     text = (html / "api" / "train.html").read_text()
     for name in (

@@ -1,5 +1,6 @@
-"""The documentation site as a reader sees it: every page of the built site opened in headless
-Chromium at 1280 px, driven over the Chrome DevTools Protocol (one browser for all pages).
+"""The documentation site as a reader sees it: every page of the built site (of the source
+listings, two) opened in headless Chromium at 1280 px, driven over the Chrome DevTools Protocol
+(one browser for all pages).
 
 Each page must load every image, fit the window (no element past its right edge, no code block
 or table cut behind a scroll bar), show no raw TeX (MathJax is served by the site itself, so
@@ -55,7 +56,11 @@ MEASURE = r"""
     .map((i) => i.getAttribute("src"));
   const wide = [];
   const cut = [];
-  for (const el of document.body.querySelectorAll("*")) {
+  const inside = (node) => node.parentElement?.matches("pre, svg, mjx-container");
+  const elements = document.createTreeWalker(document.body, NodeFilter.SHOW_ELEMENT, {
+    acceptNode: (node) => (inside(node) ? NodeFilter.FILTER_REJECT : NodeFilter.FILTER_ACCEPT),
+  });  // a code block, a drawing or a formula is measured whole, not span by span
+  for (let el = elements.nextNode(); el; el = elements.nextNode()) {
     if (!visible(el)) continue;
     const r = el.getBoundingClientRect();
     if (r.right > width + 1 && !el.closest("mjx-assistive-mml")) {
@@ -220,24 +225,31 @@ def browser_binary() -> str:
     return _chromium()  # before the site is built: a missing browser fails (or skips) at once
 
 
+# Of the source listings (viewcode's _modules/, one page per module, all of one layout), these.
+SOURCE_PAGES = ("_modules/index.html", "_modules/jaxattn/trainer/train.html")
+
+
+def site_pages(site: Path) -> list[str]:
+    """Every page of the site but the theme's fragments and most source listings."""
+    names = sorted(p.relative_to(site).as_posix() for p in site.rglob("*.html"))
+    return [n for n in names if not n.startswith(("_static/", "_modules/")) or n in SOURCE_PAGES]
+
+
 @pytest.fixture(scope="module")
 def pages(browser_binary, docs_site, tmp_path_factory) -> dict[str, dict]:
-    """Every page of the site (its theme's own fragments aside), as the browser reports it."""
+    """The pages of :func:`site_pages`, as the browser reports them."""
     from websockets.sync.client import connect
 
     profile = tmp_path_factory.mktemp("chromium-profile")
     with chromium(browser_binary, profile) as url, connect(url, max_size=None) as socket:
         browser = Browser(socket)
-        return {
-            page.relative_to(docs_site).as_posix(): browser.open(page.as_uri())
-            for page in sorted(docs_site.rglob("*.html"))
-            if page.parts[len(docs_site.parts)] != "_static"
-        }
+        return {name: browser.open((docs_site / name).as_uri()) for name in site_pages(docs_site)}
 
 
 def test_every_page_is_opened(pages):
     for page in ("index", "getting-started", "cli", "library", "notebooks/explore_qtables"):
         assert f"{page}.html" in pages, page
+    assert set(SOURCE_PAGES) <= set(pages)
     assert sum(p.startswith("results/") for p in pages) >= 5
     assert sum(p.startswith("api/") for p in pages) >= 6
 
