@@ -14,10 +14,9 @@ The paper's three systems are presets of that one learner (:func:`presets`): ``s
 ``proposed2`` uses layers 1 and 2, docs/spec.md §2.1). Because an inactive table stays exactly zero,
 ``proposed`` with ``alpha_2 = 0`` computes bit for bit what ``sarsa1`` computes.
 
-Everything here is a single-run pure function; the trainer (:mod:`jaxattn.trainer.train`) vmaps
-them.
-:func:`first_action` and :func:`transition` are the trainer's per-run step as two calls, for a
-task of one's own stepped in one's own loop (README, "The library").
+Everything here is a single-run pure function; the trainer (:mod:`jaxattn.trainer.train`)
+vmaps them. :func:`first_action` and :func:`transition` are the trainer's per-run step as two
+calls, for a task of one's own stepped in one's own loop (README, "The library").
 """
 
 from __future__ import annotations

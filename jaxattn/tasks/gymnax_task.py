@@ -24,8 +24,8 @@ eqs. 4-5) run on it unchanged:
 gymnax tasks run on the XLA path only (``run.backend`` ``auto`` picks it: the task has no
 ``features``): their step functions build and index small arrays per run (``jnp.array([...])``
 observations, Acrobot's Runge-Kutta state vector and torque table), which are not elementwise
-over a vector of runs, so the fused Pallas kernel (:mod:`jaxattn.trainer.chunk_pallas`) cannot take
-them.
+over a vector of runs, so the fused Pallas kernel (:mod:`jaxattn.trainer.chunk_pallas`) cannot
+take them.
 
 This module does not import gymnax (which imports matplotlib at import time); the caller passes
 an environment object (see :mod:`jaxattn.tasks.classic_control`).

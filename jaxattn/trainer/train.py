@@ -15,9 +15,9 @@ share the batch.
 (:func:`compile_chunk`), run the chunks, checking every increment was finite
 (:func:`check_finite`). A chunk runs one of two ways, chosen by ``backend``:
   * ``xla`` (:mod:`jaxattn.trainer.chunk_xla`): the single-run task and learner, vmapped; any task;
-  * ``pallas`` (:mod:`jaxattn.trainer.chunk_pallas`): the whole chunk in one fused GPU kernel (on a
-  CPU,
-    interpreted: slow, for tests); tasks whose protocol is elementwise (the capture task);
+  * ``pallas`` (:mod:`jaxattn.trainer.chunk_pallas`): the whole chunk in one fused GPU kernel
+    (on a CPU, interpreted: slow, for tests); tasks whose protocol is elementwise (the capture
+    task);
   * ``auto``: ``pallas`` on a GPU when the task supports it, else ``xla``.
 Both run the one algorithm of :mod:`jaxattn.core.algorithm` and compute the same numbers.
 
