@@ -5,10 +5,9 @@ With ``JAXATTN_TEST_CRASH_AFTER_TRIAL`` set to ``TRIAL`` or ``TRIAL:PROCESS``, i
 :meth:`jaxattn.files.resume.StateSaver.maybe_save` once ``jaxattn.files.resume`` is imported:
 after the save of the train state of ``TRIAL`` trials (its background writes waited for, and a
 barrier so that process 0's save is complete), every process of the run (or process ``PROCESS``
-alone) kills
-itself with SIGKILL, as ``kill -9`` would. Without the variable it does nothing. The wrap is
-made at import of ``jaxattn.files.resume`` (not here), so that a process that never imports it, the
-supervisor of a multi-process run, imports nothing of the project.
+alone) kills itself with SIGKILL, as ``kill -9`` would. Without the variable it does nothing.
+The wrap is made at import of ``jaxattn.files.resume`` (not here), so that a process that never
+imports it, the supervisor of a multi-process run, imports nothing of the project.
 """
 
 import importlib.abc
