@@ -108,8 +108,10 @@ def test_a_field_swept_twice_is_one_line_exit_2(tmp_path, capsys):
 
 def test_memory_estimate_and_refusal(tmp_path, capsys, monkeypatch):
     cfg = _cfg()
-    task, layers, *_ = runs.build_capture(cfg)
-    est = runs.train_memory(cfg, 24, task, layers, 3, {})
+    batch = runs.build_configs(cfg, [cfg] * 24)
+    r = cfg.run
+    est = runs.batch_memory(batch, sets=r.sets, trials=r.trials, chunk=r.chunk,
+                            snapshots=len(cfg.checkpoint.trials))  # fmt: skip
     cells = (21 * 25, 21 * 25 * 6)
     tables = sum(2 * 24 * 3 * c * 3 * 4 for c in cells)  # S x W x L x cells x A x 4 per layer
     assert est["tables"] == 2 * tables  # on the devices and the host's final copy

@@ -18,7 +18,6 @@ first asked for, so that building the command line imports no JAX.
 
 from __future__ import annotations
 
-import dataclasses
 import difflib
 import importlib
 from collections.abc import Callable, Mapping
@@ -188,12 +187,3 @@ def made_by(ident: dict) -> str | None:
     """The name of the experiment that wrote an identity (``config.json``)."""
     name = ident.get("task") if isinstance(ident, dict) else None
     return name if isinstance(name, str) else None
-
-
-def sections(cfg) -> list[tuple[str, Any]]:
-    """``(name, section)`` of a config's dataclass sections."""
-    return [
-        (f.name, getattr(cfg, f.name))
-        for f in dataclasses.fields(cfg)
-        if dataclasses.is_dataclass(getattr(cfg, f.name))
-    ]

@@ -261,15 +261,3 @@ def train_run(cfg, batch: Batch, **kwargs) -> TrainResult:
     kwargs.setdefault("snapshot_trials", getattr(checkpoint, "trials", ()))
     trials = run.trials if hasattr(run, "trials") else run.episodes
     return train_batch(batch, sets=run.sets, trials=trials, seed=run.seed, **kwargs)
-
-
-def train_memory(cfg, points: int, task, layers: L.Layers, learners: int, kwargs) -> dict:
-    """:func:`estimate_memory` of a :func:`train_configs` call (``kwargs`` as given to it)."""
-    sets = len(kwargs["set_ids"]) if kwargs.get("set_ids") is not None else cfg.run.sets
-    trials = cfg.run.trials - kwargs.get("start_trial", 0)
-    return estimate_memory(
-        layers, points=points, sets=sets, learners=learners,
-        runs=learners + len(task.references), trials=trials,
-        chunk=min(kwargs.get("chunk") or cfg.run.chunk, cfg.run.trials), steps=task.max_steps,
-        snapshots=len(kwargs.get("snapshot_trials", cfg.checkpoint.trials)),
-    )  # fmt: skip
