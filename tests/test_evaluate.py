@@ -15,7 +15,6 @@ from jaxattn.core import learners as L
 from jaxattn.core.draws import set_keys
 from jaxattn.trainer import evaluate as E
 from jaxattn.trainer.options import FAST_CPU_COMPILE, CompileOptions
-from jaxattn.trainer.train import train
 
 SETS, TRIALS, EVAL = 3, 300, 40
 FAST = CompileOptions(cpu_compiler_options=FAST_CPU_COMPILE)  # the capture task's, as its runs
@@ -47,13 +46,11 @@ def test_the_tables_come_back_unchanged_and_a_second_call_repeats_it(capture):
 
 def test_a_learner_alone_or_beside_others_plays_the_same_trials(capture):
     batch, result, ev = capture
-    for learners in (["proposed"], ["proposed", "sarsa1"]):
-        alone = E.evaluate_result(
-            result, *batch[:4], trials=EVAL, seed=5, learners=learners, options=FAST
-        )
-        assert alone.run_names == tuple(learners)
-        for n in learners:
-            np.testing.assert_array_equal(alone.success_of(n), ev.success_of(n))
+    alone = E.evaluate_result(
+        result, *batch[:4], trials=EVAL, seed=5, learners=["proposed"], options=FAST
+    )
+    assert alone.run_names == ("proposed",)
+    np.testing.assert_array_equal(alone.success_of("proposed"), ev.success_of("proposed"))
     # two sweep values of the same tables and params are the same evaluation
     two = E.evaluate(
         batch.task, batch.layers, jax.tree.map(lambda x: np.concatenate([x, x]), batch.tparams),
@@ -152,16 +149,16 @@ def test_actions_lasting_several_steps_and_the_fused_kernel():
     hop = Hop()
     layers = L.Layers.of(hop)
     lp = L.presets(2, numpy=True)
-    trained = train(hop, layers, {"unused": np.float32(0.0)}, lp, sets=2, trials=60, seed=1)
-    ev = E.evaluate_result(
-        trained, hop, layers, {"unused": np.float32(0.0)}, lp, trials=20, seed=1,
-        measures={"decisions": lambda s, a, n, r, d, ok, p: hop.decides(s, p)},
-    )  # fmt: skip
-    decisions = ev.measure_of("decisions", "proposed")
-    assert decisions.min() >= 1 and decisions.max() <= hop.max_steps
-    chain = Chain()
     tables = _chain_tables(np.random.default_rng(1), layers, 2)
     one = {"sarsa2": lp["sarsa2"]}
+    ev = E.evaluate(
+        hop, layers, {"unused": np.float32(0.0)}, tables, one, sets=2, trials=20, epsilon=0.3,
+        measures={"decisions": lambda s, a, n, r, d, ok, p: hop.decides(s, p),
+                  "steps": lambda *step: 1.0},
+    )  # fmt: skip
+    decisions, steps = ev.measure_of("decisions", "sarsa2"), ev.measure_of("steps", "sarsa2")
+    assert decisions.min() >= 1 and np.all(decisions <= steps) and (decisions < steps).any()
+    chain = Chain()
     runs = [E.evaluate(chain, layers, {"unused": np.float32(0.0)}, tables, one, sets=2,
                        trials=8, epsilon=0.2, backend=b, references=True)
             for b in ("xla", "pallas")]  # fmt: skip

@@ -61,6 +61,7 @@ TRIALS = 20_000  # trials a set (paper)
 DEPTH_SETS = 20  # jaxattn reproduce depth: sets of each grid point (chosen)
 DEPTH_TRIALS = 20_000  # and trials (chosen)
 # jaxattn reproduce tuning: tuning sets (and as many held-out sets) x trials of each grid point
-# (chosen: what fits about 15 minutes on the 2-core CPU; docs/results/tuning.md)
-TUNING_SETS = 80
+# (chosen: what fits about 15 minutes on the 2-core CPU with the bracketed grid and the greedy
+# evaluation; docs/results/tuning.md)
+TUNING_SETS = 24
 TUNING_TRIALS = 20_000

@@ -286,51 +286,6 @@ def sweep_grid(axes, final: dict[str, list[float]], path, se=None, title: str = 
     return save(fig, path)
 
 
-def tuning_maps(record: dict, path) -> Path:
-    """``tuning.png``: one row per task of ``tuning.json``, one heatmap of tuning-set final
-    success over α (rows) × ε (columns) per learner, its chosen point framed in red, with the
-    held-out final success in the panel's title."""
-    tasks = record["tasks"]
-    alphas, epsilons = record["grid"]["alpha"], record["grid"]["epsilon"]
-    cols = max(len(t["learners"]) for t in tasks.values())
-    fig, grid = plt.subplots(len(tasks), cols, figsize=(3.3 * cols, 3.1 * len(tasks) + 0.6),
-                             layout="constrained", squeeze=False)  # fmt: skip
-    for r, (task, t) in enumerate(tasks.items()):
-        v = {n: np.full((len(alphas), len(epsilons)), np.nan) for n in t["learners"]}
-        for p in t["grid"]:
-            i, j = alphas.index(p["alpha"]), epsilons.index(p["epsilon"])
-            for n in t["learners"]:
-                v[n][i, j] = p["final_success"][n]
-        vmin = float(np.nanmin([np.nanmin(x) for x in v.values()]))
-        vmax = max(vmin + 1e-3, float(np.nanmax([np.nanmax(x) for x in v.values()])))
-        for c in range(cols):
-            ax = grid[r, c]
-            if c >= len(t["learners"]):
-                ax.axis("off")
-                continue
-            n = t["learners"][c]
-            ch = t["chosen"][n]
-            mark = (alphas.index(ch["alpha"]), epsilons.index(ch["epsilon"]))
-            pp = record["paper_point"]
-            paper = (alphas.index(pp["alpha"]), epsilons.index(pp["epsilon"]))
-            im = _success_map(ax, v[n], None, [f"{e:g}" for e in epsilons],
-                              [f"{a:g}" for a in alphas], vmin, vmax, mark, paper)  # fmt: skip
-            held = t["held_out"][n]
-            ax.set_title(f"{task}: {n}\nheld out {held['final_success']:.3f} ± {held['se']:.3f}",
-                         fontsize=8.5)  # fmt: skip
-            ax.set_xlabel("ε", fontsize=8)
-            ax.set_ylabel("α (every layer)", fontsize=8)
-        fig.colorbar(im, ax=grid[r, :].tolist(), location="right", shrink=0.85,
-                     label="final success (tuning sets)")  # fmt: skip
-    fig.suptitle(
-        f"Tuning: final success over α × ε on {record['sets']} tuning sets × "
-        f"{record['trials']:,} trials; red frame: the chosen point; dashed white: the paper's "
-        f"α = {record['paper_point']['alpha']:g}, ε = {record['paper_point']['epsilon']:g}",
-        fontsize=10,
-    )  # fmt: skip
-    return save(fig, path)
-
-
 # -- Q-tables: dominance (Fig. 4), greedy policies, table slices -----------------------------
 
 SYMBOLS = {"dx": "Δx", "dy": "Δy", "ydot": "ẏ"}
