@@ -307,7 +307,8 @@ def train_points(cfg, points, phase: str, progress: bool = False, timing: dict |
 
 
 def _count(timing: dict | None, result, ev, cfg) -> None:
-    """Add one call's compile and run times and learner steps (references included)."""
+    """Add one training and its greedy evaluation: compile and run times, learner steps
+    (references included) and ``calls``, two a training (its own and its evaluation's)."""
     if timing is None:
         return
     steps = round(cfg.task.start_gap / (cfg.task.speed * cfg.task.dt))  # decisions a trial
@@ -572,13 +573,15 @@ def figure(record: dict, path) -> Path:
 
     tasks = record["tasks"]
     rows = list(_groups(tasks).values())
-    width = max(sum(len(tasks[t]["learners"]) for t in r) for r in rows)
-    fig = plt.figure(figsize=(2.5 * width + 1.0 * max(map(len, rows)), 5.6 * len(rows) + 0.5),
-                     layout="constrained")  # fmt: skip
+    # a task's width: its panels, each as wide as its ε columns ask, and its colour bar
+    widths = {t: len(tasks[t]["learners"]) * (0.33 * len(tasks[t]["grid"]["epsilon"]) + 0.55)
+              + 0.9 for t in tasks}  # fmt: skip
+    width = max(sum(widths[t] for t in r) for r in rows)
+    fig = plt.figure(figsize=(width, 5.6 * len(rows) + 0.5), layout="constrained")
     subrows = fig.subfigures(len(rows), 1, squeeze=False)[:, 0]
     pp = record["paper_point"]
     for sub_row, row in zip(subrows, rows, strict=True):
-        ratios = [len(tasks[t]["learners"]) + 0.4 for t in row]
+        ratios = [widths[t] for t in row]
         subs = sub_row.subfigures(1, len(row), width_ratios=ratios, squeeze=False)[0]
         for sub, task in zip(subs, row, strict=True):
             t = tasks[task]
@@ -606,16 +609,18 @@ def figure(record: dict, path) -> Path:
                     held = t["held_out"][m][n]
                     ax.set_title(f"{n}, {LABEL[m]}\nheld out {_pm(held[m])}", fontsize=8.5)
                     ax.set_xlabel("ε", fontsize=8)
+                    if len(eps) > 7:
+                        ax.tick_params(axis="x", labelrotation=90)
                     ax.set_ylabel("α (every layer)" if c == 0 else "", fontsize=8)
             sub.colorbar(im, ax=axes.ravel().tolist(), location="right", shrink=0.7,
                          label="tuning-set success")  # fmt: skip
             sub.suptitle(task.replace("sigma2", "σ²"), fontsize=10)
     fig.suptitle(
         f"Tuning: success over α × ε on {record['sets']} tuning sets × {record['trials']:,} "
-        f"trials; top of each task on-policy (last {record['window']:,} training trials), below "
-        f"greedy ({record['eval_trials']:,} trials, ε = 0, no learning); red: the chosen point; "
-        f"dashed white: α = {pp['alpha']:g}, ε = {pp['epsilon']:g}; blank: beyond the learner's "
-        "bound k·α ≤ 1",
+        f"trials. Each task: on-policy above (the last {record['window']:,} training trials), "
+        f"greedy below ({record['eval_trials']:,} trials, ε = 0, learning off)\nred frame: the "
+        f"chosen point by that measure; dashed white: α = {pp['alpha']:g}, ε = {pp['epsilon']:g};"
+        " blank: beyond the learner's bound k·α ≤ 1",
         fontsize=10,
     )
     return save(fig, path)
