@@ -39,21 +39,20 @@ import math
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 from tqdm import tqdm
 
 from jaxattn.app import config as C
-from jaxattn.app import runs as R
 from jaxattn.app.experiment import Experiment
 from jaxattn.core import defaults as D
 from jaxattn.core.analysis import final_window, mean_se, paired_difference, per_set_final
-from jaxattn.core.learners import layer_mask
 from jaxattn.files.outputs import read_json, versions, write_json
 from jaxattn.files.resume import prepare_output
 from jaxattn.trainer import distributed
-from jaxattn.trainer.evaluate import EVAL_TRIAL0, evaluate
 from jaxattn.trainer.options import FAST_CPU_COMPILE, CompileOptions
+
+# The trainer, its evaluation and the learners import JAX: imported where used, so that the
+# command line reads this module's EXPERIMENT without importing JAX.
 
 # The grid of the protocol as first fixed (2026-12-20); the rule extends it.
 PROTOCOL_GRID = {"alpha": (0.01, 0.02, 0.04, 0.08, 0.16, 0.32), "epsilon": (0.02, 0.05, 0.1, 0.2)}
@@ -154,6 +153,8 @@ def beyond(axis: str, value: float, side: str) -> float | None:
 def active_layers(name: str, layers: int) -> int:
     """The layers learner ``name`` learns in (its TD update moves its total value by that many
     times α·δ)."""
+    from jaxattn.core.learners import layer_mask
+
     return int(sum(layer_mask(name, layers)))
 
 
@@ -203,6 +204,8 @@ def grid_points(grid: dict) -> list[tuple[float, float]]:
 
 
 def identity(cfg: C.CaptureExperiment) -> dict:
+    from jaxattn.trainer.evaluate import EVAL_TRIAL0
+
     return {
         "task": "tuning",
         "config": C.to_dict(cfg),
@@ -223,6 +226,8 @@ def _per_call(batch, sets: int, trials: int, chunk: int) -> int:
     """The most grid points one call of ``batch``'s shape holds under the memory limit: its
     training (:func:`jaxattn.app.runs.estimate_memory`) and the greedy evaluation's copies of
     its tables."""
+    from jaxattn.app import runs as R
+
     limit, _ = R.memory_limit()
     n = len(batch.names)
 
@@ -246,6 +251,8 @@ def _points(batch) -> int:
 
 def _take(batch, idx):
     """The sweep values ``idx`` of ``batch``."""
+    import jax
+
     pick = lambda x: np.asarray(x)[idx]  # noqa: E731
     return batch._replace(tparams=jax.tree.map(pick, batch.tparams),
                           lparams=jax.tree.map(pick, batch.lparams))  # fmt: skip
@@ -264,6 +271,9 @@ def train_points(cfg, points, phase: str, progress: bool = False, timing: dict |
     success (the last window of training) and greedy success (every evaluation trial), float64,
     R the learners then the references (``greedy`` of a reference only on the evaluation sets);
     NaN where a learner is beyond its bound (:func:`trainable`; it trains with α = 0 there)."""
+    from jaxattn.app import runs as R
+    from jaxattn.trainer.evaluate import evaluate
+
     seed, ids = sets_of(cfg, phase)
     cfgs = [C.set_field(point_config(task_config(cfg, t), a, e), "run.seed", seed)
             for t, a, e in points]  # fmt: skip
@@ -476,6 +486,8 @@ def run(cfg: C.CaptureExperiment, out: Path, progress: bool = True, force: bool 
     ``tuning.png``; returns the record. ``cfg`` gives the size (``run.sets``, ``run.trials``)
     and every field the grid leaves alone; its ``run.seed`` is replaced by the tuning and
     evaluation seeds. (No resumable train state: the default size takes minutes.)"""
+    from jaxattn.trainer.evaluate import EVAL_TRIAL0
+
     cfg = C.validate(C.resolve(cfg))
     out = Path(out)
     ident = identity(cfg)
