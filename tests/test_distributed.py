@@ -153,9 +153,12 @@ def _metrics(folder: Path) -> dict:
 
 
 def _tables(folder: Path) -> dict:
-    """Every checkpoint array under ``folder`` (snapshots and train state), by path."""
+    """Every checkpoint array under ``folder`` (snapshots and the newest train state; the one
+    before it depends on when the run was stopped), by path."""
     out = {}
     for meta in sorted(folder.rglob("checkpoints/*/meta")):
+        if meta.parent.name.endswith(".previous"):
+            continue
         c = ckpt.load(meta.parent)
         for k, v in ckpt._flatten(c.arrays).items():
             out[f"{meta.parent.relative_to(folder)}/{k}"] = v
