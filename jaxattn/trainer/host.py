@@ -50,9 +50,9 @@ def cpu_isa() -> str:
 def configure(cpu_devices: int | None = None) -> None:
     """Expose every CPU core (or ``cpu_devices``) as a JAX device (the trainer spreads sets
     over devices), turn off XLA CPU's concurrency-optimised scheduler, under which vmapped MJX
-    rollouts of 2,048 or more worlds hung after compiling with jax 0.10.2 (README, "The jax
-    0.10.2 hang"), and cap the instruction set (:func:`with_cpu_isa`); must run before JAX
-    starts its backend. A user's own XLA_FLAGS settings win, except over ``cpu_devices``."""
+    rollouts of 2,048 or more worlds hung after compiling with jax 0.10.2, and cap the
+    instruction set (:func:`with_cpu_isa`); must run before JAX starts its backend. A user's
+    own XLA_FLAGS settings win, except over ``cpu_devices``."""
     flags = os.environ.get("XLA_FLAGS", "")
     if cpu_devices is not None:
         flags = " ".join(f for f in flags.split() if DEVICES_FLAG not in f)
