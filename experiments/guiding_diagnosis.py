@@ -11,6 +11,11 @@ success), the seconds the guided robot and the cage overlap in the image, the ep
 and its decisions; and the start distances from the episodes' start states
 (:func:`jaxattn.trainer.evaluate.start_states`).
 
+The measures multiply the plays (one each), and one compiled evaluation plays at most
+:data:`MAX_RUNS` runs (larger ones hung), so at 100 sets the diagnosis is several calls, each a
+compile of its own; the snapshots' greedy policies, whose success alone is reported, are played
+without measures.
+
 A reward's kind is read from its value (the arena pays the largest kind that applies, so a
 primitive's reward is one kind's value or 0): with two kinds of equal value, or a kind of value
 0, the counts cannot tell them apart (a kind of value 0 counts 0; its share of the return is 0
@@ -73,47 +78,84 @@ def measures(task, tparams) -> dict:
 
 def _stats(ev, name: str, w: int) -> dict:
     success = ev.success_of(name)[w]
+    out = {"success": success, "return": ev.returns_of(name)[w]}
+    if not ev.measures:
+        return out
     m = {k: ev.measure_of(k, name)[w] for k in ev.measures}
     counts = np.stack([m["overlap"], m["toward"], success], -1).astype(np.int32)
-    return {
-        "return": ev.returns_of(name)[w],
-        "counts": counts,
-        "overlap_s": m["overlap_s"],
-        "seconds": m["seconds"],
-        "decisions": m["decisions"].astype(np.int32),
-    }
+    return dict(out, counts=counts, overlap_s=m["overlap_s"], seconds=m["seconds"],
+                decisions=m["decisions"].astype(np.int32))  # fmt: skip
+
+
+# The most arena runs (policies x measures' plays x sets) one compiled evaluation plays: with
+# jax 0.10.2 an evaluation of 9,600 runs hung on the 2-core CPU after compiling (every thread
+# waiting, 0 % CPU, as docs/design.md's MJX note describes) even with its XLA flag; 1,800, the
+# size of the diagnosis's former rollout at 100 sets, runs. Larger ones are split by policies and
+# sets (each part a compile of its own; the numbers do not depend on the split).
+MAX_RUNS = 1_800
+
+
+def _blocks(n: int, size: int) -> list[range]:
+    return [range(i, min(n, i + size)) for i in range(0, n, size)]
+
+
+def _repeat(tree, n: int):
+    """A pytree with a leading axis of ``n`` copies."""
+    return jax.tree.map(lambda x: np.repeat(np.asarray(x)[None], n, 0), tree)
+
+
+def _joined(parts: list[dict]) -> dict:
+    """Per-episode stats of blocks of sets, joined along the sets axis."""
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def play(task, layers, tparams, policies, *, seed: int, sets: int, episodes: int,
-         references: bool = True, **kwargs):  # fmt: skip
+         references: bool = True, measured: bool = True, **kwargs):  # fmt: skip
     """Play ``episodes`` evaluation episodes of every set with each policy of ``policies`` (a
     list of ``(tables, lparams)``: tables a tuple over layers of float32 [sets, cells_k, A],
     lparams one learner's :class:`jaxattn.core.learners.LearnerParams`, its epsilon used as it
-    is, learning off) and, with ``references``, the task's references.
+    is, learning off) and, with ``references``, the task's references; in calls of at most
+    :data:`MAX_RUNS` runs.
 
     Returns ``(stats, refs)``: per policy, and per reference name, a dict of per-episode arrays
-    [sets, episodes]: ``return``, ``overlap_s``, ``seconds``, ``decisions``,
-    ``start_guided_cage_m``, ``start_robots_m`` and ``counts`` [sets, episodes, 3] (rewards of
-    each kind, :data:`REWARD_KINDS`). ``kwargs`` go to :func:`jaxattn.trainer.evaluate.evaluate`
-    (``trial0``, ...)."""
+    [sets, episodes]: ``success``, ``return`` and, ``measured`` (:func:`measures`, each one more
+    play), ``overlap_s``, ``seconds``, ``decisions``, ``counts`` [sets, episodes, 3] (rewards of
+    each kind, :data:`REWARD_KINDS`), ``start_guided_cage_m`` and ``start_robots_m``.
+    ``kwargs`` go to :func:`jaxattn.trainer.evaluate.evaluate` (``trial0``, ...)."""
     from jaxattn.trainer.evaluate import evaluate, evaluate_references, start_states
 
-    n = len(policies)
-    tables = tuple(np.stack([np.asarray(p[0][k], np.float32) for p in policies])[:, :, None]
-                   for k in range(layers.n_layers))  # fmt: skip
-    lp = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs])[:, None],
-                      *[p[1] for p in policies])  # fmt: skip
-    tp = jax.tree.map(lambda x: np.repeat(np.asarray(x)[None], n, 0), tparams)
-    ms = measures(task, tparams)
-    common = dict(sets=sets, trials=episodes, seed=seed, record_returns=True, measures=ms,
-                  **kwargs)  # fmt: skip
-    ev = evaluate(task, layers, tp, tables, lp, ("policy",), epsilon=None, **common)
-    stats = [_stats(ev, "policy", w) for w in range(n)]
+    ms = measures(task, tparams) if measured else {}
+    plays = 1 + len(ms)  # every table is played once per measure, and once for the return
+    common = dict(trials=episodes, seed=seed, record_returns=True, measures=ms, **kwargs)
+    set_block = max(1, min(sets, MAX_RUNS // plays))
+    per_call = max(1, MAX_RUNS // (plays * set_block))
+    parts: list[list[dict]] = [[] for _ in policies]
+    for sb in _blocks(sets, set_block):
+        for group in _blocks(len(policies), per_call):
+            chosen = [policies[i] for i in group]
+            tables = tuple(np.stack([np.asarray(p[0][k], np.float32)[sb.start:sb.stop]
+                                     for p in chosen])[:, :, None]
+                           for k in range(layers.n_layers))  # fmt: skip
+            lp = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs])[:, None],
+                              *[p[1] for p in chosen])  # fmt: skip
+            tp = _repeat(tparams, len(chosen))
+            ev = evaluate(task, layers, tp, tables, lp, ("policy",), epsilon=None,
+                          sets=len(sb), set_ids=list(sb), **common)  # fmt: skip
+            for w, i in enumerate(group):
+                parts[i].append(_stats(ev, "policy", w))
+    stats = [_joined(p) for p in parts]
     refs = {}
     if references and task.references:
         one = jax.tree.map(lambda x: np.asarray(x)[None], tparams)
-        er = evaluate_references(task, layers, one, **common)
-        refs = {r: _stats(er, r, 0) for r in er.run_names}
+        block = max(1, MAX_RUNS // (plays * (1 + len(task.references))))
+        got: dict[str, list] = {}
+        for sb in _blocks(sets, block):
+            er = evaluate_references(task, layers, one, sets=len(sb), set_ids=list(sb), **common)
+            for r in er.run_names:
+                got.setdefault(r, []).append(_stats(er, r, 0))
+        refs = {r: _joined(p) for r, p in got.items()}
+    if not measured:
+        return stats, refs
     trial0 = {"trial0": kwargs["trial0"]} if "trial0" in kwargs else {}
     start = start_states(task, tparams, seed=seed, set_ids=range(sets), trials=episodes,
                          **trial0)  # fmt: skip
@@ -252,8 +294,17 @@ def diagnosis(task, layers, tparams, lparams, names, result, success, episodes: 
     if "random" in names:
         zeros = tuple(np.zeros((sets,) + t.shape[3:], np.float32) for t in result.tables)
         variants.append(("random", "behaviour", zeros, lps["random"]))
-    per, refs = play(task, layers, tp, [(v[2], v[3]) for v in variants], seed=seed, sets=sets,
+    # the policies whose return is decomposed (with measures), then the snapshots' greedy
+    # policies, whose success alone is reported (one play each)
+    summed = [v for v in variants if not v[1].startswith("greedy@")]
+    snapped = [v for v in variants if v[1].startswith("greedy@")]
+    per, refs = play(task, layers, tp, [(v[2], v[3]) for v in summed], seed=seed, sets=sets,
                      episodes=episodes)  # fmt: skip
+    if snapped:
+        per_snap, _ = play(task, layers, tp, [(v[2], v[3]) for v in snapped], seed=seed,
+                           sets=sets, episodes=episodes, references=False,
+                           measured=False)  # fmt: skip
+        per, variants = per + per_snap, summed + snapped
     final_success = success_metrics(success, names, 10)["final_success"]
     first = final_window(success.shape[-1])
     out = {
@@ -279,7 +330,7 @@ def diagnosis(task, layers, tparams, lparams, names, result, success, episodes: 
     for n, what, s in played:
         entry = out["policies"].setdefault(n, {})
         if what.startswith("greedy@"):
-            entry.setdefault("greedy_success_at", {})[what[7:]] = across_sets(s["counts"][..., 2])
+            entry.setdefault("greedy_success_at", {})[what[7:]] = across_sets(s["success"])
             continue
         entry[what] = behaviour_summary(s, tp.env)
         if what == "greedy":

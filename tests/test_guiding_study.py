@@ -130,9 +130,14 @@ def test_the_diagnosis_plays_fresh_episodes_of_every_policy(trained, replayed): 
     same programs as the replay (compiled once: the compilation cache)."""
     (success, names, result), _, table = trained
     batch = guiding.build(tiny_cfg(), table)
+    result = dataclasses.replace(result, snapshots={1: result.tables})  # as if after episode 1
     d = guiding_diagnosis.diagnosis(batch.task, batch.layers, batch.tparams, batch.lparams,
                                     names, result, success[0], 4, 3)  # fmt: skip
-    assert d["eval_episodes_per_set"] == 4 and d["sets"] == SETS and d["snapshots"] == []
+    assert d["eval_episodes_per_set"] == 4 and d["sets"] == SETS and d["snapshots"] == [1]
+    for n in ("sarsa1", "sarsa2", "proposed"):  # the final tables again: their greedy success
+        p = d["policies"][n]
+        assert p["greedy_success_at"]["1"] == p["greedy"]["success"]
+        assert p["table_change"]["1->2"]["greedy_changed"] in (0.0, None)
     assert set(d["policies"]) == set(names)
     for n in ("sarsa1", "sarsa2", "proposed"):
         p = d["policies"][n]
