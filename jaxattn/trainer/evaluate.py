@@ -48,7 +48,7 @@ from jaxattn.core.draws import set_keys, task_draws
 from jaxattn.core.learners import Layers, LearnerParams
 from jaxattn.trainer import protocol
 from jaxattn.trainer.options import DEFAULT, CompileOptions
-from jaxattn.trainer.train import Progress, TrainResult, check_inputs, train
+from jaxattn.trainer.train import Progress, RunsByName, TrainResult, check_inputs, train
 
 EVAL_TRIAL0 = 2**30  # the first evaluation trial; training runs stay below it
 _LAST_TRIAL = 2**31 - 1  # trial indices are int32
@@ -60,7 +60,7 @@ def evaluation_trials(trials: int, trial0: int = EVAL_TRIAL0) -> range:
 
 
 @dataclass
-class Evaluation:
+class Evaluation(RunsByName):
     """What :func:`evaluate` returns (host NumPy arrays).
 
     success: bool [W, S, R, trials], R the learners then (``references=True``) the task's
@@ -82,17 +82,9 @@ class Evaluation:
     measures: dict[str, np.ndarray] = field(default_factory=dict)
     compile_s: float = 0.0
     run_s: float = 0.0
+    _kind = "evaluation"
     device: str = ""
     chunk_backend: str = "xla"
-
-    def _index(self, name: str) -> int:
-        if name not in self.run_names:
-            raise KeyError(f"{name!r}: not a run of this evaluation ({', '.join(self.run_names)})")
-        return self.run_names.index(name)
-
-    def success_of(self, name: str) -> np.ndarray:
-        """``name``'s per-trial success: bool [W, S, trials]."""
-        return self.success[:, :, self._index(name)]
 
     def per_set(self, name: str) -> np.ndarray:
         """``name``'s success rate of each set over every evaluation trial, float64 [W, S]

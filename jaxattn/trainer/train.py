@@ -70,8 +70,26 @@ class Progress:
     success: Callable[[], np.ndarray]
 
 
+class RunsByName:
+    """Results by run name, for a dataclass with ``run_names`` and ``success`` bool
+    [W, S, runs, trials] (:class:`TrainResult`, the evaluation's ``Evaluation``)."""
+
+    _kind = "result"  # what an unknown name is not a run of, in the error
+
+    def _index(self, name: str) -> int:
+        if name not in self.run_names:
+            raise KeyError(
+                f"{name!r}: not a run of this {self._kind} ({', '.join(self.run_names)})"
+            )
+        return self.run_names.index(name)
+
+    def success_of(self, name: str) -> np.ndarray:
+        """Learner's or reference's ``name`` per-trial success: bool [W, S, trials]."""
+        return self.success[:, :, self._index(name)]
+
+
 @dataclass
-class TrainResult:
+class TrainResult(RunsByName):
     """What :func:`train` returns (host NumPy arrays).
 
     success: bool [W, S, L + P, trials], names in ``run_names`` (learners then references).
@@ -93,15 +111,6 @@ class TrainResult:
     device: str
     chunk_backend: str = "xla"  # the chunk path that ran (``backend`` resolved): xla or pallas
     returns: np.ndarray | None = None  # float32 like success, with record_returns
-
-    def _index(self, name: str) -> int:
-        if name not in self.run_names:
-            raise KeyError(f"{name!r}: not a run of this result ({', '.join(self.run_names)})")
-        return self.run_names.index(name)
-
-    def success_of(self, name: str) -> np.ndarray:
-        """Learner's or reference's ``name`` per-trial success: bool [W, S, trials]."""
-        return self.success[:, :, self._index(name)]
 
     def tables_of(self, name: str) -> tuple:
         """Learner ``name``'s final tables: tuple over layers of float32 [W, S, cells_k, A]."""
