@@ -55,7 +55,7 @@ def prepare(cfg: C.CaptureExperiment) -> C.CaptureExperiment:
 
 
 def run(cfg: C.CaptureExperiment, out: Path, sweep=None, progress: bool = True,
-        force: bool = False, resume: bool = False) -> dict:  # fmt: skip
+        force: bool = False, resume: bool = False, greedy: int = 0) -> dict:  # fmt: skip
     """Train (or continue an interrupted run), then write the files. Returns {folder: metrics}.
 
     ``sweep``: ``(field, values)``, or a list of them for a grid (their Cartesian product,
@@ -63,7 +63,7 @@ def run(cfg: C.CaptureExperiment, out: Path, sweep=None, progress: bool = True,
     from jaxattn.app import batch
 
     return batch.run(EXPERIMENT, cfg, out, build, outputs(), sweep=sweep, progress=progress,
-                     force=force, resume=resume)  # fmt: skip
+                     force=force, resume=resume, greedy=greedy)  # fmt: skip
 
 
 def identity(cfg: C.CaptureExperiment, sweep) -> dict:
@@ -85,6 +85,7 @@ EXPERIMENT = Experiment(
     sweepable=frozenset(C.SWEEPABLE),
     resumable=True,
     cluster=True,
+    greedy=True,
     set_example="--set task.sigma2=0.0225 --set learner.alpha=0.08,0",
     examples=(
         "jaxattn reproduce capture --sets 8 --trials 2000 --out results/quick",

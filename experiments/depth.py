@@ -170,11 +170,15 @@ def run(
     flip_every=FLIP_EVERY,
     sweep=None,
     resume: bool = False,
+    greedy: int = 0,
 ) -> dict:
     """Train the whole grid in one compiled call, then write ``depth.json`` and ``depth.png``.
-    Returns the ``depth.json`` record. (No resumable train state: the default size takes a
-    few minutes, and a state of every run's three tables would be hundreds of MB.)"""
-    from jaxattn.app.runs import train_configs
+    Returns the ``depth.json`` record. With ``greedy`` > 0 each cell also holds every
+    learner's success with its final tables played greedily on that many fresh trials of
+    each set (``greedy_success``, ``greedy_se``; :func:`jaxattn.trainer.evaluate.evaluate_result`).
+    (No resumable train state: the default size takes a few minutes, and a state of every
+    run's three tables would be hundreds of MB.)"""
+    from jaxattn.app.runs import build_configs, train_configs
 
     cfg = C.validate(C.resolve(cfg))
     if cfg.learner.layers != 3:
@@ -195,6 +199,8 @@ def run(
         cell_record(c.task.sigma2, c.task.flip_every, success[w], result.run_names)
         for w, c in enumerate(cfgs)
     ]
+    if greedy:
+        _add_greedy(cells, result, build_configs(cfg, cfgs), cfg, greedy)
     record = {
         "sets": cfg.run.sets,
         "trials": cfg.run.trials,
@@ -286,6 +292,18 @@ def depth_diagram(record: dict, path, threshold: float = 3.0) -> Path:
     return save(fig, path)
 
 
+def _add_greedy(cells: list, result, batch, cfg, trials: int) -> None:
+    """Each cell's ``greedy_success`` and ``greedy_se``: the final tables played greedily."""
+    from jaxattn.trainer.evaluate import evaluate_result
+
+    ev = evaluate_result(result, *batch[:4], trials=trials, seed=cfg.run.seed)
+    for w, cell in enumerate(cells):
+        stats = {n: mean_se(ev.per_set(n)[w]) for n in ev.run_names}
+        cell["greedy_success"] = {n: m for n, (m, _) in stats.items()}
+        cell["greedy_se"] = {n: se for n, (_, se) in stats.items()}
+        cell["greedy_trials"] = trials
+
+
 def report(out: Path, record: dict) -> list[str]:
     """The command's last line before the folder: the train call's times."""
     t = record["timing"]
@@ -308,6 +326,7 @@ EXPERIMENT = Experiment(
     run=run,
     fixed={"task.sigma2": _AXIS, "task.flip_every": _AXIS, "checkpoint.trials": _FOLLOWS},
     cluster=True,
+    greedy=True,
     report=report,
     finished=finished,
     examples=(

@@ -190,6 +190,13 @@ def _experiment_parser(rsub, exp) -> None:
             "continue the interrupted run in DIR with its saved config (flags given too must "
             "not change it); a finished run is left as it is (default: start afresh in --out)"
         )
+    if exp.greedy:
+        p.add_argument(
+            "--greedy", type=int, default=0, metavar="N",
+            help="after training, play every learner's final tables greedily (epsilon = 0, "
+            "learning off) on N fresh trials of each set and report that success too "
+            "(jaxattn.trainer.evaluate; default: 0, none)",
+        )  # fmt: skip
     _output_args(
         p, str(exp.default_out), set_help=set_help, sweep_help=sweep_help,
         resume_help=resume_help, cluster=exp.cluster,
@@ -349,19 +356,33 @@ def _report(exp, out: Path, record) -> None:
             summary = read_summary(out)
             if summary is not None:
                 print_summary(summary["rows"], summary["field"])
+            for folder, metrics in (record or {}).items():
+                if isinstance(metrics, dict) and "greedy" in metrics:
+                    print(_greedy_line(folder, metrics["greedy"]))
         print(f"wrote {out}")
     else:
         n = distributed.process_count()
         print(f"process {distributed.process_index()} of {n}: done; process 0 wrote {out}")
 
 
-def _run_experiment(exp, cfg, out: Path, sweep, *, progress: bool, force: bool, resume: bool):
+def _greedy_line(folder, greedy: dict) -> str:
+    """One folder's greedy success (``metrics.json``'s ``greedy``) as a line."""
+    cells = ", ".join(f"{n} {v:.3f} ± {greedy['se'][n]:.3f}" for n, v in greedy["success"].items())
+    return f"greedy ({greedy['trials']} fresh trials a set), {Path(folder).name}: {cells}"
+
+
+def _run_experiment(exp, cfg, out: Path, sweep, *, progress: bool, force: bool, resume: bool,
+                    greedy: int = 0):  # fmt: skip
     """Run one experiment and print its report; the resume of a finished run prints that it is
     complete, and the report of what it holds."""
     from jaxattn.files.resume import RunComplete
 
+    extra = {"greedy": greedy} if greedy else {}
+    if greedy < 0:
+        raise UsageError(f"jaxattn reproduce {exp.name}: --greedy {greedy}: must be >= 0")
     try:
-        record = exp.run(cfg, out, sweep=sweep, progress=progress, force=force, resume=resume)
+        record = exp.run(cfg, out, sweep=sweep, progress=progress, force=force, resume=resume,
+                         **extra)  # fmt: skip
     except RunComplete as err:
         print(err)
         record = None
@@ -384,7 +405,7 @@ def _reproduce(args) -> int:
     cfg, sweep = _config(exp, args, base, base_sweep)
     _run_experiment(
         exp, cfg, out, sweep, progress=not args.no_progress, force=args.force,
-        resume=bool(resume),
+        resume=bool(resume), greedy=getattr(args, "greedy", 0),
     )  # fmt: skip
     return 0
 

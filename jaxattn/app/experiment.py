@@ -87,6 +87,7 @@ class Experiment:
     finished: Callable[[Path, Any], bool] | None = None
     in_all: Mapping[str, Any] = field(default_factory=dict)  # run() arguments in `all`
     requires: Mapping[str, str] = field(default_factory=dict)  # module -> how to install it
+    greedy: bool = False  # --greedy N: run(..., greedy=N) also plays the final tables greedily
 
     @property
     def default_out(self) -> Path:
