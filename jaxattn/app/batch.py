@@ -26,6 +26,7 @@ from jaxattn.app.runs import (
     as_grid,
     batch_memory,
     check_memory,
+    check_static,
     grid_points,
     sweep_configs,
     train_run,
@@ -140,8 +141,6 @@ def run(exp, cfg, out: Path, build: Callable, outputs: Outputs, *, sweep=None,
     """
     cfg = exp.prepare(cfg)
     cfgs = [exp.prepare(c) for c in sweep_configs(cfg, sweep)]
-    from jaxattn.app.runs import check_static
-
     check_static(cfg, cfgs, exp.sweepable)
     workers = figure_workers() if distributed.is_primary() else 0  # (checked first)
     out = Path(out)
