@@ -31,11 +31,10 @@ def test_vmap_episode_autoreset_wrappers():
     state = reset(jax.random.PRNGKey(0))
     assert state.obs.shape == (worlds, 7)
     np.testing.assert_array_equal(np.asarray(state.pipeline_state.time), 0.0)
-    # Integer primitives and score vectors (argmax) are both accepted: A0 lasts 1 s.
-    scores = jax.nn.one_hot(jnp.zeros(worlds, jnp.int32), guiding.N_ACTIONS)
+    # brax's trainers emit score vectors: their argmax is the primitive (A0 lasts 1 s).
+    scores = lambda a: jax.nn.one_hot(jnp.full(worlds, a, jnp.int32), guiding.N_ACTIONS)  # noqa: E731
     for t in range(1, length + 1):
-        action = scores if t % 2 else jnp.zeros(worlds, jnp.int32)
-        state = step(state, action)
+        state = step(state, scores(0))
         assert state.obs.shape == (worlds, 7) and state.reward.shape == (worlds,)
         assert np.isin(np.round(np.asarray(state.reward), 4), [0.0, 0.1, 1.0, 10.0]).all()
         if t < length:
@@ -48,26 +47,34 @@ def test_vmap_episode_autoreset_wrappers():
         np.asarray(state.pipeline_state.data.qpos),
         np.asarray(state.info["first_pipeline_state"].data.qpos),
     )
-    state = step(state, jnp.full(worlds, 6, jnp.int32))  # A6 lasts 5 s
+    state = step(state, scores(6))  # A6 lasts 5 s
     np.testing.assert_allclose(np.asarray(state.pipeline_state.time), 5.0)
     assert np.asarray(state.info["steps"]).tolist() == [1.0] * worlds
+    assert step._cache_size() == 1
+    # Integer primitives are accepted too: traced (not compiled again), they give a state of the
+    # same structure, shapes and dtypes.
+    ints = jax.eval_shape(env.step, state, jnp.full(worlds, 6, jnp.int32))
+    assert jax.tree.structure(ints) == jax.tree.structure(state)
+    assert all(a.shape == b.shape and a.dtype == b.dtype for a, b in
+               zip(jax.tree.leaves(ints), jax.tree.leaves(state), strict=True))  # fmt: skip
 
 
 @pytest.mark.timeout(600)
 def test_brax_ppo_trains_on_the_arena(tmp_path):
     """brax's own PPO trainer runs on 'jaxattn_guiding' (a CPU smoke run: 2 worlds, 3-primitive
-    episodes) and reports a success rate per evaluation."""
+    episodes) and reports a success rate per evaluation (one: brax's evaluation at step 0 is a
+    program of its own, compiled again for the trained parameters' sharding)."""
     from jaxattn.experiments import guiding_ppo
 
     rec = guiding_ppo.run(
-        tmp_path, seconds=1e9, envs=2, timesteps=8, episode_length=3, evals=2, eval_envs=2,
+        tmp_path, seconds=1e9, envs=2, timesteps=8, episode_length=3, evals=1, eval_envs=2,
         unroll_length=2, batch_size=2, minibatches=1,
     )  # fmt: skip
     assert rec["stopped"] == "timesteps"
     saved = json.loads((tmp_path / "ppo.json").read_text())
     assert saved["final_success"] == rec["final_success"]
     steps = [r["env_steps"] for r in saved["evals"]]
-    assert len(steps) == 2 and steps[0] == 0 and steps[-1] >= 8
+    assert len(steps) == 1 and steps[0] >= 8
     for r in saved["evals"]:
         assert 0.0 <= r["episode_success"] <= 1.0
         # each 3-primitive episode's return is a sum of the paper's rewards, at most 3 x 10

@@ -18,13 +18,32 @@ def _stack(*states):
     return jax.tree.map(lambda *x: jnp.stack(x), *states)
 
 
-# One compiled program for every two-world check below.
-_step2 = jax.jit(jax.vmap(lambda k, s, a: guiding.step(k, s, a, PARAMS)))
+# One compiled program steps the two worlds of every check below (the arena's params are an
+# argument, so a time limit of a check's own compiles nothing new), one more the asynchronous
+# API. Their inputs are committed to the device, as their outputs are, so that a call on a
+# previous call's outputs finds the same executable.
+_DEVICE = jax.devices()[0]
+_step2 = jax.jit(jax.vmap(guiding.step_with_noise, in_axes=(0, 0, 0, None)))
+_astep2 = jax.jit(jax.vmap(guiding.async_step_with_noise, in_axes=(0, 0, 0, None)))
+
+
+def _on_device(*trees):
+    return jax.device_put(trees, _DEVICE)
+
+
+def _step(noise, states, actions, params=PARAMS):
+    """``guiding.step_with_noise`` of two worlds, noise and actions per world."""
+    return _step2(*_on_device(noise, states, jnp.asarray(actions, jnp.int32), params))
+
+
+def _noise(keys):
+    """The draws ``guiding.step`` makes of each world's key."""
+    return jax.vmap(guiding.draw_noise)(keys)
 
 
 def _run2(states, actions, seed=0):
     keys = jax.random.split(jax.random.PRNGKey(seed), 2)
-    return _step2(keys, _stack(*states), jnp.asarray(actions, jnp.int32))
+    return _step(_noise(keys), _stack(*states), actions)
 
 
 def test_public_api():
@@ -87,7 +106,7 @@ def test_random_turn_enters_through_the_step_key():
     # in place, left or right by the step's one random draw (GuidingNoise.turn_sign).
     blocked = _pose_state((0.25, 0.0), math.pi / 2, (0.0, 0.0), 0.0)
     keys = jnp.stack([_key_with_turn_sign(1.0), _key_with_turn_sign(-1.0)])
-    new, *_ = _step2(keys, _stack(blocked, blocked), jnp.zeros(2, jnp.int32))
+    new, *_ = _step(_noise(keys), _stack(blocked, blocked), [0, 0])
     yaw = np.asarray(new.data.qpos[:, 6])
     assert yaw[0] > 0.3 and yaw[1] < -0.3  # turned left, turned right
     xy = np.asarray(new.data.qpos[:, 4:6])
@@ -158,26 +177,23 @@ def test_random_primitives_in_vmapped_worlds():
 def test_asynchronous_segments_equal_whole_primitives():
     """Each world runs its own primitives segment by segment (1 s), starting the next when its
     last one ends: the same states, rewards, ends and times as ``step`` on the same draws."""
-    worlds, n = 4, 5
-    params = guiding.GuidingParams(time_limit=9.0)  # some worlds reach the limit mid-sequence
+    worlds, n = 2, 5
+    params = guiding.GuidingParams(time_limit=9.0)  # world 0 reaches the limit mid-sequence
     assert guiding.segment_ticks(params) == 10 and guiding.segment_seconds(params) == 1.0
     assert guiding.max_segments(params) == 8 + 5  # last start at 8 s, then A6's 5 s
-    rng = np.random.default_rng(3)
-    actions = rng.integers(0, guiding.N_ACTIONS, (worlds, n))
-    actions[0] = [6, 0, 2, 6, 1]  # long and short primitives side by side
-    actions[1] = [0, 1, 4, 5, 7]
-    signs = np.where(rng.random((worlds, n)) < 0.5, 1.0, -1.0).astype(np.float32)
-    s0 = jax.vmap(lambda k: guiding.reset(k, params))(jax.random.split(jax.random.PRNGKey(9), 4))
-
-    step = jax.jit(jax.vmap(lambda z, s, a: guiding.step_with_noise(guiding.GuidingNoise(z), s, a,
-                                                                    params)))  # fmt: skip
+    actions = np.array([[6, 0, 2, 6, 1],  # long and short primitives side by side
+                        [0, 3, 4, 5, 7]])  # fmt: skip
+    signs = np.where(np.random.default_rng(3).random((worlds, n)) < 0.5, 1.0, -1.0)
+    signs = signs.astype(np.float32)
+    keys = jax.random.split(jax.random.PRNGKey(9), worlds)
+    s0 = jax.vmap(lambda k: guiding.reset(k, params))(keys)
+    step = lambda z, s, a: _step(guiding.GuidingNoise(z), s, a, params)  # noqa: E731
+    astep = lambda z, s, a: _astep2(*_on_device(guiding.GuidingNoise(z), s, a, params))  # noqa: E731
     want, s = [], s0
     for i in range(n):
         s, obs, r, d, info = step(signs[:, i], s, actions[:, i])
         want.append(jax.tree.map(np.asarray, (s.data.qpos, obs, r, d, s.time, info["success"])))
 
-    astep = jax.jit(jax.vmap(lambda z, s, a: guiding.async_step_with_noise(
-        guiding.GuidingNoise(z), s, a, params)))  # fmt: skip
     a = jax.vmap(lambda s: guiding.as_async(s, params))(s0)
     assert np.asarray(jax.vmap(guiding.decides)(a)).all()
     k = np.zeros(worlds, int)
@@ -201,3 +217,4 @@ def test_asynchronous_segments_equal_whole_primitives():
             for g, x in zip(got[w][i], want[i], strict=True):
                 np.testing.assert_array_equal(g, x[w], err_msg=f"world {w}, primitive {i}")
     assert np.asarray([x[3] for x in want]).any()  # the time limit was reached
+    assert _step2._cache_size() == 1 and _astep2._cache_size() == 1  # one program each
