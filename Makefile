@@ -39,9 +39,10 @@ lint: $(STAMP)
 # but it is reported as such instead of a bare exit code. The suite runs on one worker per
 # core (pytest-xdist; TEST_WORKERS=0 runs it in this process), a file's tests on one worker so
 # that its shared fixtures are computed once: most of its time is single-threaded compiling.
+# The files go out in tests/conftest.py's order (longest first), not xdist's (most tests first).
 TEST_WORKERS ?= auto
 test: lint
-	@$(BIN)/python -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile); \
+	@$(BIN)/python -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder); \
 	rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; fi; exit $$rc
 
 # Warnings are errors: a broken cross-reference, a docstring that does not render or a page

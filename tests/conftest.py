@@ -22,6 +22,26 @@ if "JAXATTN_TEST_CACHE" not in os.environ:
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["JAXATTN_TEST_CACHE"])
 
 
+# xdist hands each worker whole modules (`make test`: --dist loadfile --no-loadscope-reorder),
+# in the order below: the longest modules first (most of their time is XLA compiling the
+# arena's programs), so that the workers finish together instead of one of them starting a long
+# module last; the site's browser test last, when the site it opens is built. The rest keep
+# their order. No test depends on the order.
+LONGEST_FIRST = (
+    "test_guiding_study.py", "test_guiding_env.py", "test_guiding_brax.py", "test_kernel.py",
+    "test_notebook.py", "test_reliability.py", "test_tuning.py", "test_bench.py",
+    "test_distributed.py", "test_docs.py", "test_evaluate.py", "test_front_door.py",
+    "test_train.py", "test_depth.py", "test_grid.py",
+)  # fmt: skip
+LAST = ("test_site.py",)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    rank.update({name: len(items) + i for i, name in enumerate(LAST)})
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable
+
+
 def pytest_unconfigure(config):
     if os.environ.get("JAXATTN_TEST_CACHE_OWNER") == str(os.getpid()):
         shutil.rmtree(os.environ["JAXATTN_TEST_CACHE"], ignore_errors=True)
