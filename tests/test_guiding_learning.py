@@ -1,16 +1,13 @@
-"""The guiding learning task: meshes, layer-2 refinement, a tiny end-to-end run."""
+"""The guiding learning task: meshes, layer-2 refinement, the estimator in the observation.
 
-import json
-import logging
+The experiment's end-to-end run is tests/test_guiding_study.py's."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxattn.app import config as C
 from jaxattn.core.mesh import cell_index, parent_cell
-from jaxattn.experiments import guiding
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding.task import GuidingTask, table2_mesh
 
@@ -63,49 +60,3 @@ def test_observe_uses_the_estimator_at_the_previous_action():
     unseen = task.observe(GuidingTaskState(env=astate, prev_action=jnp.int32(2)), params)
     assert float(unseen[7]) == pytest.approx(float(obs7[1]))  # "no change" where never seen
     np.testing.assert_array_equal(np.asarray(seen[:7]), obs7)
-
-
-@pytest.mark.timeout(600)
-def test_tiny_run_one_compile_valid_metrics(tmp_path):
-    cfg = C.GuidingExperiment(
-        task=C.GuidingConfig(time_limit=6.0),
-        estimator=C.EstimatorConfig(hours=0.05, worlds=8, holdout_steps=6),
-        run=C.GuidingRunConfig(sets=2, episodes=20, chunk=20),
-    )
-    compiles = []
-
-    class Handler(logging.Handler):
-        def emit(self, record):
-            if record.getMessage().startswith("Finished XLA compilation of jit(chunk_fn)"):
-                compiles.append(record)
-
-    handler = Handler()
-    logging.getLogger("jax").addHandler(handler)
-    try:
-        with jax.log_compiles(True):
-            metrics = guiding.run(cfg, tmp_path / "g", progress=False)
-    finally:
-        logging.getLogger("jax").removeHandler(handler)
-    assert len(compiles) == 1
-    saved = json.loads((tmp_path / "g" / "metrics.json").read_text())
-    assert saved == json.loads(json.dumps(metrics))
-    names = ["sarsa1", "sarsa2", "proposed", "random", "scripted"]
-    assert list(saved) == [
-        "task", "config", "sets", "trials", "success_rate", "success_std", "final_success",
-        "final_success_se",
-        "timing", "versions",
-    ]  # fmt: skip
-    assert saved["task"] == "guiding" and saved["trials"] == 20 and saved["sets"] == 2
-    for key in ("success_rate", "success_std"):
-        assert list(saved[key]) == names
-        assert all(len(v) == 20 and all(0 <= x <= 1 for x in v) for v in saved[key].values())
-    assert all(0 <= saved["final_success"][n] <= 1 for n in names)
-    est = json.loads((tmp_path / "g" / "estimator.json").read_text())
-    assert est["simulated_hours"] >= 0.05 and est["held_out"]["samples"] > 0
-    assert (tmp_path / "g" / "fig8.png").stat().st_size > 10_000
-    # the estimator is reused by a second run of the same config
-    again = guiding.estimator_table(cfg, tmp_path / "g")
-    assert (
-        again[1] == est | {"config": est["config"]}
-        or again[1]["simulated_hours"] == est["simulated_hours"]
-    )

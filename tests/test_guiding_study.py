@@ -1,12 +1,15 @@
-"""The scripted reference, the diagnosis (tables played by the evaluation) and the sweep of
-the guiding task.
+"""The guiding experiment's run, the scripted reference, the diagnosis (tables played by the
+evaluation) and the sweep of the guiding task.
 
-One module-scoped tiny training (2 sets, 2 episodes of 30 s, a traced sweep of two learner
-configs in one trainer call), one run of one of its values alone, and the diagnosis's policies
-played by the evaluation on the training episodes and on fresh ones (the same programs).
+One module-scoped tiny ``reproduce guiding`` run (2 sets, 2 episodes of 30 s, its estimator
+pre-learnt), a traced sweep of two learner configs in one trainer call (the run's config is its
+first value), and the diagnosis's policies played by the evaluation on the training episodes and
+on fresh ones (the same programs).
 """
 
 import dataclasses
+import json
+import logging
 
 import jax
 import numpy as np
@@ -14,6 +17,7 @@ import pytest
 
 from jaxattn.app import config as C
 from jaxattn.experiments import guiding, guiding_diagnosis, guiding_study
+from jaxattn.files.resume import prepare_output
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding.task import scripted_action
 
@@ -23,25 +27,42 @@ SETS, EPISODES = 2, 2
 def tiny_cfg(**learner) -> C.GuidingExperiment:
     cfg = C.GuidingExperiment(
         task=C.GuidingConfig(time_limit=30.0),
+        estimator=C.EstimatorConfig(hours=0.05, worlds=8, holdout_steps=6),
         run=C.GuidingRunConfig(sets=SETS, episodes=EPISODES, chunk=EPISODES, seed=3),
     )
     return dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, **learner))
 
 
-def no_estimator(cfg):
-    task = guiding.build(cfg)[0]
-    return np.full((task.layer1_mesh.size, task.n_actions), np.nan, np.float32)
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """``reproduce guiding`` of the learning config: its folder, its metrics and the number of
+    chunk programs it compiled."""
+    out = tmp_path_factory.mktemp("guiding") / "g"
+    compiles = []
+
+    class Handler(logging.Handler):
+        def emit(self, record):
+            if record.getMessage().startswith("Finished XLA compilation of jit(chunk_fn)"):
+                compiles.append(record)
+
+    handler = Handler()
+    logging.getLogger("jax").addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            metrics = guiding.run(tiny_cfg(), out, progress=False)
+    finally:
+        logging.getLogger("jax").removeHandler(handler)
+    return out, metrics, len(compiles)
 
 
 @pytest.fixture(scope="module")
-def trained():
-    """A sweep over two learner configs (learning, and alpha = 0: nothing learns) in one
-    trainer call, and the second config trained alone."""
+def trained(run):
+    """A sweep over two learner configs (the run's, and alpha = 0: nothing learns) in one
+    trainer call, with the run's estimator."""
     learning, frozen = tiny_cfg(), tiny_cfg(alpha=(0.0, 0.0), gamma=0.9)
-    table = no_estimator(learning)
+    table, _ = guiding.estimator_table(learning, run[0])  # the run's, read back
     sweep = guiding_study.train_values(learning, [learning, frozen], None, table=table)
-    alone = guiding_study.train_values(frozen, [frozen], None, table=table)
-    return sweep, alone, table
+    return sweep, table
 
 
 def test_scripted_action_by_hand():
@@ -79,7 +100,7 @@ def _policies(names, result, batch):
 @pytest.fixture(scope="module")
 def replayed(trained):
     """The diagnosis's policies played on the training episodes (trial 0 on), 4 of them."""
-    (success, names, result), _, table = trained
+    (success, names, result), table = trained
     batch = guiding.build(tiny_cfg(), table)
     tp = jax.tree.map(lambda x: np.asarray(x)[0], batch.tparams)
     stats, refs = guiding_diagnosis.play(batch.task, batch.layers, tp,
@@ -90,7 +111,7 @@ def replayed(trained):
 
 @pytest.mark.timeout(1200)
 def test_scripted_is_a_reference_that_never_learns(trained, replayed):
-    (success, names, result), _, _ = trained
+    (success, names, result), _ = trained
     i = names.index("scripted")
     assert names == ("sarsa1", "sarsa2", "proposed", "random", "scripted")
     # the same episodes whether the learners learn (value 0) or not (value 1) ...
@@ -128,7 +149,7 @@ def test_reward_decomposition_adds_up_to_the_return(replayed):
 def test_the_diagnosis_plays_fresh_episodes_of_every_policy(trained, replayed):  # noqa: ARG001
     """diagnosis.json's numbers on 4 evaluation episodes (trials no training reaches), by the
     same programs as the replay (compiled once: the compilation cache)."""
-    (success, names, result), _, table = trained
+    (success, names, result), table = trained
     batch = guiding.build(tiny_cfg(), table)
     result = dataclasses.replace(result, snapshots={1: result.tables})  # as if after episode 1
     d = guiding_diagnosis.diagnosis(batch.task, batch.layers, batch.tparams, batch.lparams,
@@ -151,14 +172,45 @@ def test_the_diagnosis_plays_fresh_episodes_of_every_policy(trained, replayed): 
 
 
 @pytest.mark.timeout(1200)
-def test_a_sweep_value_equals_its_own_run(trained):
-    (success, names, result), (alone, names1, result1), _ = trained
-    assert names == names1
-    np.testing.assert_array_equal(success[1], alone[0])
-    for a, b in zip(result.tables, result1.tables, strict=True):
-        np.testing.assert_array_equal(a[1], b[0])
+def test_a_sweep_value_equals_its_own_run(run, trained):
+    """The sweep's first value is the run's config: the run's final train state, bit for bit."""
+    (success, names, result), _ = trained
+    cfg = guiding.prepare(tiny_cfg())
+    state = prepare_output(run[0], guiding.EXPERIMENT.identity(cfg), force=False, resume=True)
+    assert state.trial == EPISODES
+    np.testing.assert_array_equal(success[0], state.success[0])
+    for a, b in zip(result.tables, state.tables, strict=True):
+        np.testing.assert_array_equal(a[0], b[0])
     assert np.all(result.tables[0][1] == 0)  # alpha = 0: nothing learned
     assert np.any(result.tables[0][0] != 0)  # the learning config did learn
+
+
+@pytest.mark.timeout(1200)
+def test_the_run_compiles_once_and_writes_valid_metrics(run, monkeypatch):
+    out, metrics, chunk_compiles = run
+    assert chunk_compiles == 1
+    saved = json.loads((out / "metrics.json").read_text())
+    assert saved == json.loads(json.dumps(metrics))
+    names = ["sarsa1", "sarsa2", "proposed", "random", "scripted"]
+    assert list(saved) == [
+        "task", "config", "sets", "trials", "success_rate", "success_std", "final_success",
+        "final_success_se", "timing", "versions",
+    ]  # fmt: skip
+    assert saved["task"] == "guiding" and saved["trials"] == EPISODES and saved["sets"] == SETS
+    for key in ("success_rate", "success_std"):
+        assert list(saved[key]) == names
+        assert all(len(v) == EPISODES and all(0 <= x <= 1 for x in v)
+                   for v in saved[key].values())  # fmt: skip
+    assert all(0 <= saved["final_success"][n] <= 1 for n in names)
+    est = json.loads((out / "estimator.json").read_text())
+    assert est["simulated_hours"] >= 0.05 and est["held_out"]["samples"] > 0
+    assert (out / "fig8.png").stat().st_size > 10_000
+    # a second run of the same config reads the estimator back instead of filling it again
+    import jaxattn.tasks.guiding.task as guiding_task
+
+    monkeypatch.setattr(guiding_task, "random_primitives", lambda *a: pytest.fail("filled"))
+    _, report = guiding.estimator_table(tiny_cfg(), out)
+    assert report["simulated_hours"] == est["simulated_hours"]
 
 
 def test_sweep_parsing_and_learnability():
