@@ -11,10 +11,19 @@ from mujoco import mjx
 
 from jaxattn.tasks.guiding.model import GEOMETRY, QPOS, mj_model, mjx_model
 
-# Stated tolerance of MJX (float32) against C MuJoCo (float64) over 4 s of motion with wall and
+# Stated tolerance of MJX (float32) against C MuJoCo (float64) over 3 s of motion with wall and
 # robot-robot contacts: 1 mm in position, 1 mrad in angle (measured: a few micrometres).
 POS_TOL, ANGLE_TOL = 1e-3, 1e-3
 DT = mj_model().opt.timestep
+STEPS = round(3.0 / DT)  # every rollout's length: one compiled MJX rollout for the module
+
+
+def _mjx_body(d, u):
+    d = mjx.step(mjx_model(), d.replace(ctrl=u))
+    return d, (d.qpos, (d._impl.contact.dist < 0).sum())
+
+
+_mjx_rollout = jax.jit(lambda d, u: jax.lax.scan(_mjx_body, d, u))
 
 
 def _rollouts(q0, controls):
@@ -26,16 +35,8 @@ def _rollouts(q0, controls):
         mujoco.mj_step(model, data)
         c_traj.append(data.qpos.copy())
         ncon.append(data.ncon)
-    m = mjx_model()
-
-    def body(d, u):
-        d = mjx.step(m, d.replace(ctrl=u))
-        return d, (d.qpos, (d._impl.contact.dist < 0).sum())
-
-    d0 = mjx.make_data(m).replace(qpos=jnp.asarray(q0, jnp.float32))
-    _, (j_traj, j_ncon) = jax.jit(lambda d, u: jax.lax.scan(body, d, u))(
-        d0, jnp.asarray(controls, jnp.float32)
-    )
+    d0 = mjx.make_data(mjx_model()).replace(qpos=jnp.asarray(q0, jnp.float32))
+    _, (j_traj, j_ncon) = _mjx_rollout(d0, jnp.asarray(controls, jnp.float32))
     return np.array(c_traj), np.asarray(j_traj), np.array(ncon), np.asarray(j_ncon)
 
 
@@ -47,8 +48,7 @@ def _check(c_traj, j_traj):
 
 @pytest.mark.timeout(120)
 def test_mjx_matches_cpu_mujoco_with_wall_contacts():
-    steps = round(4.0 / DT)
-    t = np.arange(steps) * DT
+    t = np.arange(STEPS) * DT
     controls = np.stack(
         [np.full_like(t, 0.18), np.full_like(t, 0.06), 0.4 * np.sin(t), 0.6 * np.sin(2 * t),
          np.full_like(t, -0.05), np.full_like(t, -0.2), np.full_like(t, -0.5)], axis=1,
@@ -57,6 +57,7 @@ def test_mjx_matches_cpu_mujoco_with_wall_contacts():
     c_traj, j_traj, ncon, j_ncon = _rollouts(q0, controls)
     assert ncon[-20:].min() >= 2 and j_ncon[-20:].min() >= 2  # both robots against walls
     _check(c_traj, j_traj)
+    assert _mjx_rollout._cache_size() == 1  # one program for every rollout of the module
     # The walls hold: a hull pressed into a wall with its full traction sinks in by < 3 cm.
     limit = GEOMETRY.field_half - GEOMETRY.hull_radius + 0.03
     assert np.abs(j_traj[:, [0, 1, 4, 5]]).max() < limit
@@ -64,14 +65,14 @@ def test_mjx_matches_cpu_mujoco_with_wall_contacts():
 
 @pytest.mark.timeout(120)
 def test_mjx_matches_cpu_mujoco_when_one_robot_pushes_the_other():
-    steps = round(3.0 / DT)
-    controls = np.tile(np.array([0.0, 0.15, 0.0, 0.0, 0.0, 0.0, 0.0]), (steps, 1))
+    controls = np.tile(np.array([0.0, 0.15, 0.0, 0.0, 0.0, 0.0, 0.0]), (STEPS, 1))
     # Guide below the other robot, both along y, 0.3 m apart: the guide drives up into it.
     q0 = np.array([0.0, -0.4, math.pi / 2, 0.0, 0.0, -0.1, math.pi / 2])
     c_traj, j_traj, ncon, _ = _rollouts(q0, controls)
     assert ncon.max() >= 1
     assert c_traj[-1, QPOS["other_y"]] > 0.05  # the other robot was pushed ahead
     _check(c_traj, j_traj)
+    assert _mjx_rollout._cache_size() == 1
 
 
 @pytest.mark.timeout(60)
