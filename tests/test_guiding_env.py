@@ -36,6 +36,11 @@ def _step(noise, states, actions, params=PARAMS):
     return _step2(*_on_device(noise, states, jnp.asarray(actions, jnp.int32), params))
 
 
+_reset = jax.jit(jax.vmap(guiding.reset, in_axes=(0, None)))
+_renew = jax.jit(lambda done, fresh, s: jax.tree.map(
+    lambda f, x: jnp.where(done.reshape((-1,) + (1,) * (x.ndim - 1)), f, x), fresh, s))  # fmt: skip
+
+
 def _noise(keys):
     """The draws ``guiding.step`` makes of each world's key."""
     return jax.vmap(guiding.draw_noise)(keys)
@@ -50,8 +55,8 @@ def test_public_api():
     assert guiding.N_ACTIONS == 8 == len(guiding.PRIMITIVES)
     assert guiding.DURATIONS == (1.0, 1.0, 2.0, 2.0, 1.0, 1.0, 5.0, 1.0)
     assert guiding.ticks_per_primitive(PARAMS) == (10, 10, 20, 20, 10, 10, 50, 10)
-    s = guiding.reset(jax.random.PRNGKey(0), PARAMS)
-    obs = guiding.observe(s, PARAMS)
+    s = jax.jit(guiding.reset)(jax.random.PRNGKey(0), PARAMS)  # (jitted: eager is slower)
+    obs = jax.jit(guiding.observe)(s, PARAMS)
     assert obs.shape == (guiding.OBSERVATION_SIZE,) and obs.dtype == jnp.float32
 
 
@@ -116,7 +121,7 @@ def test_random_turn_enters_through_the_step_key():
 
 def test_reset_poses():
     keys = jax.random.split(jax.random.PRNGKey(5), 256)
-    s = jax.jit(jax.vmap(lambda k: guiding.reset(k, PARAMS)))(keys)
+    s = _reset(keys, PARAMS)
     q = np.asarray(s.data.qpos)
     guide, other = q[:, 0:2], q[:, 4:6]
     assert np.linalg.norm(guide - other, axis=1).min() >= 0.4 - 1e-6
@@ -127,30 +132,24 @@ def test_reset_poses():
 
 @pytest.mark.timeout(420)
 def test_random_primitives_in_vmapped_worlds():
-    worlds, primitives = 8, 125  # 1,000 random primitives
+    """1,000 random primitives, two worlds at a time (the module's step program), each world
+    reset when its episode ends."""
+    worlds, primitives = 2, 500  # 1,000 random primitives
     params = PARAMS
-
-    def body(states, key):
+    keys = jax.random.split(jax.random.PRNGKey(42), primitives + 1)
+    states = _reset(jax.random.split(keys[0], worlds), params)
+    rows = []
+    for key in keys[1:]:
         k_a, k_s, k_r = jax.random.split(key, 3)
         actions = jax.random.randint(k_a, (worlds,), 0, guiding.N_ACTIONS)
-        states, obs, reward, done, info = jax.vmap(lambda k, s, a: guiding.step(k, s, a, params))(
-            jax.random.split(k_s, worlds), states, actions
-        )
-        out = dict(reward=reward, done=done, success=info["success"], time=info["time"],
-                   obs=obs, qpos=states.data.qpos, qvel=states.data.qvel)  # fmt: skip
-        fresh = jax.vmap(lambda k: guiding.reset(k, params))(jax.random.split(k_r, worlds))
-        states = jax.tree.map(
-            lambda f, s: jnp.where(done.reshape((-1,) + (1,) * (s.ndim - 1)), f, s), fresh, states
-        )
-        return states, out
-
-    @jax.jit
-    def rollout(key):
-        k0, k1 = jax.random.split(key)
-        states = jax.vmap(lambda k: guiding.reset(k, params))(jax.random.split(k0, worlds))
-        return jax.lax.scan(body, states, jax.random.split(k1, primitives))[1]
-
-    out = jax.tree.map(np.asarray, rollout(jax.random.PRNGKey(42)))
+        states, obs, reward, done, info = _step(_noise(jax.random.split(k_s, worlds)), states,
+                                                actions, params)  # fmt: skip
+        rows.append(dict(reward=reward, done=done, success=info["success"], time=info["time"],
+                         obs=obs, qpos=states.data.qpos, qvel=states.data.qvel))  # fmt: skip
+        if np.asarray(done).any():
+            states = _renew(done, _reset(jax.random.split(k_r, worlds), params), states)
+    out = {k: np.stack([np.asarray(r[k]) for r in rows]) for k in rows[0]}
+    assert _step2._cache_size() == 1
     assert out["reward"].shape == (primitives, worlds)
     for name in ("qpos", "qvel", "obs", "reward"):
         assert np.isfinite(out[name]).all(), name
@@ -186,7 +185,7 @@ def test_asynchronous_segments_equal_whole_primitives():
     signs = np.where(np.random.default_rng(3).random((worlds, n)) < 0.5, 1.0, -1.0)
     signs = signs.astype(np.float32)
     keys = jax.random.split(jax.random.PRNGKey(9), worlds)
-    s0 = jax.vmap(lambda k: guiding.reset(k, params))(keys)
+    s0 = _reset(keys, params)
     step = lambda z, s, a: _step(guiding.GuidingNoise(z), s, a, params)  # noqa: E731
     astep = lambda z, s, a: _astep2(*_on_device(guiding.GuidingNoise(z), s, a, params))  # noqa: E731
     want, s = [], s0
