@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -341,6 +342,22 @@ def test_mesh_index_always_in_range(obs):
             assert b == n - 1
 
 
+@jax.jit
+def _update_once(values, reward, q_next, alpha, gamma):
+    """One update of a two-layer learner whose tables hold ``values``: (new tables, Q(s, a)
+    before and after, the TD error). Compiled once for every example below."""
+    layers = L.Layers(StateMesh((0.0, 0.0), (1.0, 1.0), (2, 2)), (1, 2), 3)
+    tables = (jnp.full((2, 3), values[0]), jnp.full((4, 3), values[1]))
+    p = L.LearnerParams(
+        jnp.stack([alpha, alpha]), jnp.float32([1, 1]), jnp.float32(0.1), gamma, jnp.float32(0.007)
+    )
+    cells = L.layer_cells(layers, jnp.float32([0.3, 0.7]))
+    q_sa = L.q_values(tables, cells, p)[1]
+    delta = L.td_error(q_sa, reward, q_next, False, p.gamma)
+    new = L.update(tables, cells, 1, delta, p)
+    return new, q_sa, L.q_values(new, cells, p)[1], delta
+
+
 @settings(max_examples=100, deadline=None)
 @given(
     st.lists(st.floats(-100, 100, width=32), min_size=2, max_size=2),
@@ -350,20 +367,9 @@ def test_mesh_index_always_in_range(obs):
     st.floats(0, 1, width=32),
 )
 def test_learner_update_stays_finite(values, reward, q_next, alpha, gamma):
-    layers = L.Layers(StateMesh((0.0, 0.0), (1.0, 1.0), (2, 2)), (1, 2), 3)
-    tables = (jnp.full((2, 3), values[0]), jnp.full((4, 3), values[1]))
-    p = L.LearnerParams(
-        jnp.float32([alpha, alpha]),
-        jnp.float32([1, 1]),
-        jnp.float32(0.1),
-        jnp.float32(gamma),
-        jnp.float32(0.007),
-    )
-    cells = L.layer_cells(layers, jnp.float32([0.3, 0.7]))
-    q_sa = L.q_values(tables, cells, p)[1]
-    delta = L.td_error(q_sa, reward, q_next, False, p.gamma)
-    new = L.update(tables, cells, 1, delta, p)
+    args = (values, reward, q_next, alpha, gamma)
+    new, q_sa, q_new, delta = _update_once(*(np.float32(x) for x in args))
     assert all(bool(jnp.all(jnp.isfinite(t))) for t in new)
     # the shared TD error moves the total value toward the target by (alpha1 + alpha2) * delta
-    moved = float(L.q_values(new, cells, p)[1] - q_sa)
+    moved = float(q_new - q_sa)
     assert moved == pytest.approx(2 * alpha * float(delta), rel=1e-4, abs=1e-3)
