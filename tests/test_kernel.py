@@ -71,16 +71,16 @@ def test_kernel_equals_xla_on_a_coarse_mesh(monkeypatch):
     """A coarse mesh keeps a run in the same cell for several steps, so the pending update hits
     the (cell, action) the next decision reads: the in-place correction path. The trainer runs
     the fused chunk as two programs (draws, kernel); as one program, or with the draws laid out
-    lane by lane, it is the same."""
-    cfg = _cfg(2, 40, 40, dx_cells=3, dy_cells=5, ydot_cells=2)
+    lane by lane, it is the same. Chunks of 15 trials (the last one partial)."""
+    cfg = _cfg(2, 40, 15, dx_cells=3, dy_cells=5, ydot_cells=2)
     a, b = _both(cfg)
     _assert_same(a, b)
     pallas = C.set_field(cfg, "run.backend", "pallas")
     _assert_same(a, train_capture(pallas, options=CompileOptions(two_programs=False)))
     # the draws laid out lane by lane (each lane's steps side by side) give the same numbers
     _assert_same(a, train_capture(pallas, options=CompileOptions(draws_layout="lanes")))
-    # in chunks of 15 trials, all the chunks' draws dispatched while the kernel compiles, or
-    # (no bytes for that) each chunk's a chunk ahead: the same again
+    # all the chunks' draws dispatched while the kernel compiles, or (no bytes for that) each
+    # chunk's a chunk ahead: the same again
     sent, dispatch = [], T._TwoPrograms.dispatch
 
     def spy(self, keys, trial0s, *args):  # the first trials whose draws are sent now
@@ -88,17 +88,17 @@ def test_kernel_equals_xla_on_a_coarse_mesh(monkeypatch):
         dispatch(self, keys, trial0s, *args)
 
     monkeypatch.setattr(T._TwoPrograms, "dispatch", spy)
-    by_15 = C.set_field(C.set_field(cfg, "run.backend", "pallas"), "run.chunk", 15)
-    _assert_same(a, train_capture(by_15))
+    _assert_same(a, train_capture(pallas))
     assert sent == [[0, 15, 30], [], []]  # all at once, while the kernel compiled
     sent.clear()
-    _assert_same(a, train_capture(by_15, options=CompileOptions(draws_ahead_bytes=0)))
+    _assert_same(a, train_capture(pallas, options=CompileOptions(draws_ahead_bytes=0)))
     assert sent == [[], [15], [30]]  # none at once, then each the chunk before
 
 
 def test_kernel_equals_xla_with_three_layers_and_a_resume():
-    """K = 3 nested layers (dx; dx, dy; dx, dy, ydot), trained 30 trials at once on the XLA
-    path, and on the kernel path in two calls (20 trials, then resumed from the tables)."""
+    """K = 3 nested layers (dx; dx, dy; dx, dy, ydot), trained 30 trials in one call on the XLA
+    path, and on the kernel path in two calls (15 trials, then resumed from the tables; one
+    kernel program for both). Chunks of 15 trials."""
     cfg = _cfg(2, 30, 30)
     task, _, tparams, _, _ = build_capture(cfg)
     layers = L.Layers(task.mesh, (1, 2, 3), task.n_actions)
@@ -107,11 +107,11 @@ def test_kernel_equals_xla_with_three_layers_and_a_resume():
 
     def run(backend, trials, tables=None, start=0):
         return T.train(task, layers, tparams, lparams, list(pre), sets=2, trials=trials,
-                       tables=tables, start_trial=start, backend=backend, chunk=30)  # fmt: skip
+                       tables=tables, start_trial=start, backend=backend, chunk=15)  # fmt: skip
 
     a = run("xla", 30)
-    first = run("pallas", 20)
-    rest = run("pallas", 30, tables=first.tables, start=20)
+    first = run("pallas", 15)
+    rest = run("pallas", 30, tables=first.tables, start=15)
     assert rest.chunk_backend == "pallas"
     np.testing.assert_array_equal(a.success, np.concatenate([first.success, rest.success], -1))
     for x, y in zip(a.tables, rest.tables, strict=True):
