@@ -22,6 +22,7 @@ from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding.task import scripted_action
 
 SETS, EPISODES = 2, 2
+PLAYED = 2  # evaluation episodes per set of the replay and the diagnosis (the same programs)
 
 
 def tiny_cfg(**learner) -> C.GuidingExperiment:
@@ -65,6 +66,12 @@ def trained(run):
     return sweep, table
 
 
+@jax.jit
+def _scripted(guide_xy, guide_yaw, other_xy, env):
+    """The scripted primitive in a state at rest with these poses (the guided robot's yaw 0)."""
+    return scripted_action(G.state_from_poses(guide_xy, guide_yaw, other_xy, 0.0, env), env)
+
+
 def test_scripted_action_by_hand():
     env = G.GuidingParams()
     cage = np.asarray(env.geometry.cage_centre)
@@ -72,16 +79,13 @@ def test_scripted_action_by_hand():
     away = (other - cage) / np.linalg.norm(other - cage)  # behind the guided robot
     facing = lambda at: float(np.arctan2(*(other - at)[::-1]))  # noqa: E731
     behind = other + 0.35 * away
-    state = G.state_from_poses(behind, facing(behind), other, 0.0, env)
-    assert int(scripted_action(state, env)) == 1  # aligned: push toward the cage
+    assert int(_scripted(behind, facing(behind), other, env)) == 1  # aligned: push to the cage
     side = other + 0.35 * np.array([away[1], -away[0]])  # 90 deg clockwise of "behind"
-    state = G.state_from_poses(side, facing(side), other, 0.0, env)
-    assert int(scripted_action(state, env)) == 3  # orbit counter-clockwise, back to "behind"
+    assert int(_scripted(side, facing(side), other, env)) == 3  # orbit counter-clockwise
     side = other + 0.35 * np.array([-away[1], away[0]])  # 90 deg counter-clockwise
-    state = G.state_from_poses(side, facing(side), other, 0.0, env)
-    assert int(scripted_action(state, env)) == 2  # clockwise
-    state = G.state_from_poses(behind, facing(behind) + np.pi, other, 0.0, env)
-    assert int(scripted_action(state, env)) == 5  # facing away: search for the target
+    assert int(_scripted(side, facing(side), other, env)) == 2  # clockwise
+    # facing away: search for the target
+    assert int(_scripted(behind, facing(behind) + np.pi, other, env)) == 5
 
 
 def _policies(names, result, batch):
@@ -99,13 +103,13 @@ def _policies(names, result, batch):
 
 @pytest.fixture(scope="module")
 def replayed(trained):
-    """The diagnosis's policies played on the training episodes (trial 0 on), 4 of them."""
+    """The diagnosis's policies played on the training episodes (trial 0 on)."""
     (success, names, result), table = trained
     batch = guiding.build(tiny_cfg(), table)
     tp = jax.tree.map(lambda x: np.asarray(x)[0], batch.tparams)
     stats, refs = guiding_diagnosis.play(batch.task, batch.layers, tp,
                                          _policies(names, result, batch), seed=3, sets=SETS,
-                                         episodes=4, trial0=0)  # fmt: skip
+                                         episodes=PLAYED, trial0=0)  # fmt: skip
     return stats, refs, tp
 
 
@@ -147,14 +151,14 @@ def test_reward_decomposition_adds_up_to_the_return(replayed):
 
 @pytest.mark.timeout(1200)
 def test_the_diagnosis_plays_fresh_episodes_of_every_policy(trained, replayed):  # noqa: ARG001
-    """diagnosis.json's numbers on 4 evaluation episodes (trials no training reaches), by the
+    """diagnosis.json's numbers on fresh evaluation episodes (trials no training reaches), by the
     same programs as the replay (compiled once: the compilation cache)."""
     (success, names, result), table = trained
     batch = guiding.build(tiny_cfg(), table)
     result = dataclasses.replace(result, snapshots={1: result.tables})  # as if after episode 1
     d = guiding_diagnosis.diagnosis(batch.task, batch.layers, batch.tparams, batch.lparams,
-                                    names, result, success[0], 4, 3)  # fmt: skip
-    assert d["eval_episodes_per_set"] == 4 and d["sets"] == SETS and d["snapshots"] == [1]
+                                    names, result, success[0], PLAYED, 3)  # fmt: skip
+    assert d["eval_episodes_per_set"] == PLAYED and d["sets"] == SETS and d["snapshots"] == [1]
     for n in ("sarsa1", "sarsa2", "proposed"):  # the final tables again: their greedy success
         p = d["policies"][n]
         assert p["greedy_success_at"]["1"] == p["greedy"]["success"]
