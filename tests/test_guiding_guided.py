@@ -37,7 +37,17 @@ def test_avoidance_rules(fl, fr, rl, rr, turn_sign, active, v, w):
         np.testing.assert_allclose(np.asarray(cmd), [v, w], atol=1e-6)
 
 
+@jax.jit
+def _guided_command(p: sensing.Poses, turn_sign):
+    ir = sensing.ir_sensors(p, GEOMETRY, P.ir_range)
+    return guided.guided_command(
+        ir, p.other_xy, p.other_yaw, p.guide_xy, p.guide_yaw, turn_sign, P,
+        GEOMETRY.hull_half_segment, GEOMETRY.hull_radius,
+    )  # fmt: skip
+
+
 def _command(other_xy, other_yaw, guide_xy, guide_yaw, turn_sign=1.0):
+    """The guided robot's (v, w) from its IR sensors' rays in these poses (one compiled call)."""
     p = sensing.Poses(
         guide_xy=jnp.array(guide_xy, jnp.float32),
         guide_yaw=jnp.float32(guide_yaw),
@@ -45,13 +55,7 @@ def _command(other_xy, other_yaw, guide_xy, guide_yaw, turn_sign=1.0):
         other_xy=jnp.array(other_xy, jnp.float32),
         other_yaw=jnp.float32(other_yaw),
     )
-    ir = sensing.ir_sensors(p, GEOMETRY, P.ir_range)
-    return np.asarray(
-        guided.guided_command(
-            ir, p.other_xy, p.other_yaw, p.guide_xy, p.guide_yaw, jnp.float32(turn_sign), P,
-            GEOMETRY.hull_half_segment, GEOMETRY.hull_radius,
-        )
-    )  # fmt: skip
+    return np.asarray(_guided_command(p, jnp.float32(turn_sign)))
 
 
 def test_ir_rules_fire_from_real_rays():
