@@ -12,6 +12,16 @@ import pytest
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 sys.path.insert(0, str(Path(__file__).parent))
 
+# The suite's programs (and its CLI subprocesses') compile with XLA CPU's legacy fusion emitters:
+# that takes about two thirds of the compile time of the default ones on the guiding arena's
+# programs, and compiling is most of the suite's time. The numbers are the same: the guard tests
+# run without the flag and compare (test_host's capture golden checksum, test_guiding_env's
+# arena fingerprint; test_train's and test_kernel's device-count subprocesses too). The
+# command line and the library keep XLA's defaults.
+TEST_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
+if TEST_XLA_FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAG}".strip()
+
 # One persistent compilation cache for the whole session, shared by the xdist workers and the
 # CLI subprocesses (they inherit the environment): many tests compile the same programs (the
 # same arena step, the same chunk function), and on the 2-core CI machine compiling is most of

@@ -1,6 +1,11 @@
 """The guiding environment at primitive level: durations, rewards, termination, vmapped runs."""
 
+import hashlib
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -217,3 +222,33 @@ def test_asynchronous_segments_equal_whole_primitives():
                 np.testing.assert_array_equal(g, x[w], err_msg=f"world {w}, primitive {i}")
     assert np.asarray([x[3] for x in want]).any()  # the time limit was reached
     assert _step2._cache_size() == 1 and _astep2._cache_size() == 1  # one program each
+
+
+def fingerprint() -> str:
+    """SHA-256 (16 hex digits) of two worlds stepped through every primitive: their states,
+    observations, rewards and ends."""
+    s = _reset(jax.random.split(jax.random.PRNGKey(5), 2), PARAMS)
+    out = []
+    for i, actions in enumerate(((0, 6), (2, 7), (3, 1), (4, 5))):
+        s, obs, reward, done, _ = _step(_noise(jax.random.split(jax.random.PRNGKey(i), 2)), s,
+                                        actions)  # fmt: skip
+        out += [s.data.qpos, s.data.qvel, obs, reward, done]
+    return hashlib.sha256(b"".join(np.asarray(x).tobytes() for x in out)).hexdigest()[:16]
+
+
+@pytest.mark.timeout(300)
+def test_the_suites_compiler_flag_computes_the_arenas_numbers():
+    """The suite compiles with XLA's legacy CPU fusion emitters (conftest.py); a process with
+    XLA's defaults steps the arena to the same bits."""
+    from conftest import TEST_XLA_FLAG
+
+    flags = os.environ["XLA_FLAGS"]
+    assert TEST_XLA_FLAG in flags
+    env = dict(os.environ, XLA_FLAGS=flags.replace(TEST_XLA_FLAG, "").strip())
+    env.pop("JAX_COMPILATION_CACHE_DIR")  # compiled anew, not read from the suite's cache
+    code = "import test_guiding_env as t; print(t.fingerprint())"
+    here = Path(__file__).parent
+    run = subprocess.run([sys.executable, "-c", code], cwd=here, env=env, capture_output=True,
+                         text=True, timeout=280)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert run.stdout.strip() == fingerprint()
