@@ -1,4 +1,5 @@
-"""The guiding environment at primitive level: durations, rewards, termination, vmapped runs."""
+"""The guiding environment at primitive level: durations, rewards, termination, vmapped runs;
+the same bits under the suite's compiler flag as under XLA's defaults."""
 
 import hashlib
 import math
