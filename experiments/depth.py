@@ -178,7 +178,7 @@ def run(
     each set (``greedy_success``, ``greedy_se``; :func:`jaxattn.trainer.evaluate.evaluate_result`).
     (No resumable train state: the default size takes a few minutes, and a state of every
     run's three tables would be hundreds of MB.)"""
-    from jaxattn.app.runs import build_configs, train_configs
+    from jaxattn.app.runs import build_configs, greedy_success, train_run
 
     cfg = C.validate(C.resolve(cfg))
     if cfg.learner.layers != 3:
@@ -191,16 +191,19 @@ def run(
     def on_chunk(p):
         bar.update(p.trial - bar.n)
 
+    batch = build_configs(cfg, cfgs)
     label = f"depth ({len(sigma2)} σ² x {len(flip_every)} n)" + distributed.label()
     with tqdm(total=cfg.run.trials, desc=label, unit="trial", disable=not progress) as bar:
-        result = train_configs(cfg, cfgs, on_chunk=on_chunk, snapshot_trials=())
+        result = train_run(cfg, batch, on_chunk=on_chunk, snapshot_trials=())
     success = result.success  # [W, S, runs, T]
     cells = [
         cell_record(c.task.sigma2, c.task.flip_every, success[w], result.run_names)
         for w, c in enumerate(cfgs)
     ]
-    if greedy:
-        _add_greedy(cells, result, build_configs(cfg, cfgs), cfg, greedy)
+    if greedy:  # each cell: the final tables played greedily
+        for cell, g in zip(cells, greedy_success(result, batch, cfg.run.seed, greedy),
+                           strict=True):  # fmt: skip
+            cell.update(greedy_success=g["success"], greedy_se=g["se"], greedy_trials=g["trials"])
     record = {
         "sets": cfg.run.sets,
         "trials": cfg.run.trials,
@@ -290,18 +293,6 @@ def depth_diagram(record: dict, path, threshold: float = 3.0) -> Path:
         fontsize=10,
     )
     return save(fig, path)
-
-
-def _add_greedy(cells: list, result, batch, cfg, trials: int) -> None:
-    """Each cell's ``greedy_success`` and ``greedy_se``: the final tables played greedily."""
-    from jaxattn.trainer.evaluate import evaluate_result
-
-    ev = evaluate_result(result, *batch[:4], trials=trials, seed=cfg.run.seed)
-    for w, cell in enumerate(cells):
-        stats = {n: mean_se(ev.per_set(n)[w]) for n in ev.run_names}
-        cell["greedy_success"] = {n: m for n, (m, _) in stats.items()}
-        cell["greedy_se"] = {n: se for n, (_, se) in stats.items()}
-        cell["greedy_trials"] = trials
 
 
 def report(out: Path, record: dict) -> list[str]:

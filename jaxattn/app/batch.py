@@ -27,6 +27,7 @@ from jaxattn.app.runs import (
     batch_memory,
     check_memory,
     check_static,
+    greedy_success,
     grid_points,
     sweep_configs,
     train_run,
@@ -126,6 +127,7 @@ class _Run:
     outputs: Outputs
     state: object
     spent: dict
+    greedy: list | None = None  # per sweep value, metrics.json's "greedy" (run(greedy=N))
 
 
 def run(exp, cfg, out: Path, build: Callable, outputs: Outputs, *, sweep=None,
@@ -193,24 +195,10 @@ def run(exp, cfg, out: Path, build: Callable, outputs: Outputs, *, sweep=None,
                 cfg, batch, on_chunk=on_chunk, tables=state.tables if state else None,
                 start_trial=start, on_compile=lambda: import_in_background(*later),
             )  # fmt: skip
-        job.spent["greedy"] = _greedy(result, batch, cfg, greedy) if greedy else None
+        if greedy:
+            job.greedy = greedy_success(result, batch, cfg.run.seed, greedy)
         # Process 0 writes the files; the others wait for it, and fail if it fails.
         return distributed.on_primary(_write, job, result, writes, figures)
-
-
-def _greedy(result, batch: Batch, cfg, trials: int):
-    """Each learner's success with its final tables played greedily on ``trials`` fresh trials
-    of each set: per sweep value, the mean and SE over sets."""
-    from jaxattn.core.analysis import mean_se
-    from jaxattn.trainer.evaluate import evaluate_result
-
-    ev = evaluate_result(result, *batch[:4], trials=trials, seed=cfg.run.seed)
-    per_set = {n: ev.per_set(n) for n in ev.run_names}  # [W, S]
-    return [
-        {"trials": trials, "success": {n: mean_se(x[w])[0] for n, x in per_set.items()},
-         "se": {n: mean_se(x[w])[1] for n, x in per_set.items()}}
-        for w in range(len(result.success))
-    ]  # fmt: skip
 
 
 def _snapshots(job: _Run, result, folder: Path, w: int, c) -> dict:
@@ -252,13 +240,12 @@ def _write(job: _Run, result, writes, figures) -> dict:
         for part in job.outputs.per_folder:
             figures.submit(part, folder, snapshots, job.batch.names, c, job.batch.layers, point)
         # (computed here while the workers draw)
-        spent = {k: v for k, v in job.spent.items() if k != "greedy"}
         metrics = metrics_record(
             job.exp.name, C.to_dict(c), c.run.sets, c.run.trials, success[w], result,
-            job.outputs.window, start, backend_requested=job.cfg.run.backend, **spent,
+            job.outputs.window, start, backend_requested=job.cfg.run.backend, **job.spent,
         )  # fmt: skip
-        if job.spent.get("greedy"):
-            metrics["greedy"] = job.spent["greedy"][w]
+        if job.greedy:
+            metrics["greedy"] = job.greedy[w]
         for name in result.run_names:
             finals[name].append(metrics["final_success"][name])
             errors[name].append(metrics["final_success_se"][name])

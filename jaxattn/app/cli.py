@@ -377,9 +377,9 @@ def _run_experiment(exp, cfg, out: Path, sweep, *, progress: bool, force: bool, 
     complete, and the report of what it holds."""
     from jaxattn.files.resume import RunComplete
 
-    extra = {"greedy": greedy} if greedy else {}
     if greedy < 0:
         raise UsageError(f"jaxattn reproduce {exp.name}: --greedy {greedy}: must be >= 0")
+    extra = {"greedy": greedy} if greedy else {}
     try:
         record = exp.run(cfg, out, sweep=sweep, progress=progress, force=force, resume=resume,
                          **extra)  # fmt: skip

@@ -261,3 +261,19 @@ def train_run(cfg, batch: Batch, **kwargs) -> TrainResult:
     kwargs.setdefault("snapshot_trials", getattr(checkpoint, "trials", ()))
     trials = run.trials if hasattr(run, "trials") else run.episodes
     return train_batch(batch, sets=run.sets, trials=trials, seed=run.seed, **kwargs)
+
+
+def greedy_success(result: TrainResult, batch: Batch, seed: int, trials: int) -> list[dict]:
+    """Each learner's final tables played greedily, learning off, on ``trials`` fresh trials of
+    each set (:func:`jaxattn.trainer.evaluate.evaluate_result`): per sweep value,
+    ``{"trials", "success": {learner: mean}, "se": {learner: SE}}`` across sets."""
+    from jaxattn.core.analysis import mean_se
+    from jaxattn.trainer.evaluate import evaluate_result
+
+    ev = evaluate_result(result, *batch[:4], trials=trials, seed=seed)
+    out = []
+    for w in range(len(result.success)):
+        stats = {n: mean_se(ev.per_set(n)[w]) for n in ev.run_names}
+        out.append({"trials": trials, "success": {n: m for n, (m, _) in stats.items()},
+                    "se": {n: se for n, (_, se) in stats.items()}})  # fmt: skip
+    return out
