@@ -9,11 +9,11 @@ on fresh ones (the same programs).
 
 import dataclasses
 import json
-import logging
 
 import jax
 import numpy as np
 import pytest
+from compiles import count_chunk_compiles
 
 from jaxattn.app import config as C
 from jaxattn.experiments import guiding, guiding_diagnosis, guiding_study
@@ -39,21 +39,8 @@ def run(tmp_path_factory):
     """``reproduce guiding`` of the learning config: its folder, its metrics and the number of
     chunk programs it compiled."""
     out = tmp_path_factory.mktemp("guiding") / "g"
-    compiles = []
-
-    class Handler(logging.Handler):
-        def emit(self, record):
-            if record.getMessage().startswith("Finished XLA compilation of jit(chunk_fn)"):
-                compiles.append(record)
-
-    handler = Handler()
-    logging.getLogger("jax").addHandler(handler)
-    try:
-        with jax.log_compiles(True):
-            metrics = guiding.run(tiny_cfg(), out, progress=False)
-    finally:
-        logging.getLogger("jax").removeHandler(handler)
-    return out, metrics, len(compiles)
+    metrics, compiles = count_chunk_compiles(lambda: guiding.run(tiny_cfg(), out, progress=False))
+    return out, metrics, compiles
 
 
 @pytest.fixture(scope="module")
