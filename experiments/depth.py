@@ -52,8 +52,9 @@ from jaxattn.core.analysis import (
     paired_difference,
     per_set_final,
 )
+from jaxattn.files import run_folder
 from jaxattn.files.outputs import read_json, timing_record, versions, write_json
-from jaxattn.files.resume import prepare_output
+from jaxattn.files.resume import output_folder, seal_output
 from jaxattn.trainer import distributed
 
 # The grid (chosen): six sigma^2 from 0.01 to 0.3, roughly evenly spaced in log sigma^2 and
@@ -153,12 +154,13 @@ def cell_record(sigma2: float, n: int, success: np.ndarray, names) -> dict:
 
 
 def finished(out: Path, cfg: C.CaptureExperiment, sigma2=SIGMA2, flip_every=FLIP_EVERY) -> bool:
-    """``out/depth.json`` holds a finished run of this config and grid."""
+    """``out/depth.json`` holds a finished run of this config and grid, every file as sealed."""
     data = read_json(Path(out) / "depth.json")
     if not isinstance(data, dict):
         return False
     ident = identity(C.resolve(cfg), sigma2, flip_every)
-    return data.get("config") == ident["config"] and data.get("grid") == ident["grid"]
+    same = data.get("config") == ident["config"] and data.get("grid") == ident["grid"]
+    return same and run_folder.damage(out) is None
 
 
 def run(
@@ -186,41 +188,44 @@ def run(
     cfgs = [C.validate(c) for c in grid_configs(cfg, sigma2, flip_every)]
     out = Path(out)
     ident = identity(cfg, sigma2, flip_every)
-    prepare_output(out, ident, force=force, resume=False)
+    with output_folder(out, ident, force=force):
 
-    def on_chunk(p):
-        bar.update(p.trial - bar.n)
+        def on_chunk(p):
+            bar.update(p.trial - bar.n)
 
-    batch = build_configs(cfg, cfgs)
-    label = f"depth ({len(sigma2)} σ² x {len(flip_every)} n)" + distributed.label()
-    with tqdm(total=cfg.run.trials, desc=label, unit="trial", disable=not progress) as bar:
-        result = train_run(cfg, batch, on_chunk=on_chunk, snapshot_trials=())
-    success = result.success  # [W, S, runs, T]
-    cells = [
-        cell_record(c.task.sigma2, c.task.flip_every, success[w], result.run_names)
-        for w, c in enumerate(cfgs)
-    ]
-    if greedy:  # each cell: the final tables played greedily
-        for cell, g in zip(cells, greedy_success(result, batch, cfg.run.seed, greedy),
-                           strict=True):  # fmt: skip
-            cell.update(greedy_success=g["success"], greedy_se=g["se"], greedy_trials=g["trials"])
-    record = {
-        "sets": cfg.run.sets,
-        "trials": cfg.run.trials,
-        "window": final_window(cfg.run.trials),
-        "names": list(result.run_names),
-        "grid": ident["grid"],
-        "config": C.to_dict(cfg),
-        "cells": cells,
-        "timing": timing_record(result),
-        "versions": versions(),
-    }
+        batch = build_configs(cfg, cfgs)
+        label = f"depth ({len(sigma2)} σ² x {len(flip_every)} n)" + distributed.label()
+        with tqdm(total=cfg.run.trials, desc=label, unit="trial", disable=not progress) as bar:
+            result = train_run(cfg, batch, on_chunk=on_chunk, snapshot_trials=())
+        success = result.success  # [W, S, runs, T]
+        cells = [
+            cell_record(c.task.sigma2, c.task.flip_every, success[w], result.run_names)
+            for w, c in enumerate(cfgs)
+        ]
+        if greedy:  # each cell: the final tables played greedily
+            for cell, g in zip(cells, greedy_success(result, batch, cfg.run.seed, greedy),
+                               strict=True):  # fmt: skip
+                cell.update(
+                    greedy_success=g["success"], greedy_se=g["se"], greedy_trials=g["trials"]
+                )
+        record = {
+            "sets": cfg.run.sets,
+            "trials": cfg.run.trials,
+            "window": final_window(cfg.run.trials),
+            "names": list(result.run_names),
+            "grid": ident["grid"],
+            "config": C.to_dict(cfg),
+            "cells": cells,
+            "timing": timing_record(result),
+            "versions": versions(),
+        }
 
-    def write():  # process 0 alone; the others wait for it, and fail if it fails
-        write_json(out / "depth.json", record)
-        depth_diagram(record, out / "depth.png")
+        def write():  # process 0 alone; the others wait for it, and fail if it fails
+            write_json(out / "depth.json", record)
+            depth_diagram(record, out / "depth.png")
+            seal_output(out)
 
-    distributed.on_primary(write)
+        distributed.on_primary(write)
     return record
 
 

@@ -25,7 +25,7 @@ from jaxattn.app import config as C
 from jaxattn.app.experiment import EPISODES, SETS, Experiment
 from jaxattn.core.analysis import final_window, mean_se, moving_average
 from jaxattn.files.outputs import versions, write_json
-from jaxattn.files.resume import prepare_output
+from jaxattn.files.resume import output_folder, seal_output
 
 LEARNERS = ("sarsa1", "sarsa2", "proposed")
 LAYER_NAMES = ("positions", "positions, velocities")
@@ -115,52 +115,53 @@ def run(
 
     cfg = prepare(cfg)
     out = Path(out)
-    prepare_output(out, {}, force=force, resume=False)
-    envs = tuple(envs or CC.ENVIRONMENTS)
-    r = cfg.run
-    record = {"config": C.to_dict(cfg), "sets": r.sets, "episodes": r.episodes}
-    record["environments"], timing = {}, {}
-    t_all = time.perf_counter()
-    for name in envs:
-        spec = CC.ENVIRONMENTS[name]
-        batch = build(name, cfg)
-        task, lparams = batch.task, batch.lparams
-        t0 = time.perf_counter()
-        with tqdm(total=r.episodes, desc=name, unit="episode", disable=not progress) as bar:
-            result = train_batch(
-                batch, sets=r.sets, trials=r.episodes, seed=r.seed, chunk=r.chunk,
-                record_returns=True, options=DEFAULT,  # -O2, as the numbers were made
-                backend="xla",  # gymnax steps are not elementwise (GymnaxTask's docstring)
-                on_chunk=lambda p, bar=bar: bar.update(p.trial - bar.n),
-            )  # fmt: skip
-        env_s = time.perf_counter() - t0
-        summary = summarize(result.success[0], result.returns[0], list(LEARNERS), r.episodes)
-        record["environments"][name] = {
-            "gymnax_id": spec.gymnax_id,
-            "success": spec.success_label,
-            "layer1": list(spec.names[: spec.n_positions]),
-            "layer2": list(spec.names),
-            "mesh": {"low": list(task.mesh.low), "high": list(task.mesh.high),
-                     "cells": list(task.mesh.cells)},
-            "gamma": float(lparams.gamma[0, 0]),
-            "max_steps": task.max_steps,
-            **summary,
-        }  # fmt: skip
-        steps = r.sets * len(LEARNERS) * r.episodes * task.max_steps
-        timing[name] = {
-            "compile_s": result.compile_s,
-            "run_s": result.run_s,
-            "wall_s": env_s,
-            # every run is stepped max_steps times an episode, ended or not
-            "run_steps_per_s": steps / result.run_s if result.run_s > 0 else None,
-            "backend": result.platform,  # the platform (key kept for old files)
-            "device": result.device,
-        }
-    timing["total_s"] = time.perf_counter() - t_all
-    record["timing"] = timing
-    record["versions"] = dict(versions(), gymnax=_gymnax_version())
-    write_json(out / "generalize.json", record)
-    generalize_curves(record, out / "generalize.png")
+    with output_folder(out, {}, force=force):
+        envs = tuple(envs or CC.ENVIRONMENTS)
+        r = cfg.run
+        record = {"config": C.to_dict(cfg), "sets": r.sets, "episodes": r.episodes}
+        record["environments"], timing = {}, {}
+        t_all = time.perf_counter()
+        for name in envs:
+            spec = CC.ENVIRONMENTS[name]
+            batch = build(name, cfg)
+            task, lparams = batch.task, batch.lparams
+            t0 = time.perf_counter()
+            with tqdm(total=r.episodes, desc=name, unit="episode", disable=not progress) as bar:
+                result = train_batch(
+                    batch, sets=r.sets, trials=r.episodes, seed=r.seed, chunk=r.chunk,
+                    record_returns=True, options=DEFAULT,  # -O2, as the numbers were made
+                    backend="xla",  # gymnax steps are not elementwise (GymnaxTask's docstring)
+                    on_chunk=lambda p, bar=bar: bar.update(p.trial - bar.n),
+                )  # fmt: skip
+            env_s = time.perf_counter() - t0
+            summary = summarize(result.success[0], result.returns[0], list(LEARNERS), r.episodes)
+            record["environments"][name] = {
+                "gymnax_id": spec.gymnax_id,
+                "success": spec.success_label,
+                "layer1": list(spec.names[: spec.n_positions]),
+                "layer2": list(spec.names),
+                "mesh": {"low": list(task.mesh.low), "high": list(task.mesh.high),
+                         "cells": list(task.mesh.cells)},
+                "gamma": float(lparams.gamma[0, 0]),
+                "max_steps": task.max_steps,
+                **summary,
+            }  # fmt: skip
+            steps = r.sets * len(LEARNERS) * r.episodes * task.max_steps
+            timing[name] = {
+                "compile_s": result.compile_s,
+                "run_s": result.run_s,
+                "wall_s": env_s,
+                # every run is stepped max_steps times an episode, ended or not
+                "run_steps_per_s": steps / result.run_s if result.run_s > 0 else None,
+                "backend": result.platform,  # the platform (key kept for old files)
+                "device": result.device,
+            }
+        timing["total_s"] = time.perf_counter() - t_all
+        record["timing"] = timing
+        record["versions"] = dict(versions(), gymnax=_gymnax_version())
+        write_json(out / "generalize.json", record)
+        generalize_curves(record, out / "generalize.png")
+        seal_output(out)
     return record
 
 

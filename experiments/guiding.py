@@ -25,7 +25,13 @@ from jaxattn.app import config as C
 from jaxattn.app.experiment import EPISODES, SETS, Experiment
 from jaxattn.files import checkpoint as ckpt
 from jaxattn.files.outputs import metrics_record, versions, write_json
-from jaxattn.files.resume import StateSaver, join_success, prepare_output
+from jaxattn.files.resume import (
+    StateSaver,
+    join_success,
+    prepare_output,
+    release_output,
+    seal_output,
+)
 from jaxattn.files.summary import summary_rows, write_summary
 from jaxattn.trainer import distributed
 
@@ -191,13 +197,21 @@ def run(
     With ``diagnose_episodes`` > 0 the tables are also snapshotted at a quarter, half and three
     quarters of the episodes, and ``DIR/diagnosis.json`` gets what they do on that many fresh
     episodes per set and policy (:mod:`experiments.guiding_diagnosis`)."""
-    from jaxattn.app.runs import train_run
-    from jaxattn.trainer.options import DEFAULT
-
     cfg = prepare(cfg)
     out = Path(out)
     ident = EXPERIMENT.identity(cfg)
     state = prepare_output(out, ident, force=force, resume=resume, total=cfg.run.episodes)
+    try:
+        return _train_and_write(cfg, out, ident, state, estimator_dir, diagnose_episodes, progress)
+    finally:
+        release_output(out)
+
+
+def _train_and_write(cfg, out, ident, state, estimator_dir, diagnose_episodes, progress) -> dict:
+    """:func:`run` once its folder is held."""
+    from jaxattn.app.runs import train_run
+    from jaxattn.trainer.options import DEFAULT
+
     t0 = time.perf_counter()
 
     def estimator():  # process 0 alone reads (or makes) and writes it; every process gets it
@@ -268,6 +282,7 @@ def _write(cfg, out, state, result, estimator_s, diagnose) -> dict:
     )
     rows = summary_rows({"": metrics}, unit="episode")
     write_summary(out, "guiding", None, rows)
+    seal_output(out)
     return metrics
 
 

@@ -46,8 +46,9 @@ from jaxattn.app import config as C
 from jaxattn.app.experiment import Experiment
 from jaxattn.core import defaults as D
 from jaxattn.core.analysis import final_window, mean_se, paired_difference, per_set_final
+from jaxattn.files import run_folder
 from jaxattn.files.outputs import read_json, versions, write_json
-from jaxattn.files.resume import prepare_output
+from jaxattn.files.resume import output_folder, seal_output
 from jaxattn.trainer import distributed
 from jaxattn.trainer.options import FAST_CPU_COMPILE, CompileOptions
 
@@ -491,46 +492,49 @@ def run(cfg: C.CaptureExperiment, out: Path, progress: bool = True, force: bool 
     cfg = C.validate(C.resolve(cfg))
     out = Path(out)
     ident = identity(cfg)
-    prepare_output(out, ident, force=force, resume=False)
-    timing: dict = {}
-    t0 = time.perf_counter()
-    tasks = tune(cfg, progress, timing)
-    held_out(cfg, tasks, progress, timing)
-    timing["wall_s"] = time.perf_counter() - t0
-    record = {
-        "sets": cfg.run.sets,
-        "trials": cfg.run.trials,
-        "window": final_window(cfg.run.trials),
-        "eval_trials": eval_trials(cfg),
-        "eval_trial0": EVAL_TRIAL0,
-        "measures": list(MEASURES),
-        "protocol_grid": {k: list(v) for k, v in PROTOCOL_GRID.items()},
-        "start_grid": ident["start_grid"],
-        "rule": RULE,
-        "paper_point": PAPER_POINT,
-        "seeds": ident["seeds"],
-        "set_ids": {p: sets_of(cfg, p)[1] for p in ("tuning", "evaluation")},
-        "config": C.to_dict(cfg),
-        "identity": ident,
-        "tasks": tasks,
-        "timing": timing,
-        "versions": versions(),
-    }
+    with output_folder(out, ident, force=force):
+        timing: dict = {}
+        t0 = time.perf_counter()
+        tasks = tune(cfg, progress, timing)
+        held_out(cfg, tasks, progress, timing)
+        timing["wall_s"] = time.perf_counter() - t0
+        record = {
+            "sets": cfg.run.sets,
+            "trials": cfg.run.trials,
+            "window": final_window(cfg.run.trials),
+            "eval_trials": eval_trials(cfg),
+            "eval_trial0": EVAL_TRIAL0,
+            "measures": list(MEASURES),
+            "protocol_grid": {k: list(v) for k, v in PROTOCOL_GRID.items()},
+            "start_grid": ident["start_grid"],
+            "rule": RULE,
+            "paper_point": PAPER_POINT,
+            "seeds": ident["seeds"],
+            "set_ids": {p: sets_of(cfg, p)[1] for p in ("tuning", "evaluation")},
+            "config": C.to_dict(cfg),
+            "identity": ident,
+            "tasks": tasks,
+            "timing": timing,
+            "versions": versions(),
+        }
 
-    def write():  # process 0 alone; the others wait for it, and fail if it fails
-        write_json(out / "tuning.json", record)
-        figure(record, out / "tuning.png")
+        def write():  # process 0 alone; the others wait for it, and fail if it fails
+            write_json(out / "tuning.json", record)
+            figure(record, out / "tuning.png")
+            seal_output(out)
 
-    distributed.on_primary(write)
+        distributed.on_primary(write)
     return record
 
 
 def finished(out: Path, cfg: C.CaptureExperiment) -> bool:
-    """``out/tuning.json`` holds a finished run of this config and protocol."""
+    """``out/tuning.json`` holds a finished run of this config and protocol, every file as
+    sealed."""
     data = read_json(Path(out) / "tuning.json")
     if not isinstance(data, dict):
         return False
-    return data.get("identity") == json.loads(json.dumps(identity(C.resolve(cfg))))
+    same = data.get("identity") == json.loads(json.dumps(identity(C.resolve(cfg))))
+    return same and run_folder.damage(out) is None
 
 
 # -- what it prints and draws -------------------------------------------------------------------

@@ -36,7 +36,13 @@ from jaxattn.figures.figure_workers import FigureWorkers, figure_workers, import
 from jaxattn.files import checkpoint as ckpt
 from jaxattn.files.background_writes import BackgroundWrites
 from jaxattn.files.outputs import format_value, metrics_record, versions, write_json
-from jaxattn.files.resume import StateSaver, join_success, prepare_output
+from jaxattn.files.resume import (
+    StateSaver,
+    join_success,
+    prepare_output,
+    release_output,
+    seal_output,
+)
 from jaxattn.files.summary import summary_rows, write_summary
 from jaxattn.trainer import distributed
 
@@ -152,8 +158,29 @@ def run(exp, cfg, out: Path, build: Callable, outputs: Outputs, *, sweep=None,
     check_memory(batch_memory(batch, sets=r.sets, trials=r.trials, chunk=r.chunk,
                               snapshots=len(cfg.checkpoint.trials)), len(cfgs))  # fmt: skip
     ident = exp.identity(cfg, sweep)
-    state = prepare_output(out, ident, force=force, resume=resume, total=r.trials)
+
+    def relies_on(trial):  # a train state at `trial` needs the snapshots taken up to it
+        return [
+            (sweep_folder(out, sweep, w) / "checkpoints" / f"trial_{t:09d}", C.to_dict(c))
+            for t in sorted(set(cfg.checkpoint.trials)) if t <= trial
+            for w, c in enumerate(cfgs)
+        ]  # fmt: skip
+
+    state = prepare_output(out, ident, force=force, resume=resume, total=r.trials,
+                           relies_on=relies_on)  # fmt: skip
     job = _Run(exp, cfg, cfgs, out, sweep, batch, outputs, state, {"checkpoint_s": 0.0})
+    try:
+        return _train_and_write(job, ident, workers, progress, greedy)
+    finally:
+        release_output(out)
+
+
+def _train_and_write(job: _Run, ident: dict, workers: int, progress: bool, greedy: int) -> dict:
+    """:func:`run` once its folder is held: train, then write the files."""
+    exp, cfg, cfgs, out, sweep, batch, outputs, state = (
+        job.exp, job.cfg, job.cfgs, job.out, job.sweep, job.batch, job.outputs, job.state
+    )  # fmt: skip
+    r = cfg.run
     saver = StateSaver(out, ident, cfg.checkpoint.every, state)
     snap_meta = {
         "kind": "snapshot", "task": exp.name, "versions": versions(),
@@ -262,6 +289,7 @@ def _write(job: _Run, result, writes, figures) -> dict:
         write_json(folder / "metrics.json", metrics, indent=None)  # long per-trial arrays: compact
         written[str(folder)] = metrics
     write_summary(job.out, job.exp.name, summary_field(job.sweep), summary_rows(by_value))
+    seal_output(job.out)
     return written
 
 

@@ -21,8 +21,10 @@ import argparse
 import errno
 import logging
 import os
+import signal
 import sys
 import textwrap
+import threading
 import traceback
 from pathlib import Path
 
@@ -486,12 +488,26 @@ def _run(argv: list[str], worker=None) -> int:
     """Parse and run a command; ``worker``: the cluster this process joins first."""
     _use_all_cores()
     from jaxattn.app.config import ConfigError
-    from jaxattn.files.checkpoint import CheckpointError
     from jaxattn.files.outputs import OutputError
+    from jaxattn.trainer import distributed
+
+    usage = (UsageError, ConfigError, OutputError, distributed.DistributedError)
+    _notes_as_lines()
+    main_thread = threading.current_thread() is threading.main_thread()
+    before = signal.signal(signal.SIGTERM, _terminated) if main_thread else None
+    try:
+        return _run_command(argv, worker, usage)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, before)
+
+
+def _run_command(argv: list[str], worker, usage) -> int:
+    """:func:`_run`'s command, each failure as one line and its exit code."""
+    from jaxattn.files.checkpoint import CheckpointError
     from jaxattn.trainer import distributed
     from jaxattn.trainer.train import NonFiniteError
 
-    usage = (UsageError, ConfigError, OutputError, distributed.DistributedError)
     args = None
     try:
         args = _parse(argv)
@@ -526,9 +542,11 @@ def _run(argv: list[str], worker=None) -> int:
     except distributed.PeerError as err:  # process 0 failed: the same line and code here
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE if err.kind in {e.__name__ for e in usage} else 1
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as err:
+        term = isinstance(err, Terminated)
+        print(f"{'terminated (SIGTERM)' if term else 'interrupted'}{_resume_hint(args)}",
+              file=sys.stderr)  # fmt: skip
+        return 143 if term else 130
     except Exception as err:
         if worker is None or not distributed.is_runtime_failure(err):
             raise
@@ -536,6 +554,46 @@ def _run(argv: list[str], worker=None) -> int:
         reason = str(err).splitlines()[0][:200] if str(err) else type(err).__name__
         print(f"error: {who}: lost a peer process or the coordinator ({reason})", file=sys.stderr)
         return EXIT_USAGE
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the command is, as Ctrl-C is: the run stops as it does on SIGINT
+    (every checkpoint handed to the writer is written first), and can be resumed."""
+
+
+def _terminated(signum, frame):
+    raise Terminated()
+
+
+def _resume_hint(args) -> str:
+    """``; continue with: jaxattn reproduce NAME --resume DIR`` for a resumable experiment's
+    run, else ``""``."""
+    if args is None or getattr(args, "command", None) != "reproduce" or "resume" not in vars(args):
+        return ""
+    out = args.resume or args.out
+    return f"; continue with: jaxattn reproduce {args.experiment} --resume {out}"
+
+
+def _notes_as_lines() -> None:
+    """What a resume says of what it recovered (:class:`~jaxattn.files.outputs.RecoveryWarning`)
+    as one ``note:`` line on stderr each; other warnings as Python shows them."""
+    import warnings
+
+    from jaxattn.files.outputs import RecoveryWarning
+
+    shown = warnings.showwarning
+    if getattr(shown, "jaxattn_notes", False):
+        return
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, RecoveryWarning):
+            print(f"note: {message}", file=sys.stderr)
+        else:
+            shown(message, category, filename, lineno, file, line)
+
+    show.jaxattn_notes = True
+    warnings.showwarning = show
+    warnings.simplefilter("always", RecoveryWarning)
 
 
 # What a full disk or a folder that cannot be written gives; the run can be continued once

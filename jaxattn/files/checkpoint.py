@@ -7,9 +7,12 @@ renames it when complete), with two items:
   (a snapshot of one config), or for a resumable train state ``tables/layer<k>`` float32
   ``[W, S, L, cells_k, n_actions]`` (the whole batch).
 * ``meta`` (JSON): ``kind`` ("snapshot" or "train_state"), ``trial`` (trials completed), the
-  resolved ``config``, ``versions``, learner ``names``, the layer ``sizes`` and a SHA-256 of every
-  array, so that a truncated, corrupt or foreign checkpoint is refused with a clear
-  :class:`CheckpointError` instead of being read as wrong numbers.
+  resolved ``config``, ``versions``, learner ``names``, the layer ``sizes``, a SHA-256 of every
+  array (``digests``) and of the meta itself (``meta_sha256``, over its canonical JSON).
+
+Beside them :data:`FILES` lists the size and SHA-256 of every file of the folder, checked before
+orbax reads any. A truncated, corrupt, edited or foreign checkpoint is refused with a clear
+:class:`CheckpointError` instead of being read as wrong numbers.
 
 Random keys need no saving: every draw is derived from (seed, set id, trial), so the train
 state is the tables and the trial counter.
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import glob
 import hashlib
+import json
 import logging
 import os
 import re
@@ -28,7 +32,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-FORMAT = 1
+FORMAT = 2  # 2: the meta covered by its own digest, every file by FILES
+FILES = "jaxattn_files.json"  # in a checkpoint folder: its files' sizes and SHA-256s
 
 
 class CheckpointError(RuntimeError):
@@ -38,6 +43,26 @@ class CheckpointError(RuntimeError):
 def _digest(a: np.ndarray) -> str:
     a = np.ascontiguousarray(a)
     return hashlib.sha256(str((a.dtype.str, a.shape)).encode() + a.tobytes()).hexdigest()
+
+
+def _meta_digest(meta: dict) -> str:
+    """SHA-256 of ``meta``'s canonical JSON, its ``meta_sha256`` key left out."""
+    body = {k: v for k, v in meta.items() if k != "meta_sha256"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _verified_meta(path: Path, meta) -> dict:
+    """``meta`` if it is a jaxattn checkpoint's meta of :data:`FORMAT` that matches its digest."""
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a jaxattn checkpoint of format {FORMAT}")
+    try:
+        same = meta.get("meta_sha256") == _meta_digest(meta)
+    except (TypeError, ValueError):
+        same = False
+    if not same:
+        raise CheckpointError(f"{path}: its meta is corrupt or edited (digest mismatch)")
+    return meta
 
 
 def _flatten(tree, prefix=""):
@@ -125,7 +150,7 @@ def save(path, arrays: dict, meta: dict, keep: Path | None = None) -> Path:
     """Write ``arrays`` (a nested dict of arrays) and ``meta`` to the checkpoint folder ``path``.
 
     An existing checkpoint at ``path`` is replaced only once the new one is complete (and kept
-    as ``keep``, replacing what was there, if given). A write
+    as ``keep``, replacing what was there, if given; a file in its place is removed). A write
     that fails for want of space or permission raises one :class:`OSError` naming ``path``; it
     leaves the existing checkpoint as it was and removes what it had written.
     """
@@ -134,6 +159,7 @@ def save(path, arrays: dict, meta: dict, keep: Path | None = None) -> Path:
     path = Path(path).absolute()
     flat = _flatten(arrays)
     meta = dict(meta, format=FORMAT, digests={k: _digest(v) for k, v in flat.items()})
+    meta["meta_sha256"] = _meta_digest(meta)
     tmp = path.with_name(path.name + ".new")
     absl = logging.getLogger("absl")
     if _ORBAX_FILTER not in absl.filters:
@@ -146,6 +172,7 @@ def save(path, arrays: dict, meta: dict, keep: Path | None = None) -> Path:
                 state=ocp.args.StandardSave(arrays), meta=ocp.args.JsonSave(meta)
             ),
         )
+        _write_file_list(tmp)
     except Exception as err:
         _await_orbax_writers()
         _remove_partial(tmp)
@@ -153,19 +180,66 @@ def save(path, arrays: dict, meta: dict, keep: Path | None = None) -> Path:
         if cause is None:
             raise
         raise cause from None
-    if path.exists():
-        import shutil
-
+    if path.is_dir():
         old = Path(keep).absolute() if keep is not None else path.with_name(path.name + ".old")
-        if old.exists():
-            shutil.rmtree(old)
+        _remove(old)
         path.rename(old)
         tmp.rename(path)
         if keep is None:
-            shutil.rmtree(old)
+            _remove(old)
     else:
+        _remove(path)  # not a checkpoint (a file in its place): nothing to keep
         tmp.rename(path)
     return path
+
+
+def _checkpoint_files(path: Path) -> list[Path]:
+    return sorted(p for p in path.rglob("*") if p.is_file() and p.name != FILES)
+
+
+def _write_file_list(path: Path) -> None:
+    """:data:`FILES` in the checkpoint folder ``path``: the size and SHA-256 of its every file."""
+    from jaxattn.files.outputs import write_json
+    from jaxattn.files.run_folder import file_digest
+
+    files = {
+        p.relative_to(path).as_posix(): [p.stat().st_size, file_digest(p)]
+        for p in _checkpoint_files(path)
+    }
+    write_json(path / FILES, files, indent=None)
+
+
+def _check_file_list(path: Path) -> None:
+    """Every file of the checkpoint ``path`` as :data:`FILES` lists it (a
+    :class:`CheckpointError` naming the first that is not), checked before orbax reads any."""
+    from jaxattn.files.run_folder import file_digest
+
+    try:
+        files = json.loads((path / FILES).read_text())
+        if not isinstance(files, dict):
+            raise ValueError
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: incomplete checkpoint ({FILES} is missing)") from None
+    except (OSError, ValueError):
+        raise CheckpointError(f"{path}: unreadable checkpoint ({FILES} is damaged)") from None
+    for name, want in files.items():
+        p = path / name
+        try:
+            same = [p.stat().st_size, file_digest(p, fresh=True)] == want
+        except OSError:
+            raise CheckpointError(f"{path}: incomplete checkpoint ({name} is missing)") from None
+        if not same:
+            raise CheckpointError(f"{path}: {name} is damaged (digest mismatch)")
+
+
+def _remove(path: Path) -> None:
+    """Remove the folder or file ``path`` if there is one."""
+    import shutil
+
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
 
 
 @dataclass
@@ -197,6 +271,7 @@ def load(path, expect_config: dict | None = None) -> Checkpoint:
     path = Path(path).absolute()
     if not path.is_dir():
         raise CheckpointError(f"{path}: no checkpoint folder")
+    _check_file_list(path)
     try:
         restored = _checkpointer().restore(
             path,
@@ -205,8 +280,7 @@ def load(path, expect_config: dict | None = None) -> Checkpoint:
         arrays, meta = restored["state"], restored["meta"]
     except Exception as err:  # orbax raises many kinds; all mean "cannot be read"
         raise CheckpointError(f"{path}: unreadable checkpoint ({_first_line(err)})") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not a jaxattn checkpoint of format {FORMAT}")
+    meta = _verified_meta(path, meta)
     arrays = _to_numpy(arrays)
     flat = _flatten(arrays)
     digests = meta.get("digests", {})
@@ -224,17 +298,19 @@ def load(path, expect_config: dict | None = None) -> Checkpoint:
 
 
 def read_meta(path) -> dict:
-    """The JSON item of a checkpoint alone (no arrays are read or verified)."""
+    """The JSON item of a checkpoint alone, checked against its own digest (no arrays are read
+    or verified)."""
     import orbax.checkpoint as ocp
 
     path = Path(path).absolute()
     if not path.is_dir():
         raise CheckpointError(f"{path}: no checkpoint folder")
+    _check_file_list(path)
     try:
         meta = _checkpointer().restore(path, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
-        return meta["meta"]
     except Exception as err:  # orbax raises many kinds; all mean "cannot be read"
         raise CheckpointError(f"{path}: unreadable checkpoint ({_first_line(err)})") from None
+    return _verified_meta(path, meta["meta"])
 
 
 def _first_line(err: BaseException) -> str:

@@ -12,9 +12,16 @@ import platform
 import secrets
 from pathlib import Path
 
+IDENTITY = "config.json"  # a run's resolved config and sweep, written before anything compiles
+
 
 class OutputError(RuntimeError):
     """The output folder cannot be used as asked (exists, or has nothing to resume)."""
+
+
+class RecoveryWarning(UserWarning):
+    """A resume that could not use all it found in its folder, saying what it used instead (the
+    command line prints it as one ``note:`` line)."""
 
 
 def write_json(path: Path, data, indent: int | None = 1) -> Path:
