@@ -150,17 +150,17 @@ def test_train_refuses_params_it_cannot_read(lparams, message):
 @pytest.mark.parametrize(
     ("sizes", "message"),
     [
-        ({"sets": 0}, "sets = 0: must be a whole number >= 1"),
-        ({"trials": 0}, "trials = 0: must be a whole number >= 1"),
-        ({"trials": -5}, "trials = -5: must be a whole number >= 1"),
-        ({"trials": 2.5}, "trials = 2.5: must be a whole number >= 1"),
-        ({"sets": True}, "sets = True: must be a whole number >= 1"),
-        ({"chunk": 0}, "chunk = 0: must be None or a whole number >= 1"),
-        ({"start_trial": 9}, r"start_trial = 9: must be a whole number in \[0, trials=8\]"),
-        ({"seed": -1}, r"seed = -1: must be a whole number in \[0, 2\*\*32\)"),
-        ({"set_ids": []}, r"set_ids = \[\]: must be one or more distinct whole numbers >= 0"),
-        ({"set_ids": [1, 1]}, "set_ids = \\[1, 1\\]: must be one or more distinct"),
-        ({"snapshot_trials": (9,)}, r"snapshot_trials = \(9,\): each must be a whole number in"),
+        ({"sets": 0}, r"sets = 0: must be an integer in \[1, 10000000\]$"),
+        ({"trials": 0}, r"trials = 0: must be an integer in \[1, 2147483648\] \(trial indices "),
+        ({"trials": -5}, r"trials = -5: must be an integer in \[1, 2147483648\]"),
+        ({"trials": 2.5}, r"trials = 2.5: must be an integer in \[1, 2147483648\]"),
+        ({"sets": True}, r"sets = True: must be an integer in \[1, 10000000\]$"),
+        ({"chunk": 0}, "chunk = 0: must be None or an integer >= 1$"),
+        ({"start_trial": 9}, r"start_trial = 9: must be an integer in \[0, trials=8\]$"),
+        ({"seed": -1}, r"seed = -1: must be an integer in \[0, 2\*\*32\)$"),
+        ({"set_ids": []}, r"set_ids = \[\]: must be sets=2 distinct integers in \[0, 2\*\*32\)$"),
+        ({"set_ids": [1, 1]}, r"set_ids = \[1, 1\]: must be sets=2 distinct integers in "),
+        ({"snapshot_trials": (9,)}, r"snapshot_trials = \(9,\): each must be an integer in \[0, "),
     ],
 )
 def test_train_refuses_impossible_sizes_in_one_line(sizes, message):

@@ -28,7 +28,7 @@ def test_capture_greedy_equals_a_separate_evaluation(tmp_path, capsys):
         mean, se = mean_se(ev.per_set(name)[0])
         assert got["success"][name] == mean and got["se"][name] == se
     assert main(argv + ["--greedy", "-1", "--out", str(tmp_path / "x")]) == 2
-    assert "--greedy -1: must be >= 0" in capsys.readouterr().err
+    assert "--greedy -1: must be an integer in [0, 1073741824]" in capsys.readouterr().err
 
 
 def test_depth_greedy_is_in_every_cell(tmp_path):

@@ -121,7 +121,8 @@ def test_memory_estimate_and_refusal(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv(runs.MEMORY_LIMIT_ENV, "1M")
     assert runs.memory_limit() == (2**20, "JAXATTN_MEMORY_LIMIT=1M")
     out = tmp_path / "big"
-    assert main(R + [str(out), *SMALL, *GRID, "--sweep", "task.sigma2=0.1,0.2"]) == 2
+    sizes = SMALL[:-2]  # without its --set task.sigma2: the grid sweeps that field
+    assert main(R + [str(out), *sizes, *GRID, "--sweep", "task.sigma2=0.1,0.2"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err, err
     assert "8 grid point(s) need about" in err and "above the memory limit 1.0 MB" in err, err

@@ -323,18 +323,28 @@ def _resumed(exp, out: Path):
 
 def _config(exp, args, base=None, base_sweep=None):
     """The config and sweep of the command line: ``base`` (default: the experiment's defaults)
-    with --set, the size flags and --sweep applied, checked."""
+    with --set, the size flags and --sweep applied, checked, every sweep value too. A field
+    given by two of them (``--sets 4`` and ``--set run.sets=8``; ``--set`` and ``--sweep``) is
+    refused."""
     from jaxattn.app import config as C
 
     cfg = base if base is not None else exp.config()
+    given = {}  # field -> its --set assignment
     for a in args.assignments:
         name = a.partition("=")[0].strip()
         if name in exp.fixed:
             raise C.ConfigError(name, a.partition("=")[2], exp.fixed[name])
+        given[name] = a
     cfg = C.apply_sets(cfg, args.assignments)
+    prog = f"jaxattn reproduce {exp.name}"
     for size in exp.sizes:
         value = getattr(args, size.flag)
         if value is not None:
+            if size.field in given:
+                raise UsageError(
+                    f"{prog}: --{size.flag} {value} and --set {given[size.field]} both give "
+                    f"{size.field}: give one of them"
+                )
             cfg = C.set_field(cfg, size.field, value)
     sweep = base_sweep
     sweeps = getattr(args, "sweep", [])
@@ -342,6 +352,16 @@ def _config(exp, args, base=None, base_sweep=None):
         sweep = C.parse_sweep(cfg, sweeps[0], exp.sweepable)
     elif sweeps:  # a grid: the Cartesian product of the fields' values
         sweep = C.parse_sweeps(cfg, sweeps, exp.sweepable)
+    axes = [] if sweep is None else [sweep] if isinstance(sweep[0], str) else list(sweep)
+    for name, values in axes:
+        if name in given:
+            by = next((f"--sweep {t}" for t in sweeps if t.partition("=")[0].strip() == name),
+                      "the resumed run's sweep")  # fmt: skip
+            raise UsageError(
+                f"{prog}: --set {given[name]} and {by} both give {name}: give one of them"
+            )
+        for value in values:  # each value checked as the config it makes
+            exp.prepare(C.set_field(cfg, name, value))
     return exp.prepare(cfg), sweep
 
 
@@ -373,14 +393,41 @@ def _greedy_line(folder, greedy: dict) -> str:
     return f"greedy ({greedy['trials']} fresh trials a set), {Path(folder).name}: {cells}"
 
 
+def _greedy_memory(cfg, sweep, greedy: int) -> str | None:
+    """Why the greedy evaluation's success array (sweep points x sets x learners x ``greedy``
+    bytes) cannot be held, above the memory limit (:func:`jaxattn.app.runs.memory_limit`), or
+    None."""
+    from jaxattn.app import runs
+    from jaxattn.core.learners import learner_names
+
+    sets = getattr(getattr(cfg, "run", None), "sets", None)
+    layers = getattr(getattr(cfg, "learner", None), "layers", None)
+    if sets is None or layers is None:  # an experiment of other sections: its run checks
+        return None
+    points = len(runs.grid_points(sweep))
+    need = points * sets * len(learner_names(layers)) * greedy
+    limit, source = runs.memory_limit()
+    if need <= limit:
+        return None
+    return (
+        f"its success array needs about {runs.gb(need)} ({points} point(s) x {sets} "
+        f"sets x learners x {greedy} trials), above the memory limit "
+        f"{runs.gb(limit)} ({source}): play fewer trials"
+    )
+
+
 def _run_experiment(exp, cfg, out: Path, sweep, *, progress: bool, force: bool, resume: bool,
                     greedy: int = 0):  # fmt: skip
     """Run one experiment and print its report; the resume of a finished run prints that it is
     complete, and the report of what it holds."""
+    from jaxattn.core import checks
     from jaxattn.files.resume import RunComplete
 
-    if greedy < 0:
-        raise UsageError(f"jaxattn reproduce {exp.name}: --greedy {greedy}: must be >= 0")
+    why = checks.EVAL_TRIALS.problem(greedy)  # the evaluation's trial indices are int32
+    if why is None and greedy:
+        why = _greedy_memory(cfg, sweep, greedy)
+    if why is not None:
+        raise UsageError(f"jaxattn reproduce {exp.name}: --greedy {greedy}: {why}")
     extra = {"greedy": greedy} if greedy else {}
     try:
         record = exp.run(cfg, out, sweep=sweep, progress=progress, force=force, resume=resume,

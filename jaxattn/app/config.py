@@ -12,84 +12,25 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import math
 import re
 from dataclasses import MISSING, dataclass, field, fields, replace
 
+from jaxattn.core import checks
 from jaxattn.core import defaults as D
 from jaxattn.core.errors import ConfigError
 from jaxattn.trainer.options import BACKENDS
 
-
-def _finite(x) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+Range = checks.Rule  # the values a config field takes (jaxattn.core.checks.Rule)
 
 
-def _fmt(x) -> str:
-    return f"{x:g}" if isinstance(x, float) else str(x)
-
-
-@dataclass(frozen=True)
-class Range:
-    """The values a config field takes, declared beside the field (``field(metadata=...)``, see
-    :func:`bounded`) and read by :func:`check_fields`.
-
-    Numbers in ``[lo, hi]`` (``lo_open``/``hi_open``: the bound excluded; None: unbounded),
-    whole numbers with ``integer``, one of ``choices``; with ``each``, a tuple whose every entry
-    is. ``text`` is what the error says is allowed (default: from the bounds); ``finite_text``,
-    what it says of a value that is not a finite number (default: ``text``)."""
-
-    lo: float | None = None
-    hi: float | None = None
-    lo_open: bool = False
-    hi_open: bool = False
-    integer: bool = False
-    each: bool = False
-    choices: tuple = ()
-    text: str = ""
-    finite_text: str = ""
-
-    @property
-    def allowed(self) -> str:
-        if self.text:
-            return self.text
-        if self.choices:
-            return f"must be one of {', '.join(map(str, self.choices))}"
-        kind = "an integer " if self.integer else ""
-        lo, hi = self.lo, self.hi
-        if lo is not None and hi is not None:
-            left, right = "(" if self.lo_open else "[", ")" if self.hi_open else "]"
-            text = f"must be {kind}in {left}{_fmt(lo)}, {_fmt(hi)}{right}"
-        elif lo is not None:
-            text = f"must be {kind}{'>' if self.lo_open else '>='} {_fmt(lo)}"
-        else:
-            text = "must be an integer" if self.integer else "must be a finite number"
-        return ("each " + text) if self.each else text
-
-    def problem(self, value) -> str | None:
-        """What is wrong with ``value`` (the allowed text), or None."""
-        if self.each and not isinstance(value, tuple):
-            return self.allowed
-        for x in value if self.each else (value,):
-            if self.choices:
-                if x not in self.choices:
-                    return self.allowed
-                continue
-            if self.integer and (not isinstance(x, int) or isinstance(x, bool)):
-                return self.allowed
-            if not self.integer and not _finite(x):
-                return self.finite_text or self.allowed
-            lo, hi = self.lo, self.hi
-            if lo is not None and (x < lo or (self.lo_open and x == lo)):
-                return self.allowed
-            if hi is not None and (x > hi or (self.hi_open and x == hi)):
-                return self.allowed
-        return None
-
-
-def bounded(default=MISSING, *, factory=MISSING, **range_args):
-    """A dataclass field with its :class:`Range` beside it."""
-    meta = {"range": Range(**range_args)}
+def bounded(default=MISSING, *, factory=MISSING, rule: Range | None = None, **range_args):
+    """A dataclass field with its :class:`Range` beside it: ``rule`` (one of the shared rules
+    of :mod:`jaxattn.core.checks`) with ``range_args`` changed, or a rule of ``range_args``."""
+    if rule is None:
+        rule = Range(**range_args)
+    elif range_args:
+        rule = replace(rule, **range_args)
+    meta = {"range": rule}
     if factory is not MISSING:
         return field(default_factory=factory, metadata=meta)
     return field(default=default, metadata=meta)
@@ -108,21 +49,21 @@ def check_fields(section, prefix: str) -> None:
             raise ConfigError(f"{prefix}.{f.name}", value, why)
 
 
-_P, _T = D.CAPTURE_PARAMS, D.CAPTURE_TASK
-_POSITIVE = {"lo": 0, "lo_open": True, "finite_text": "must be a finite number"}
+_P, _T, _R = D.CAPTURE_PARAMS, D.CAPTURE_TASK, checks.CAPTURE
+_POSITIVE = {"rule": checks.POSITIVE}
 _CELLS = {"lo": 1, "hi": 100_000, "integer": True}
-_INTERVAL = "must be two finite numbers, low < high"
 
 
 @dataclass(frozen=True)
 class CaptureConfig:
-    """The capture task (docs/spec.md §2); defaults from :mod:`jaxattn.core.defaults`."""
+    """The capture task (docs/spec.md §2); defaults from :mod:`jaxattn.core.defaults`, the
+    traced fields' rules from :data:`jaxattn.core.checks.CAPTURE` (the trainer's too)."""
 
-    robot_radius: float = bounded(_P["robot_radius"], **_POSITIVE)  # R [m] (paper)
-    move: float = bounded(_P["move"], **_POSITIVE)  # Delta [m] (paper)
-    u0: float = bounded(_P["u0"], lo=0, finite_text="must be a finite number")  # |u| (paper)
-    sigma2: float = bounded(_P["sigma2"], lo=0, lo_open=True, text="must be a finite number > 0")
-    flip_every: int = bounded(_P["flip_every"], lo=1, integer=True)  # n (paper: 1)
+    robot_radius: float = bounded(_P["robot_radius"], rule=_R["robot_radius"])  # R [m] (paper)
+    move: float = bounded(_P["move"], rule=_R["move"])  # Delta [m] (paper)
+    u0: float = bounded(_P["u0"], rule=_R["u0"])  # |u| (paper)
+    sigma2: float = bounded(_P["sigma2"], rule=_R["sigma2"])  # sigma^2 [m^2] (paper)
+    flip_every: int = bounded(_P["flip_every"], rule=_R["flip_every"])  # n (paper: 1)
     random_start_sign: bool = _P["random_start_sign"]  # (chosen)
     start_gap: float = bounded(_T["start_gap"], **_POSITIVE)  # [m] (paper)
     speed: float = bounded(_T["speed"], **_POSITIVE)  # v [m/s] (paper)
@@ -134,31 +75,28 @@ class CaptureConfig:
     ydot_cells: int = bounded(_T["ydot_cells"], **_CELLS)  # (chosen)
 
 
-_UNIT = {"lo": 0, "hi": 1}
+_LR = checks.LEARNER
 
 
 @dataclass(frozen=True)
 class LearnerConfig:
     """The learners (docs/spec.md §1, §2.1). ``alpha`` and ``lam`` are per layer (``layers``
-    entries); one value sets every layer, and equal values follow ``layers`` when it changes."""
+    entries); one value sets every layer, and equal values follow ``layers`` when it changes.
+    The rules: :data:`jaxattn.core.checks.LEARNER` (the trainer's too)."""
 
-    alpha: tuple[float, ...] = bounded((D.ALPHA, D.ALPHA), each=True, **_UNIT)  # (paper)
-    lam: tuple[float, ...] = bounded((D.LAM, D.LAM), each=True)  # (paper)
-    bias: float = bounded(D.BIAS)  # b, optimistic action selection (paper)
-    epsilon: float = bounded(D.EPSILON, **_UNIT)  # (chosen)
-    gamma: float = bounded(D.GAMMA, **_UNIT)  # (chosen)
+    alpha: tuple[float, ...] = bounded((D.ALPHA, D.ALPHA), rule=_LR["alpha"], each=True)  # (paper)
+    lam: tuple[float, ...] = bounded((D.LAM, D.LAM), rule=_LR["lam"], each=True)  # (paper)
+    bias: float = bounded(D.BIAS, rule=_LR["bias"])  # b, optimistic action selection (paper)
+    epsilon: float = bounded(D.EPSILON, rule=_LR["epsilon"])  # (chosen)
+    gamma: float = bounded(D.GAMMA, rule=_LR["gamma"])  # (chosen)
     layers: int = 2  # K nested layers (static): 2 is the paper's system; 1 or 3 (docs/spec.md §2.1)
-
-
-_SEED32 = {"lo": 0, "hi": 2**32, "hi_open": True, "integer": True,
-           "text": "must be an integer in [0, 2**32)"}  # fmt: skip
 
 
 @dataclass(frozen=True)
 class RunConfig:
-    sets: int = bounded(D.SETS, lo=1, hi=10_000_000, integer=True)  # (paper)
-    trials: int = bounded(D.TRIALS, lo=1, hi=100_000_000, integer=True)  # (paper)
-    seed: int = bounded(0, **_SEED32)
+    sets: int = bounded(D.SETS, rule=checks.SETS)  # (paper)
+    trials: int = bounded(D.TRIALS, rule=checks.RUN_TRIALS)  # (paper)
+    seed: int = bounded(0, rule=checks.SEED)
     chunk: int = bounded(1000, lo=1, integer=True)  # trials per compiled call (no number moves)
     # how a chunk runs: "auto" takes the fused GPU kernel on a GPU when the task supports it,
     # else XLA; "xla"; "pallas" (on a CPU the interpreted kernel: slow, for tests)
@@ -565,11 +503,22 @@ def validate(cfg: CaptureExperiment) -> CaptureExperiment:
         f"must be a whole number (>= 1) of steps speed*dt = {t.speed * t.dt:g} m",
     )
     _check(round(steps) <= 10_000, "task.start_gap", t.start_gap, "at most 10000 steps a trial")
-    for name in ("dx_range", "ydot_range"):
+    step_gap = checks.POSITIVE.problem(t.speed * t.dt)  # the mesh's dy and the task use it
+    _check(step_gap is None, "task.dt", t.dt, f"speed * dt = {t.speed * t.dt:g} m {step_gap}")
+    for name, cells in (("dx_range", t.dx_cells), ("ydot_range", t.ydot_cells)):
         v = getattr(t, name)
-        ok = isinstance(v, tuple | list) and len(v) == 2 and all(_finite(x) for x in v)
-        _check(ok and v[0] < v[1], f"task.{name}", v, _INTERVAL)
+        pair = isinstance(v, tuple | list) and len(v) == 2
+        why = checks.interval_problem(*v, cells) if pair else "must be two numbers, low < high"
+        _check(why is None, f"task.{name}", v, why)
     validate_learner(cfg.learner)
+    n_cells = t.dx_cells * t.dy_cells * t.ydot_cells ** (cfg.learner.layers - 1)
+    _check(
+        n_cells <= checks.CELLS_MAX,
+        "task.dx_cells",
+        t.dx_cells,
+        f"the deepest layer's mesh has {n_cells} cells (dx_cells x dy_cells x ydot_cells per "
+        f"layer beyond the first), at most {checks.CELLS_MAX} (cell indices are int32)",
+    )
     check_fields(r, "run")
     for tr in c.trials:
         _check(

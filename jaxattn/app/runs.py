@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 import os
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -83,21 +84,27 @@ MEMORY_FRACTION = 0.5
 
 
 def memory_limit() -> tuple[int, str]:
-    """``(bytes, where from)``: ``$JAXATTN_MEMORY_LIMIT`` if set, else half of this machine's
-    physical memory."""
+    """``(bytes, where from)``: ``$JAXATTN_MEMORY_LIMIT`` if set (a finite number of bytes
+    > 0, suffix K, M or G allowed), else half of this machine's physical memory."""
     text = os.environ.get(MEMORY_LIMIT_ENV, "").strip()
     if text:
         scale = {"K": 2**10, "M": 2**20, "G": 2**30}.get(text[-1:].upper(), 1)
         number = text[:-1] if scale > 1 else text
         try:
-            return int(float(number) * scale), f"{MEMORY_LIMIT_ENV}={text}"
+            limit = float(number) * scale
         except ValueError:
-            raise C.ConfigError(MEMORY_LIMIT_ENV, text, "must be bytes, e.g. 8G") from None
+            limit = math.nan
+        if not (math.isfinite(limit) and limit >= 1):
+            raise C.ConfigError(
+                MEMORY_LIMIT_ENV, text, "must be bytes, a finite number > 0, e.g. 8G"
+            )
+        return int(limit), f"{MEMORY_LIMIT_ENV}={text}"
     total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    return int(total * MEMORY_FRACTION), f"half of this machine's {_gb(total)}"
+    return int(total * MEMORY_FRACTION), f"half of this machine's {gb(total)}"
 
 
-def _gb(n: float) -> str:
+def gb(n: float) -> str:
+    """``n`` bytes as a short text: GB, or MB below a quarter of a GB."""
     return f"{n / 2**30:.2f} GB" if n >= 2**28 else f"{n / 2**20:.1f} MB"
 
 
@@ -127,10 +134,10 @@ def check_memory(est: dict[str, int], points: int) -> None:
     limit, source = memory_limit()
     if est["total"] <= limit:
         return
-    parts = ", ".join(f"{k} {_gb(v)}" for k, v in est.items() if k != "total")
+    parts = ", ".join(f"{k} {gb(v)}" for k, v in est.items() if k != "total")
     raise GridTooLarge(
-        f"--sweep: {points} grid point(s) need about {_gb(est['total'])} ({parts}), above the "
-        f"memory limit {_gb(limit)} ({source}; {MEMORY_LIMIT_ENV}=BYTES sets it): sweep fewer "
+        f"--sweep: {points} grid point(s) need about {gb(est['total'])} ({parts}), above the "
+        f"memory limit {gb(limit)} ({source}; {MEMORY_LIMIT_ENV}=BYTES sets it): sweep fewer "
         f"values, or fewer sets or checkpoint.trials"
     )
 
@@ -196,10 +203,12 @@ def train_batch(batch: Batch, *, sets: int, trials: int, seed: int, chunk: int,
                 snapshot_trials=(), **kwargs) -> TrainResult:  # fmt: skip
     """Train ``batch`` in one compiled call (:func:`jaxattn.trainer.train.train`), refused
     first (:class:`GridTooLarge`) when its memory estimate is above :func:`memory_limit`.
-    ``kwargs`` go to ``train`` (``set_ids``, ``on_chunk``, ``tables``, ``start_trial``, ...)."""
-    n_sets = len(kwargs["set_ids"]) if kwargs.get("set_ids") is not None else sets
+    ``kwargs`` go to ``train`` (``set_ids``, ``on_chunk``, ``tables``, ``start_trial``, ...);
+    with ``set_ids``, the run has those sets (``sets`` is their number)."""
+    if kwargs.get("set_ids") is not None:  # the sets named, however many the config has
+        sets = len(kwargs["set_ids"])
     start = kwargs.get("start_trial", 0)
-    est = batch_memory(batch, sets=n_sets, trials=trials, chunk=chunk,
+    est = batch_memory(batch, sets=sets, trials=trials, chunk=chunk,
                        snapshots=len(snapshot_trials), start_trial=start)  # fmt: skip
     check_memory(est, _points(batch))
     kwargs.setdefault("options", CompileOptions(cpu_compiler_options=FAST_CPU_COMPILE))

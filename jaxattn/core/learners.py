@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxattn.core import checks
 from jaxattn.core.defaults import ALPHA, BIAS, EPSILON, GAMMA, LAM
 from jaxattn.core.mesh import StateMesh, cell_index
 
@@ -148,7 +149,8 @@ def presets(
     :class:`LearnerParams`: JAX arrays, or with ``numpy=True`` NumPy float32 arrays.
 
     ``presets()`` gives the paper's two-layer system with its values (docs/spec.md §1).
-    ``alpha`` and ``lam`` are one value for every layer, or a sequence of K values.
+    ``alpha`` and ``lam`` are one value for every layer, or a sequence of K values. Every value
+    keeps the rule of its ``learner`` field (:data:`jaxattn.core.checks.LEARNER`).
     ``sarsaK`` keeps only layer K's ``alpha`` and ``lam`` (the others are 0, so their tables
     stay zero and contribute nothing); ``proposed`` keeps all; ``proposed2`` (K = 3) keeps
     layers 1 and 2. :func:`jaxattn.trainer.train.train` takes the mapping as it is. Jitted code
@@ -160,6 +162,11 @@ def presets(
     for name, v in (("epsilon", epsilon), ("gamma", gamma), ("bias", bias)):
         if np.ndim(v) != 0:
             raise ValueError(f"presets: {name} must be one number, got shape {np.shape(v)}")
+    values = {"alpha": alpha, "lam": lam, "epsilon": epsilon, "gamma": gamma, "bias": bias}
+    for name, v in values.items():  # the rules of the command's learner fields
+        if not isinstance(v, jax.core.Tracer):
+            for x in np.asarray(v, np.float64).ravel().tolist():
+                checks.LEARNER[name].check(f"learner.{name}", x)
     alpha = _per_layer("alpha", alpha, n_layers)
     lam = _per_layer("lam", lam, n_layers)
     out = {}

@@ -20,6 +20,9 @@ from dataclasses import dataclass
 
 import jax.numpy as jnp
 
+from jaxattn.core import checks
+from jaxattn.core.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class StateMesh:
@@ -44,11 +47,15 @@ class StateMesh:
             raise ValueError("mesh: low, high, cells (and names) must have the same length")
         for i, (lo, hi, c) in enumerate(zip(self.low, self.high, self.cells, strict=True)):
             if int(c) != c or c < 1:
-                raise ValueError(f"mesh: cells[{i}] = {c} must be an integer >= 1")
-            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-                raise ValueError(
-                    f"mesh: range [{lo}, {hi}] of dimension {i} must be finite, low < high"
-                )
+                raise ConfigError(f"mesh: cells[{i}]", c, "must be an integer >= 1")
+            why = checks.interval_problem(lo, hi, c)
+            if why is not None:
+                raise ConfigError(f"mesh: range of dimension {i}", (lo, hi), why)
+        if self.size > checks.CELLS_MAX:
+            raise ConfigError(
+                "mesh: cells", self.cells,
+                f"at most {checks.CELLS_MAX} cells in all (cell indices are int32)",
+            )  # fmt: skip
 
     @property
     def ndim(self) -> int:

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxattn.core import checks
 from jaxattn.core import defaults as D
 from jaxattn.core.mesh import StateMesh
 
@@ -114,6 +115,7 @@ class CaptureTask:
     name: str = field(default="capture", compare=False)
 
     n_actions = N_ACTIONS
+    param_rules = checks.CAPTURE  # CaptureParams' rules, the command's too (jaxattn.core.checks)
 
     def __post_init__(self):
         if self.n_layers not in (1, 2, 3):

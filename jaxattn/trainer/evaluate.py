@@ -44,14 +44,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxattn.core import checks
 from jaxattn.core.draws import set_keys, task_draws
+from jaxattn.core.errors import ConfigError
 from jaxattn.core.learners import Layers, LearnerParams
 from jaxattn.trainer import protocol
 from jaxattn.trainer.options import DEFAULT, CompileOptions
-from jaxattn.trainer.train import Progress, RunsByName, TrainResult, check_inputs, train
+from jaxattn.trainer.train import (
+    NonFiniteError,
+    Progress,
+    RunsByName,
+    TrainResult,
+    check_inputs,
+    check_tables,
+    train,
+)
 
-EVAL_TRIAL0 = 2**30  # the first evaluation trial; training runs stay below it
-_LAST_TRIAL = 2**31 - 1  # trial indices are int32
+EVAL_TRIAL0 = checks.EVAL_TRIAL0  # the first evaluation trial; training runs stay below it
+_LAST_TRIAL = checks.TRIAL_END - 1  # trial indices are int32
 
 
 def evaluation_trials(trials: int, trial0: int = EVAL_TRIAL0) -> range:
@@ -124,6 +134,9 @@ class _Played:
             if decides is not None:
                 self.decides = functools.partial(_on_task_params, decides)
         self.references = refs
+        # the task's rules, on its params wherever they sit in the played params
+        rules = dict(getattr(task, "param_rules", None) or {})
+        self.param_rules = {f"task.{k}": r for k, r in rules.items()} if self._measures else rules
 
     def __getattr__(self, name):  # everything else is the task's
         if name.startswith("__") or (name == "features" and self._measures):
@@ -159,30 +172,35 @@ def _on_task_params(fn, state, params):
     return fn(state, params["task"])
 
 
-def _check_tables(tables, layers: Layers, n_sweep: int, n_sets: int, n_learners: int) -> tuple:
-    tables = tuple(np.asarray(t, np.float32) for t in tables)
-    want = [(n_sweep, n_sets, n_learners, size, layers.n_actions) for size in layers.sizes]
-    got = [t.shape for t in tables]
-    if got != want:
-        raise ValueError(
-            f"evaluate: tables must be one array [W, S, L, cells_k, A] per layer, {want}; got {got}"
-        )
-    if not all(np.isfinite(t).all() for t in tables):
-        raise ValueError("evaluate: tables hold inf or NaN")
-    return tables
-
-
 def _played_params(lparams, epsilon: float | None, learning: bool):
     """Learner params [W, L] as played: epsilon replaced (None: kept), alpha 0 without
     learning."""
     lp = jax.tree.map(np.asarray, lparams)
     if epsilon is not None:
-        if not 0.0 <= float(epsilon) <= 1.0:
-            raise ValueError(f"evaluate: epsilon must be in [0, 1] or None, got {epsilon!r}")
+        why = checks.UNIT.problem(_number(epsilon))
+        if why is not None:
+            raise ConfigError("evaluate: epsilon", epsilon, f"{why} or None")
         lp = lp._replace(epsilon=np.full_like(lp.epsilon, epsilon, np.float32))
     if not learning:
         lp = lp._replace(alpha=np.zeros_like(lp.alpha))
     return lp
+
+
+def _number(x):
+    """A NumPy or JAX scalar as the Python number it holds; anything else as it is."""
+    return x.item() if hasattr(x, "item") and np.ndim(x) == 0 else x
+
+
+def _renamed(err: NonFiniteError, name_of, trial0: int) -> NonFiniteError:
+    """``err`` of a played slot, in the words of what was played: ``name_of(slot index, run
+    index)`` -> ``(learner, sweep value, what else)``, the trial counted from ``trial0``."""
+    learner, w, extra = name_of(err.sweep, err.run)
+    e = err.trial - trial0
+    return NonFiniteError(
+        f"non-finite Q-value update in learner {learner} (set {err.set_id}, sweep value {w}"
+        f"{extra}) at evaluation trial {e + 1} (trial index {err.trial})",
+        run=err.run, set_id=err.set_id, sweep=w, trial=err.trial,
+    )  # fmt: skip
 
 
 def _slots(x, n_sweep: int, n_learners: int, copies: int):
@@ -254,7 +272,7 @@ def evaluate(
     tparams, lparams, names = check_inputs(task, layers, tparams, lparams, learner_names)
     n_sweep, n_learners = (int(n) for n in lparams.epsilon.shape)
     set_ids = list(range(sets)) if set_ids is None else list(set_ids)
-    tables = _check_tables(tables, layers, n_sweep, len(set_ids), n_learners)
+    tables = check_tables(tables, layers, n_sweep, len(set_ids), n_learners, "evaluate")
     measures = dict(measures or {})
     if learning and measures:
         raise ValueError("evaluate: measures need learning off (the reward is replaced)")
@@ -263,11 +281,20 @@ def evaluate(
     common = _common(trials, trial0, seed, set_ids, record_returns or bool(measures), chunk,
                      devices, backend, options, on_chunk)  # fmt: skip
     played = _Played(task, references=False, measures=tuple(measures.values()))
-    result = train(
-        played, layers, _slot_tparams(tparams, n_learners, copies),
-        jax.tree.map(lambda x: _slots(x, n_sweep, n_learners, copies), lp), ("played",),
-        tables=tuple(_slot_tables(t, copies) for t in tables), **common,
-    )  # fmt: skip
+
+    def name_of(slot, run):  # slots: (copy, sweep value, learner), copy outermost
+        copy, w, i = np.unravel_index(slot, (copies, n_sweep, n_learners))
+        extra = f", measure {list(measures)[copy - 1]}" if copy else ""
+        return names[i], int(w), extra
+
+    try:
+        result = train(
+            played, layers, _slot_tparams(tparams, n_learners, copies),
+            jax.tree.map(lambda x: _slots(x, n_sweep, n_learners, copies), lp), ("played",),
+            tables=tuple(_slot_tables(t, copies) for t in tables), **common,
+        )  # fmt: skip
+    except NonFiniteError as err:
+        raise _renamed(err, name_of, trial0) from None
     success = _unslot(result.success, copies, n_sweep, n_learners)[0]
     returns = None
     if result.returns is not None:
@@ -301,12 +328,13 @@ def evaluate(
 def _common(trials, trial0, seed, set_ids, record_returns, chunk, devices, backend, options,
             on_chunk) -> dict:  # fmt: skip
     """``train``'s arguments of an evaluation, its trial range checked."""
-    if not isinstance(trials, int | np.integer) or trials < 1:
-        raise ValueError(f"evaluate: trials must be an integer >= 1, got {trials!r}")
-    if trial0 < 0 or trial0 + trials - 1 > _LAST_TRIAL:
-        raise ValueError(
-            f"evaluate: trials {trial0} .. {trial0 + trials - 1} must lie in 0 .. {_LAST_TRIAL}"
-        )
+    checks.Rule(lo=0, hi=_LAST_TRIAL, integer=True).check("evaluate: trial0", checks.whole(trial0))
+    last = _LAST_TRIAL - trial0 + 1
+    checks.Rule(
+        lo=1, hi=last, integer=True,
+        text=f"must be an integer in [1, {last}]: trials trial0={trial0} .. trial0 + trials - 1 "
+        f"must lie in 0 .. {_LAST_TRIAL} (trial indices are int32)",
+    ).check("evaluate: trials", checks.whole(trials))  # fmt: skip
     return dict(
         sets=len(set_ids), trials=trial0 + trials, start_trial=trial0, seed=seed,
         set_ids=set_ids, chunk=chunk, devices=devices, backend=backend, options=options,
@@ -353,8 +381,18 @@ def _references(task, layers: Layers, tparams, measures: dict, common: dict) -> 
                            np.float32) for size in layers.sizes)  # fmt: skip
     played = _Played(task, references=True, measures=tuple(measures.values()))
     lps = jax.tree.map(lambda x: _slots(x, n_sweep, 1, copies), none)
-    r = train(played, layers, _slot_tparams(tparams, 1, copies), lps, ("none",), tables=zeros,
-              **common)  # fmt: skip
+
+    def name_of(slot, run):  # slots: (copy, sweep value); run 0 the zero-table learner
+        copy, w = np.unravel_index(slot, (copies, n_sweep))
+        extra = f", measure {list(measures)[copy - 1]}" if copy else ""
+        refs = ("the zero-table learner beside the references",) + tuple(task.references)
+        return refs[run], int(w), extra
+
+    try:
+        r = train(played, layers, _slot_tparams(tparams, 1, copies), lps, ("none",),
+                  tables=zeros, **common)  # fmt: skip
+    except NonFiniteError as err:
+        raise _renamed(err, name_of, common["start_trial"]) from None
     shape = (copies, n_sweep) + r.success.shape[1:]  # [copies, W, S, 1 + P, trials]
     return _Refs(
         success=r.success.reshape(shape)[0, :, :, 1:],

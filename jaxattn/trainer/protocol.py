@@ -40,6 +40,11 @@ class Task(Protocol):
       max_steps: the most steps an episode lasts (its time limit), ``int``.
       references: name -> policy ``(state, params) -> int32 []``: fixed policies that act
         without learning beside the learners (an empty mapping if there are none).
+
+    Optional: ``param_rules``, a mapping from a ``Params`` leaf's dotted name (``"sigma2"``)
+    to the :class:`jaxattn.core.checks.Rule` its values keep; the trainer checks every other
+    leaf for a finite number float32 holds (an integer leaf: one int32 holds) before it
+    compiles (:func:`jaxattn.trainer.train.check_task_params`).
     """
 
     mesh: Any

@@ -30,9 +30,10 @@ import concurrent.futures
 import contextlib
 import functools
 import math
+import os
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import jax
@@ -40,8 +41,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec, SingleDeviceSharding
 
+from jaxattn.core import checks
 from jaxattn.core.analysis import per_set_final
 from jaxattn.core.draws import set_keys
+from jaxattn.core.errors import ConfigError
 from jaxattn.core.learners import Layers, LearnerParams, stack_learners
 from jaxattn.trainer import chunk_pallas, distributed, protocol
 from jaxattn.trainer.chunk_xla import XlaChunk
@@ -52,7 +55,13 @@ WHOLE = PartitionSpec()  # an array every device holds whole
 
 
 class NonFiniteError(FloatingPointError):
-    """A Q-value update was inf or NaN; the message names the learner, set and trial."""
+    """A Q-value update was inf or NaN; the message names the learner, set and trial, and
+    ``run`` (its index among the runs), ``set_id``, ``sweep`` (the sweep value's index) and
+    ``trial`` (the trial's index) hold them."""
+
+    def __init__(self, message: str, *, run: int, set_id: int, sweep: int, trial: int):
+        super().__init__(message)
+        self.run, self.set_id, self.sweep, self.trial = run, set_id, sweep, trial
 
 
 @dataclass
@@ -259,16 +268,17 @@ def check_inputs(task, layers: Layers, tparams, lparams, learner_names):
     Accepted as well as the batched forms: ``lparams`` as a mapping name -> ``LearnerParams``
     (:func:`jaxattn.core.learners.presets`; ``learner_names`` then defaults to its keys), or stacked
     without the sweep axis (leaves ``[L, ...]``), and ``tparams`` without it (scalar leaves):
-    the axis of one sweep value is added.
+    the axis of one sweep value is added. ``learner_names`` are distinct strings; the params'
+    values keep :func:`check_learner_params` and :func:`check_task_params`.
     """
     protocol.check_task(task)
     if isinstance(lparams, Mapping):
         if not all(isinstance(v, LearnerParams) for v in lparams.values()):
             raise TypeError("train: lparams as a mapping must map names to LearnerParams")
-        names = tuple(lparams) if learner_names is None else tuple(learner_names)
+        names = tuple(lparams) if learner_names is None else _names(learner_names)
         lparams = stack_learners(dict(lparams))
     elif isinstance(lparams, LearnerParams):
-        names = None if learner_names is None else tuple(learner_names)
+        names = None if learner_names is None else _names(learner_names)
     else:
         raise TypeError(
             f"train: lparams must be LearnerParams (leaves [W, L, ...]) or a mapping name -> "
@@ -293,14 +303,153 @@ def check_inputs(task, layers: Layers, tparams, lparams, learner_names):
             )
     if names is None:
         raise TypeError("train: learner_names is required with stacked LearnerParams")
+    if len(names) != len(set(names)) or not all(isinstance(n, str) for n in names):
+        raise ConfigError("train: learner_names", names, "must be distinct strings")
     if len(names) != eps[1]:
         raise ValueError(
             f"train: learner_names has {len(names)} names ({', '.join(names)}) for "
             f"{eps[1]} learners in lparams"
         )
+    check_learner_params(lparams)
     tparams = _with_sweep_axis(tparams, eps[0])
+    check_task_params(task, tparams)
     _check_observation(task, layers, tparams)
     return tparams, lparams, names
+
+
+def _names(learner_names) -> tuple:
+    if isinstance(learner_names, str | bytes) or not isinstance(learner_names, Sequence):
+        raise ConfigError(
+            "train: learner_names", learner_names, "must be a sequence of distinct strings"
+        )
+    return tuple(learner_names)
+
+
+def _values(x) -> list | None:
+    """The distinct values of a concrete array as Python numbers (integers where whole), or
+    None for a value only known when traced, or held in part by other processes."""
+    if isinstance(x, jax.core.Tracer) or (isinstance(x, jax.Array) and not x.is_fully_addressable):
+        return None
+    a = np.asarray(x)
+    if a.dtype.kind not in "biuf":
+        return None
+    return np.unique(a).tolist()
+
+
+def _first_problem(rule: checks.Rule, values: list):
+    """``(value, what is wrong)`` of the first value that breaks ``rule``, or None."""
+    for v in values:
+        if rule.integer and isinstance(v, float) and v.is_integer():
+            v = int(v)
+        why = rule.problem(v)
+        if why is not None:
+            return v, why
+    return None
+
+
+def check_learner_params(lparams: LearnerParams) -> None:
+    """Refuse learner params that break the rules of the command's ``learner`` fields
+    (:data:`jaxattn.core.checks.LEARNER`), in one line naming the field
+    (:class:`~jaxattn.core.errors.ConfigError`); values known only when traced are not
+    checked."""
+    for name, rule in checks.LEARNER.items():
+        values = _values(getattr(lparams, name))
+        bad = None if values is None else _first_problem(rule, values)
+        if bad is not None:
+            raise ConfigError(f"learner.{name}", *bad)
+
+
+def _leaf_name(path) -> str:
+    parts = []
+    for key in path:
+        for attr in ("name", "key", "idx"):
+            if hasattr(key, attr):
+                parts.append(str(getattr(key, attr)))
+                break
+        else:
+            parts.append(str(key))
+    return ".".join(parts)
+
+
+def _generic_rule(values_dtype) -> checks.Rule | None:
+    """What a leaf without a rule of its task keeps: a float one a finite number float32
+    holds, a wider integer one a number int32 (uint32) holds."""
+    kind, size = values_dtype.kind, values_dtype.itemsize
+    if kind == "f":
+        return checks.FINITE
+    if kind in "iu" and size > 4:
+        return checks.INT32 if kind == "i" else checks.UINT32
+    return None
+
+
+def check_task_params(task, tparams) -> None:
+    """Refuse task params that break the task's ``param_rules`` (leaf name ->
+    :class:`jaxattn.core.checks.Rule`; the capture task's are the command's ``task`` fields'),
+    or, for any other leaf, a float that float32 cannot hold finite or an integer that int32
+    cannot hold, in one line naming the field ``task.NAME``
+    (:class:`~jaxattn.core.errors.ConfigError`). Values known only when traced are not
+    checked."""
+    rules = getattr(task, "param_rules", None) or {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tparams)[0]:
+        name = _leaf_name(path)
+        values = _values(leaf)
+        if values is None:
+            continue
+        rule = rules[name] if name in rules else _generic_rule(np.asarray(leaf).dtype)
+        bad = None if rule is None else _first_problem(rule, values)
+        if bad is not None:
+            raise ConfigError(f"task.{name}", *bad)
+
+
+def check_tables(tables, layers: Layers, n_sweep: int, n_sets: int, n_learners: int,
+                 where: str = "train") -> tuple:  # fmt: skip
+    """``tables`` (a resume's, or an evaluation's) as float32 arrays, or a one-line
+    ``ValueError`` naming the shapes expected: one array of floats per layer, [W, S, L,
+    cells_k, A], every value finite in float32."""
+    want = [(n_sweep, n_sets, n_learners, size, layers.n_actions) for size in layers.sizes]
+    arrays = None
+    if isinstance(tables, Sequence) and not isinstance(tables, str | bytes):
+        arrays = [np.asarray(t) for t in tables]
+    got = "not a sequence of arrays" if arrays is None else [f"{a.dtype} {a.shape}" for a in arrays]
+    if (
+        arrays is None
+        or [a.shape for a in arrays] != want
+        or any(a.dtype.kind != "f" for a in arrays)
+    ):
+        raise ValueError(
+            f"{where}: tables must be one array [W, S, L, cells_k, A] of floats per layer, "
+            f"shapes {want}; got {got}"
+        )
+    with np.errstate(over="ignore"):
+        arrays = tuple(a.astype(np.float32, copy=False) for a in arrays)
+    if not all(np.isfinite(a).all() for a in arrays):
+        raise ValueError(f"{where}: tables hold inf or NaN (as float32)")
+    return arrays
+
+
+def _physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_host_memory(*, n_sweep: int, n_sets: int, n_runs: int, n_learners: int, trials: int,
+                      layers: Layers, snapshots: int, record_returns: bool) -> None:  # fmt: skip
+    """Refuse (:class:`~jaxattn.core.errors.ConfigError`) a run whose host results cannot fit
+    this machine's memory: the success bool [W, S, runs, trials] (with ``record_returns``, the
+    returns too, float32) and the tables, float32, once and once per snapshot."""
+    total = _physical_memory()
+    per_trial = n_sweep * n_sets * n_runs * (5 if record_returns else 1)
+    tables = n_sweep * n_sets * n_learners * sum(layers.sizes) * layers.n_actions * 4
+    need = per_trial * trials + tables * (1 + snapshots)
+    if total is not None and need > total:
+        raise ConfigError(
+            "train: trials",
+            trials,
+            f"the results of {n_sets} sets x {n_sweep} sweep values x {n_runs} runs need about "
+            f"{need / 2**30:.1f} GB of host memory, above this machine's {total / 2**30:.1f} GB",
+        )
 
 
 def _with_sweep_axis(tparams, n_sweep: int):
@@ -337,38 +486,46 @@ def _check_observation(task, layers: Layers, tparams) -> None:
         )
 
 
-def _whole(x) -> bool:
-    return isinstance(x, int | np.integer) and not isinstance(x, bool | np.bool_)
+def _rule(name: str, value, rule: checks.Rule) -> None:
+    rule.check(f"train: {name}", checks.whole(value))
 
 
 def check_sizes(*, sets, trials, seed, set_ids, chunk, start_trial, snapshot_trials) -> None:
-    """Refuse, in one line naming the argument and what is allowed, sizes no run can have:
-    ``sets`` and ``trials`` whole numbers >= 1, ``chunk`` None or >= 1, ``start_trial`` in
-    ``[0, trials]``, ``seed`` in ``[0, 2**32)``, ``set_ids`` distinct whole numbers >= 0 (one or
-    more), ``snapshot_trials`` whole numbers in ``[0, trials]``."""
-
-    def refuse(name, value, allowed):
-        raise ValueError(f"train: {name} = {value!r}: {allowed}")
-
-    for name, value in (("sets", sets), ("trials", trials)):
-        if not _whole(value) or value < 1:
-            refuse(name, value, "must be a whole number >= 1")
-    if chunk is not None and (not _whole(chunk) or chunk < 1):
-        refuse("chunk", chunk, "must be None or a whole number >= 1")
-    if not _whole(start_trial) or not 0 <= start_trial <= trials:
-        refuse("start_trial", start_trial, f"must be a whole number in [0, trials={trials}]")
-    if not _whole(seed) or not 0 <= seed < 2**32:
-        refuse("seed", seed, "must be a whole number in [0, 2**32)")
+    """Refuse (:class:`~jaxattn.core.errors.ConfigError`, one line naming the argument and what
+    is allowed) sizes no run can have, by the rules of :mod:`jaxattn.core.checks`: ``sets`` in
+    ``[1, 10**7]``, ``trials`` in ``[1, 2**31]`` (trial indices are int32), ``chunk`` None or
+    >= 1, ``start_trial`` in ``[0, trials]``, ``seed`` in ``[0, 2**32)``, ``set_ids`` ``sets``
+    distinct integers in ``[0, 2**32)``, ``snapshot_trials`` integers in ``[0, trials]``."""
+    _rule("sets", sets, checks.SETS)
+    _rule("trials", trials, checks.TRIALS)
+    if chunk is not None:
+        _rule(
+            "chunk", chunk, checks.Rule(lo=1, integer=True, text="must be None or an integer >= 1")
+        )
+    within = checks.Rule(lo=0, hi=trials, integer=True)
+    _rule(
+        "start_trial",
+        start_trial,
+        replace(within, text=f"must be an integer in [0, trials={trials}]"),
+    )
+    _rule("seed", seed, checks.SEED)
     if set_ids is not None:
-        ids = list(set_ids)
-        if not ids or any(not _whole(i) or i < 0 for i in ids) or len(set(ids)) != len(ids):
-            refuse("set_ids", set_ids, "must be one or more distinct whole numbers >= 0")
+        ids = [checks.whole(i) for i in set_ids] if not isinstance(set_ids, str | bytes) else None
+        if (
+            ids is None
+            or len(ids) != sets
+            or any(checks.UINT32.problem(i) for i in ids)
+            or len(set(ids)) != len(ids)
+        ):
+            raise ConfigError(
+                "train: set_ids", set_ids, f"must be sets={sets} distinct integers in [0, 2**32)"
+            )
     for t in snapshot_trials:
-        if not _whole(t) or not 0 <= t <= trials:
-            refuse(
-                "snapshot_trials",
+        if within.problem(checks.whole(t)):
+            raise ConfigError(
+                "train: snapshot_trials",
                 tuple(snapshot_trials),
-                f"each must be a whole number in [0, trials={trials}]",
+                f"each must be an integer in [0, trials={trials}]",
             )
 
 
@@ -400,7 +557,8 @@ class Placement:
         self.n_dev, self.n_sets, self.n_sweep, self.n_learners = n_dev, n_sets, n_sweep, n_learners
         self.layers = layers
         self.padded = -(-n_sets // n_dev) * n_dev
-        self.pad_ids = list(set_ids) + [max(set_ids) + 1 + i for i in range(self.padded - n_sets)]
+        pad = [(max(set_ids) + 1 + i) % 2**32 for i in range(self.padded - n_sets)]
+        self.pad_ids = list(set_ids) + pad
         self.rows = self.padded * n_sweep * n_learners
         self.shard = _sharding(self.devices)
 
@@ -523,11 +681,12 @@ def check_finite(finite: np.ndarray, run_names, set_ids, first_trial: int) -> No
     if finite.all():
         return
     bad = np.argwhere(~finite)
-    s, w, r, t = bad[np.argmin(bad[:, 3])]
+    s, w, r, t = (int(i) for i in bad[np.argmin(bad[:, 3])])
     raise NonFiniteError(
         f"non-finite Q-value update in learner {run_names[r]} (set {set_ids[s]}, "
-        f"sweep value {w}) at trial {first_trial + t + 1}"
-    )
+        f"sweep value {w}) at trial {first_trial + t + 1}",
+        run=r, set_id=int(set_ids[s]), sweep=w, trial=first_trial + t,
+    )  # fmt: skip
 
 
 def _joined(parts, n_sweep: int, n_sets: int, n_runs: int, dtype):
@@ -591,7 +750,9 @@ def train(
         imports, say) runs beside it instead of slowing the tracing.
 
     Rewards of any numeric dtype are cast to float32. Inputs the trainer cannot run are refused
-    in one line naming the argument (:func:`check_sizes`, :func:`check_inputs`).
+    in one line naming the argument or field before anything compiles (:func:`check_sizes`,
+    :func:`check_inputs`, :func:`check_tables`, :func:`check_host_memory`): learner and task
+    params by the command's rules (:mod:`jaxattn.core.checks`).
 
     Returns a :class:`TrainResult`; ``success`` covers trials ``start_trial .. trials - 1``.
     """
@@ -606,6 +767,11 @@ def train(
     trainer = chunk_runner(task, layers, chunk, backend, record_returns=record_returns,
                            platform=place.devices[0].platform, options=options)  # fmt: skip
     run_names = tuple(names) + trainer.reference_names
+    check_host_memory(n_sweep=n_sweep, n_sets=sets, n_runs=len(run_names), n_learners=n_learners,
+                      trials=trials - start_trial, layers=layers, record_returns=record_returns,
+                      snapshots=len(set(snapshot_trials)))  # fmt: skip
+    if tables is not None:
+        tables = check_tables(tables, layers, n_sweep, sets, n_learners)
     chunks = schedule(start_trial, trials, chunk, snapshot_trials)
     given = None if tables is None else tuple(place.to_device(t) for t in tables)
     tparams = jax.tree.map(lambda x: place.put(np.asarray(x), replicated(place.shard)), tparams)

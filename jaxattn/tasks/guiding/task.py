@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from jaxattn.core import checks
 from jaxattn.core import defaults as D
 from jaxattn.core import estimator as E
 from jaxattn.core.mesh import StateMesh, cell_index
@@ -89,6 +90,8 @@ class GuidingTask:
     name: str = "guiding"
 
     n_actions = G.N_ACTIONS
+    # the estimator's table is NaN where it never saw a sample; every other leaf is finite
+    param_rules = {"estimator": checks.Rule(nan=True)}
     layer_dims = (len(G.OBSERVATION_NAMES), len(G.OBSERVATION_NAMES) + 1)
 
     @property
