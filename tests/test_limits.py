@@ -26,7 +26,7 @@ F32 = "float32 holds |x| <= 3.40282e+38"
 ZERO = "float32 rounds it to 0"
 N_POS = "must be a finite number > 0"
 FIN = "must be a finite number"
-FLIP = "must be an integer in [1, 2147483647]"
+FLIP = "must be an integer >= 1, at most 2147483647 (int32)"
 INT32_TRIALS = "must be an integer in [1, 2147483648] (trial indices are int32)"
 IDS = "must be sets=2 distinct integers in [0, 2**32)"
 

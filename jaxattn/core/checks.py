@@ -155,13 +155,15 @@ LEARNER = {
     "gamma": UNIT,
 }
 
+_AT_MOST_INT32 = f"must be an integer >= 1, at most {INT32_MAX} (int32)"
+
 # -- the capture task's traced parameters (jaxattn.tasks.capture.CaptureParams; CaptureConfig) ----
 CAPTURE = {
     "robot_radius": POSITIVE,
     "move": POSITIVE,
     "u0": NON_NEGATIVE,
     "sigma2": Rule(lo=0, lo_open=True, text="must be a finite number > 0"),
-    "flip_every": Rule(lo=1, hi=INT32_MAX, integer=True),
+    "flip_every": Rule(lo=1, hi=INT32_MAX, integer=True, text=_AT_MOST_INT32),
 }
 
 # -- sizes -----------------------------------------------------------------------------------------

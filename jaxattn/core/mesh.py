@@ -47,7 +47,7 @@ class StateMesh:
             raise ValueError("mesh: low, high, cells (and names) must have the same length")
         for i, (lo, hi, c) in enumerate(zip(self.low, self.high, self.cells, strict=True)):
             if int(c) != c or c < 1:
-                raise ConfigError(f"mesh: cells[{i}]", c, "must be an integer >= 1")
+                raise ValueError(f"mesh: cells[{i}] = {c} must be an integer >= 1")
             why = checks.interval_problem(lo, hi, c)
             if why is not None:
                 raise ConfigError(f"mesh: range of dimension {i}", (lo, hi), why)
