@@ -84,7 +84,7 @@ def test_foreign_config_and_damaged_checkpoints_are_refused(trained, tmp_path):
     size = biggest.stat().st_size
     assert size > 1_000  # the tables, not a small index file
     biggest.write_bytes(biggest.read_bytes()[: size // 2])
-    with pytest.raises(ckpt.CheckpointError, match=r"truncated: unreadable checkpoint"):
+    with pytest.raises(ckpt.CheckpointError, match=r"truncated: state/.* is damaged \(digest"):
         ckpt.load(data)
 
     # Truncate the JSON metadata: refused too.
@@ -92,8 +92,29 @@ def test_foreign_config_and_damaged_checkpoints_are_refused(trained, tmp_path):
     text = (meta / "meta" / "metadata").read_text()
     json.loads(text)
     (meta / "meta" / "metadata").write_text(text[: len(text) // 2])
-    with pytest.raises(ckpt.CheckpointError, match="cut_meta: unreadable checkpoint"):
-        ckpt.load(meta)
+    for read in (ckpt.load, ckpt.read_meta):
+        with pytest.raises(ckpt.CheckpointError, match="cut_meta: meta/metadata is damaged"):
+            read(meta)
+
+    # An edited meta whose file list is made to match: its own digest refuses it (a resume
+    # steered to another trial would train on the wrong tables).
+    edited = ckpt.save(tmp_path / "edited", arrays, _meta(cfg, 120))
+    text = (edited / "meta" / "metadata").read_text()
+    assert '"trial": 120' in text
+    (edited / "meta" / "metadata").write_text(text.replace('"trial": 120', '"trial": 119'))
+    ckpt._write_file_list(edited)
+    for read in (ckpt.load, ckpt.read_meta):
+        with pytest.raises(ckpt.CheckpointError, match="edited: its meta is corrupt or edited"):
+            read(edited)
+
+    # A file missing, or the file list itself: refused before orbax reads anything.
+    gone = ckpt.save(tmp_path / "gone", arrays, _meta(cfg, 120))
+    (gone / "meta" / "metadata").unlink()
+    with pytest.raises(ckpt.CheckpointError, match="gone: incomplete checkpoint .meta/metadata"):
+        ckpt.load(gone)
+    (gone / ckpt.FILES).unlink()
+    with pytest.raises(ckpt.CheckpointError, match=f"gone: incomplete checkpoint .{ckpt.FILES}"):
+        ckpt.load(gone)
 
     # Same size, one value changed: the digest catches it.
     flipped = ckpt.save(tmp_path / "flipped", arrays, _meta(cfg, 120))
@@ -103,6 +124,9 @@ def test_foreign_config_and_damaged_checkpoints_are_refused(trained, tmp_path):
     raw = bytearray(biggest.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     biggest.write_bytes(bytes(raw))
+    with pytest.raises(ckpt.CheckpointError, match="flipped: state/.* is damaged"):
+        ckpt.load(flipped)
+    ckpt._write_file_list(flipped)  # the list made to match: the arrays' digests still refuse
     with pytest.raises(
         ckpt.CheckpointError, match="flipped: (unreadable checkpoint|array .* is corrupt)"
     ):

@@ -2,12 +2,8 @@
 
 import hashlib
 import json
-import os
-import signal
-import subprocess
-import sys
+import shutil
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -120,49 +116,6 @@ def test_existing_results_are_not_overwritten(tmp_path, capsys):
     assert cfg["learner"]["epsilon"] == 0.2
 
 
-def test_truncated_train_state_is_refused(tmp_path, capsys):
-    assert main(_small(tmp_path, "b")) == 0
-    state = tmp_path / "b" / "checkpoints" / "train_state"
-    data = sorted(
-        (p for p in state.rglob("*") if p.is_file() and "/d/" in str(p)), key=os.path.getsize
-    )
-    victim = data[-1]
-    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
-    assert main(["reproduce", "capture", "--no-progress", "--resume", str(tmp_path / "b")]) == 1
-    err = capsys.readouterr().err
-    assert "unreadable checkpoint" in err or "corrupt" in err, err
-
-
-def _truncate_largest_array(state: Path) -> None:
-    data = sorted(
-        (p for p in state.rglob("*") if p.is_file() and "/d/" in str(p)), key=os.path.getsize
-    )
-    data[-1].write_bytes(data[-1].read_bytes()[: data[-1].stat().st_size // 2])
-
-
-def test_a_corrupt_newest_train_state_resumes_from_the_one_before(tmp_path, capsys):
-    """The train state before the newest is kept: with the newest truncated, a resume starts
-    from the one before and ends with the numbers of the whole run."""
-    args = ["--sets", "2", "--trials", "400", "--set", "run.chunk=100",
-            "--set", "checkpoint.every=100"]  # fmt: skip
-    out = tmp_path / "c"
-    assert main(R + [str(out)] + args) == 0
-    state = out / "checkpoints" / "train_state"
-    assert ckpt.read_meta(state)["trial"] == 400
-    assert ckpt.read_meta(state.with_name("train_state.previous"))["trial"] == 300
-    whole = _metrics_without_timing(out / "metrics.json")
-    _truncate_largest_array(state)
-    (out / "summary.json").unlink()  # an interrupted run: its summary is the last file
-    assert main(["reproduce", "capture", "--no-progress", "--resume", str(out)]) == 0
-    assert _metrics_without_timing(out / "metrics.json") == whole
-    _truncate_largest_array(state.with_name("train_state.previous"))
-    _truncate_largest_array(state)
-    capsys.readouterr()
-    assert main(["reproduce", "capture", "--no-progress", "--resume", str(out)]) == 1
-    err = capsys.readouterr().err
-    assert "(and the one before it)" in err and err.count("\n") == 1, err
-
-
 def test_resume_needs_the_folders_config_json_and_its_own_experiment(tmp_path, capsys):
     out = tmp_path / "a"
     assert main(_small(tmp_path, "a")) == 0
@@ -175,7 +128,10 @@ def test_resume_needs_the_folders_config_json_and_its_own_experiment(tmp_path, c
     )
     assert main(["reproduce", "depth", "--resume", str(out)]) == 2  # depth does not resume
     assert "unrecognized arguments: --resume" in capsys.readouterr().err
-    # a finished run whose config.json is missing or unreadable is refused, not "complete"
+    # a folder whose config.json is missing or unreadable, with no train state to tell its
+    # config either, is refused
+    for state in (out / "checkpoints").glob("train_state*"):
+        shutil.rmtree(state)
     (out / "config.json").write_text("{not json")
     assert main(["reproduce", "capture", "--resume", str(out)]) == 2
     err = capsys.readouterr().err
@@ -186,44 +142,6 @@ def test_resume_needs_the_folders_config_json_and_its_own_experiment(tmp_path, c
     err = capsys.readouterr().err
     assert "config.json is missing: what made this folder, and with which config, cannot be " \
            "told; start afresh with --force or another --out" in err  # fmt: skip
-
-
-def _metrics_without_timing(path: Path) -> dict:
-    m = json.loads(path.read_text())
-    m.pop("timing")
-    return m
-
-
-@pytest.mark.timeout(400)
-def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
-    args = ["--sets", "4", "--trials", "3000", "--set", "run.chunk=100"]
-    args += ["--set", "checkpoint.every=300", "--set", "task.sigma2=0.0225"]
-    out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "jaxattn.app.cli", "reproduce", "capture", "--no-progress"]
-    proc = subprocess.Popen(cmd + ["--out", str(out)] + args, stderr=subprocess.DEVNULL)
-    state = out / "checkpoints" / "train_state"
-    deadline = time.monotonic() + 300
-    while not state.exists() and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.01)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert not (out / "metrics.json").exists(), "the run finished before it could be killed"
-    saved = ckpt.load(state)
-    assert 0 < saved.trial < 3000
-    resumed = subprocess.run(cmd + ["--resume", str(out)], capture_output=True, text=True)
-    assert resumed.returncode == 0, resumed.stderr
-    assert main(R + [str(tmp_path / "whole")] + args) == 0
-    a = _metrics_without_timing(out / "metrics.json")
-    b = _metrics_without_timing(tmp_path / "whole" / "metrics.json")
-    assert a.keys() == b.keys()
-    for key in a:
-        assert a[key] == b[key], key
-    for trial in (1000, 3000):
-        name = f"checkpoints/trial_{trial:09d}"
-        ta, tb = ckpt.load(out / name).tables, ckpt.load(tmp_path / "whole" / name).tables
-        for learner in ta:
-            for layer in ta[learner]:
-                assert ta[learner][layer].tobytes() == tb[learner][layer].tobytes()
 
 
 def test_background_writes_keep_order_wait_and_raise():

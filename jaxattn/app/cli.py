@@ -290,6 +290,12 @@ def _parse(argv: list[str]) -> argparse.Namespace:
         if getattr(args, "command", None) == "reproduce":
             prog = f"jaxattn reproduce {args.experiment}"
         raise UsageError(f"{prog}: {_slip_hint(argv, extras)}")
+    if getattr(args, "resume", None) and any(a.partition("=")[0] in ("--out", "--ou")
+                                             for a in argv):  # fmt: skip
+        raise UsageError(
+            f"jaxattn reproduce {args.experiment}: --resume DIR continues the run in DIR; "
+            f"--out does not apply"
+        )
     return args
 
 
@@ -447,7 +453,7 @@ def _reproduce(args) -> int:
     resume = getattr(args, "resume", None)
     if resume and args.force:
         raise UsageError("jaxattn: --resume and --force exclude each other")
-    out = resume or args.out
+    out = Path(os.path.normpath(resume or args.out))  # `a/../b` is the folder b
     base = base_sweep = None
     if resume:  # the saved config; flags given too must not change it
         base, base_sweep = _resumed(exp, out)

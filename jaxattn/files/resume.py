@@ -233,7 +233,7 @@ def _newest_good_state(out: Path, ident: dict, relies_on) -> SavedState | None:
     from jaxattn.files import checkpoint as ckpt
     from jaxattn.trainer import distributed
 
-    refused = []
+    refused, foreign = [], []
     for path in _states(out):
         if not path.exists():
             continue
@@ -241,6 +241,7 @@ def _newest_good_state(out: Path, ident: dict, relies_on) -> SavedState | None:
             saved = ckpt.load(path)
             if saved.meta.get("identity") != ident:
                 diff = ckpt.first_difference(saved.meta.get("identity"), ident)
+                foreign.append(diff)
                 raise ckpt.CheckpointError(f"{path}: written by another config ({diff})")
             shape = tuple(saved.meta["success_shape"])
             if shape[-1:] != (saved.trial,):
@@ -256,7 +257,10 @@ def _newest_good_state(out: Path, ident: dict, relies_on) -> SavedState | None:
                 f"{out}: its train state was written by {processes} process(es); resume it "
                 f"with --num-processes {processes}, not {now}"
             )
-        _drop(out, refused, f"resuming from trial {saved.trial} ({path.name})")
+        then = f"resuming from trial {saved.trial} ({path.name})"
+        _drop(out, refused, then)
+        if path != state_path(out) and not refused:
+            _warn(f"{state_path(out)} is missing; {then}")
         bits = saved.arrays["success_bits"]
         success = np.unpackbits(bits, axis=-1, count=shape[-1]).astype(bool).reshape(shape)
         n_layers = len([k for k in saved.arrays["tables"] if k.startswith("layer")])
@@ -264,6 +268,11 @@ def _newest_good_state(out: Path, ident: dict, relies_on) -> SavedState | None:
         if path != state_path(out):  # the one before: it becomes the newest
             path.rename(state_path(out))
         return SavedState(trial=saved.trial, tables=tables, success=success)
+    if foreign and len(foreign) == len(refused):  # every state another's: is config.json?
+        raise OutputError(
+            f"{out}: its train state was written by another config than {IDENTITY} says "
+            f"({foreign[0]}); nothing was changed: start afresh with --force or another --out"
+        )
     _drop(out, refused, "starting again from trial 0")
     return None
 
