@@ -129,7 +129,9 @@ def test_resume_of_a_missing_or_empty_folder(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["reproduce", "guiding", "--resume", str(tmp_path / "empty")]) == 2
     err = capsys.readouterr().err
-    assert "empty: nothing to resume (no config.json or checkpoints/train_state)" in err
+    assert (
+        "empty: nothing to resume (no config.json or checkpoints/train_state): not a run's" in err
+    )
     assert not (tmp_path / "gone").exists() and not any((tmp_path / "empty").iterdir())
 
 
@@ -198,10 +200,11 @@ def test_summary_table_format():
 
 
 def _files(folder: Path) -> dict:
+    """Every file of a run folder but its lock (``.jaxattn-run``): bytes, mtime and mode."""
     return {
         p.relative_to(folder): (p.read_bytes(), p.stat().st_mtime_ns, p.stat().st_mode)
         for p in sorted(folder.rglob("*"))
-        if p.is_file()
+        if p.is_file() and p.name != ".jaxattn-run"
     }
 
 
@@ -229,7 +232,8 @@ def test_sweep_summary_permissions_and_a_complete_resume(tmp_path, capsys):
         assert modes[name] == 0o666 & ~umask, (name, oct(modes[name]))
     assert modes["fig3.png"] == modes["sweep.png"] == modes["metrics.json"]
 
-    # --resume of the finished run: it says so, prints the table, and changes no file
+    # --resume of the finished run: it says so, prints the table, and changes no file (but the
+    # lock's, which names who held the folder last)
     before = _files(out)
     time.sleep(0.01)
     assert main(["reproduce", "capture", "--no-progress", "--resume", str(out)]) == 0

@@ -312,7 +312,7 @@ def test_an_unwritable_output_folder_is_one_line(tmp_path, capfd, monkeypatch):
         raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(self))
 
     monkeypatch.setattr(Path, "mkdir", denied)
-    assert main(R + [str(blocked)] + TINY) == 1
+    assert main(R + [str(blocked)] + TINY) == 2  # an --out that cannot be used
     err = capfd.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err, err
-    assert err.startswith(f"error: {blocked}: cannot write the folder (Permission denied)"), err
+    assert err == f"error: {blocked}: cannot create the folder (Permission denied)\n", err

@@ -125,8 +125,15 @@ def test_memory_estimate_and_refusal(tmp_path, capsys, monkeypatch):
     assert main(R + [str(out), *sizes, *GRID, "--sweep", "task.sigma2=0.1,0.2"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err, err
-    assert "8 grid point(s) need about" in err and "above the memory limit 1.0 MB" in err, err
+    assert "--sweep: 8 grid points need about" in err and "above the memory limit 1.0 MB" in err
+    assert err.endswith("sets it): sweep fewer values, or fewer sets or checkpoint.trials\n")
     assert not out.exists()  # refused before any file is written
+    monkeypatch.setenv(runs.MEMORY_LIMIT_ENV, "1K")
+    assert main(R + [str(out), *sizes]) == 2  # no sweep: the run, and what to make fewer
+    err = capsys.readouterr().err
+    assert err.startswith("error: the run needs about ") and "--sweep" not in err, err
+    assert err.endswith("sets it): fewer sets or checkpoint.trials\n"), err
+    monkeypatch.setenv(runs.MEMORY_LIMIT_ENV, "1M")
     with pytest.raises(runs.GridTooLarge, match="above the memory limit"):
         train_capture(cfg, ("task.sigma2", [0.1, 0.2, 0.3, 0.4]))
     monkeypatch.setenv(runs.MEMORY_LIMIT_ENV, "lots")

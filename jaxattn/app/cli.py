@@ -676,6 +676,8 @@ def _io_message(err: OSError, args) -> str:
         again = f"then continue the run: jaxattn reproduce {args.experiment} --resume {out}"
     elif getattr(args, "experiment", None) == "all":
         again = f"then continue: jaxattn reproduce all --out {out}"
+    if name is not None and name.exists() and not os.access(name, os.R_OK):
+        return f"{where}cannot read {what} ({reason}); make it readable, {again}"
     return f"{where}cannot write {what} ({reason}); free space or make the folder writable, {again}"
 
 

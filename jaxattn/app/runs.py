@@ -135,10 +135,12 @@ def check_memory(est: dict[str, int], points: int) -> None:
     if est["total"] <= limit:
         return
     parts = ", ".join(f"{k} {gb(v)}" for k, v in est.items() if k != "total")
+    what, fewer = "the run needs", "fewer sets or checkpoint.trials"
+    if points > 1:
+        what, fewer = f"--sweep: {points} grid points need", f"sweep fewer values, or {fewer}"
     raise GridTooLarge(
-        f"--sweep: {points} grid point(s) need about {gb(est['total'])} ({parts}), above the "
-        f"memory limit {gb(limit)} ({source}; {MEMORY_LIMIT_ENV}=BYTES sets it): sweep fewer "
-        f"values, or fewer sets or checkpoint.trials"
+        f"{what} about {gb(est['total'])} ({parts}), above the memory limit {gb(limit)} "
+        f"({source}; {MEMORY_LIMIT_ENV}=BYTES sets it): {fewer}"
     )
 
 

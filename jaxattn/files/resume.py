@@ -67,7 +67,7 @@ def _check_resumable(out: Path) -> None:
         raise OutputError(f"{out}: {what}; --resume takes the --out folder of an earlier run")
     if not (run_folder.is_run_folder(out) or any(p.exists() for p in _states(out))):
         raise OutputError(
-            f"{out}: nothing to resume (no {IDENTITY} or {'/'.join(STATE_DIR)}: not a run folder)"
+            f"{out}: nothing to resume (no {IDENTITY} or {'/'.join(STATE_DIR)}): not a run's folder"
         )
 
 
