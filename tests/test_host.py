@@ -1,6 +1,7 @@
 """One x86-64 instruction set for XLA's CPU code (jaxattn.trainer.host): set on import, kept
-when a user names one, recorded in every run's files; the capture task's numbers do not depend
-on it."""
+when a user names one, recorded in every run's files as what XLA really compiled for (a cap
+that came after JAX's backend started is recorded and warned about as not applied); the capture
+task's numbers do not depend on it."""
 
 import json
 import os
@@ -37,6 +38,41 @@ def test_import_sets_it_and_a_run_records_it(tmp_path, capsys):
     assert main(argv + ["--out", str(out)]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["versions"]["cpu_isa"] == host.cpu_isa() == (want.partition("=")[2] or "host")
+
+
+RECORDED = """
+import sys, warnings
+import jax
+if sys.argv[1] == "started":
+    jax.devices()  # the backend starts, with the XLA_FLAGS of this moment
+import jaxattn
+from jaxattn.files.outputs import versions
+jax.devices()
+print(versions()["cpu_isa"])
+"""
+
+
+def _recorded(when: str, flags: str | None = None) -> tuple[str, list[str]]:
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    if flags is not None:
+        env["XLA_FLAGS"] = flags
+    run = subprocess.run([sys.executable, "-c", RECORDED, when], env=env, capture_output=True,
+                         text=True, check=True)  # fmt: skip
+    return run.stdout.strip(), [line for line in run.stderr.splitlines() if "cap" in line]
+
+
+def test_a_cap_that_came_after_the_backend_started_is_recorded_as_not_applied():
+    """XLA reads XLA_FLAGS once, when JAX's backend starts: a process that ran jax before
+    ``import jaxattn`` compiles for the host, and its records say so (one warning line); jax
+    imported but not started still takes the cap; a user's own cap from the start is kept."""
+    if not host.is_x86_64():
+        assert _recorded("started") == ("host", [])
+        return
+    isa, warned = _recorded("started")
+    assert isa == "host (AVX2 cap not applied: JAX started before jaxattn)"
+    assert len(warned) == 1 and "RuntimeWarning: AVX2 cap not applied" in warned[0], warned
+    assert _recorded("imported") == ("AVX2", [])
+    assert _recorded("started", "--xla_cpu_max_isa=AVX") == ("AVX", [])
 
 
 GOLDEN_RUN = """

@@ -6,7 +6,9 @@
   generation at AVX2 (``--xla_cpu_max_isa``), which every x86-64 CPU the project targets has:
   the numbers are then bit for bit the same on any of them. ``import jaxattn`` sets it
   (:func:`pin_cpu_isa`) unless ``XLA_FLAGS`` already names an instruction set; it takes effect
-  if no JAX computation ran before (docs/design.md, "The same numbers on every CPU").
+  only if JAX's backend had not started before (docs/design.md, "The same numbers on every
+  CPU"): XLA reads its flags once, when the backend starts. :func:`cpu_isa` says what this
+  process's code is compiled for, and a cap that came too late says so (with a warning).
 * **Every core a device** and XLA CPU's concurrency-optimised scheduler off
   (:func:`configure`, what the command line does).
 """
@@ -16,11 +18,18 @@ from __future__ import annotations
 import os
 import platform
 import re
+import sys
+import warnings
 
 CPU_ISA = "AVX2"  # x86-64 CPU code generation, capped (XLA's --xla_cpu_max_isa)
 ISA_FLAG = "xla_cpu_max_isa"
 DEVICES_FLAG = "xla_force_host_platform_device_count"
 SCHEDULER_FLAG = "xla_cpu_enable_concurrency_optimized_scheduler"
+TOO_LATE = f"{CPU_ISA} cap not applied: JAX started before jaxattn"
+
+# XLA_FLAGS as they were when JAX's backend started, where it started before pin_cpu_isa ran
+# (a process that computed with jax before importing jaxattn); None: the backend started later.
+_started_with: str | None = None
 
 
 def is_x86_64() -> bool:
@@ -35,16 +44,42 @@ def with_cpu_isa(flags: str) -> str:
     return f"{flags} --{ISA_FLAG}={CPU_ISA}".strip()
 
 
+def backend_started() -> bool:
+    """Whether JAX's backend has started in this process (never imports JAX)."""
+    bridge = sys.modules.get("jax._src.xla_bridge")
+    started = getattr(bridge, "backends_are_initialized", None)
+    return bool(started and started())
+
+
 def pin_cpu_isa() -> None:
-    """Cap this process's XLA CPU code generation at :data:`CPU_ISA` (:func:`with_cpu_isa`)."""
-    os.environ["XLA_FLAGS"] = with_cpu_isa(os.environ.get("XLA_FLAGS", ""))
+    """Cap this process's XLA CPU code generation at :data:`CPU_ISA` (:func:`with_cpu_isa`). If
+    JAX's backend has started already, the cap reaches only child processes: one warning says
+    so, and :func:`cpu_isa` reports the flags the backend started with."""
+    global _started_with
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _started_with is None and backend_started():
+        _started_with = flags
+        if _isa_in(flags) is None and is_x86_64():
+            warnings.warn(f"{TOO_LATE}; its XLA compiles for this host's CPU", RuntimeWarning, 3)
+    os.environ["XLA_FLAGS"] = with_cpu_isa(flags)
+
+
+def _isa_in(flags: str) -> str | None:
+    found = re.search(rf"--{ISA_FLAG}=(\S+)", flags)
+    return found.group(1) if found else None
 
 
 def cpu_isa() -> str:
     """The instruction set XLA compiles CPU code for in this process: the ``XLA_FLAGS`` cap,
-    else ``"host"`` (the host's own, off x86-64 or where a user set none)."""
-    found = re.search(rf"--{ISA_FLAG}=(\S+)", os.environ.get("XLA_FLAGS", ""))
-    return found.group(1) if found else "host"
+    else ``"host"`` (the host's own, off x86-64 or where a user set none), and
+    ``"host (AVX2 cap not applied: JAX started before jaxattn)"`` where JAX's backend started,
+    without a cap of the user's, before ``import jaxattn`` could set one."""
+    if _started_with is None:
+        return _isa_in(os.environ.get("XLA_FLAGS", "")) or "host"
+    isa = _isa_in(_started_with)
+    if isa is None and is_x86_64():
+        return f"host ({TOO_LATE})"
+    return isa or "host"
 
 
 def configure(cpu_devices: int | None = None) -> None:
