@@ -37,3 +37,33 @@ def test_predict_falls_back_where_unseen():
     f = jax.jit(E.predict)
     assert float(f(table, 1, 0, 0.9)) == 0.25
     assert float(f(table, 2, 1, 0.9)) == np.float32(0.9)
+
+
+def test_held_out_statistics_are_exact_means_in_any_order():
+    """estimator.json's held-out means are the exact means of the float32 errors, rounded
+    once: the same bits for the samples in any order (a float32 reduction's result follows its
+    order, hence a machine's SIMD width or threads)."""
+    from fractions import Fraction
+
+    from jaxattn.tasks.guiding.task import estimator_quality
+
+    rng = np.random.default_rng(1)
+    n, cells, actions = 50_000, 40, 6
+    samples = {
+        "valid": rng.random(n) < 0.9,
+        "cell": rng.integers(0, cells, n),
+        "action": rng.integers(0, actions, n),
+        "before": np.where(rng.random(n) < 0.1, -1, rng.random(n)).astype(np.float32),
+        "after": np.where(rng.random(n) < 0.1, -1, rng.random(n)).astype(np.float32),
+    }
+    table = rng.random((cells, actions)).astype(np.float32)
+    table[rng.random((cells, actions)) < 0.2] = np.nan  # unseen (cell, action): "no change"
+    got = estimator_quality(table, samples)
+    order = rng.permutation(n)
+    assert estimator_quality(table, {k: v[order] for k, v in samples.items()}) == got
+    keep = samples["valid"] & (samples["before"] >= 0) & (samples["after"] >= 0)
+    errors = np.abs(samples["before"] - samples["after"])[keep]
+    exact = sum(map(Fraction, errors.tolist())) / errors.size
+    assert got["samples"] == errors.size > 30_000
+    assert abs(Fraction(got["no_change_mae"]) - exact) <= exact * 2**-52
+    assert got["estimator_mae"] > 0 and 0 < got["covered_fraction"] < 1

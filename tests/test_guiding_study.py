@@ -9,6 +9,11 @@ on fresh ones (the same programs).
 
 import dataclasses
 import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -17,7 +22,9 @@ from compiles import count_chunk_compiles
 
 from jaxattn.app import config as C
 from jaxattn.experiments import guiding, guiding_diagnosis, guiding_study
-from jaxattn.files.resume import prepare_output
+from jaxattn.files import run_folder
+from jaxattn.files.outputs import RecoveryWarning
+from jaxattn.files.resume import RunComplete, prepare_output
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding.task import scripted_action
 
@@ -202,6 +209,58 @@ def test_the_run_compiles_once_and_writes_valid_metrics(run, monkeypatch):
     monkeypatch.setattr(guiding_task, "random_primitives", lambda *a: pytest.fail("filled"))
     _, report = guiding.estimator_table(tiny_cfg(), out)
     assert report["simulated_hours"] == est["simulated_hours"]
+
+
+def test_a_damaged_finished_run_is_written_again_to_the_same_numbers(run, tmp_path):
+    """The guiding run's folder is sealed; with metrics.json deleted and the estimator's record
+    cut short, a resume writes them again from the final train state (no episode is played
+    again), and a resume after that finds the run complete."""
+    out, metrics, _ = run
+    assert run_folder.damage(out) is None
+    copy = tmp_path / "g"
+    shutil.copytree(out, copy)
+    (copy / "metrics.json").unlink()
+    (copy / "estimator.json").write_text("{")
+    assert "metrics.json is missing" in run_folder.damage(copy)
+    with pytest.warns(RecoveryWarning, match="metrics.json is missing; writing the run's files"):
+        again = guiding.run(tiny_cfg(), copy, progress=False, resume=True)
+    assert again["timing"]["resumed_from_trial"] == EPISODES
+    strip = lambda m: {k: v for k, v in json.loads(json.dumps(m)).items() if k != "timing"}  # noqa: E731
+    assert strip(again) == strip(metrics)
+    assert json.loads((copy / "estimator.json").read_text()) == json.loads(
+        (out / "estimator.json").read_text()
+    )
+    assert run_folder.damage(copy) is None
+    with pytest.raises(RunComplete):
+        guiding.run(tiny_cfg(), copy, progress=False, resume=True)
+
+
+ONE_CORE_ESTIMATOR = """
+import json, os, sys, tempfile
+os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # before XLA sizes its thread pool
+sys.path.insert(0, sys.argv[1])
+from test_guiding_study import tiny_cfg
+from jaxattn.experiments import guiding
+with tempfile.TemporaryDirectory() as folder:
+    print(json.dumps(guiding.estimator_table(tiny_cfg(), folder)[1]))
+"""
+
+
+@pytest.mark.timeout(600)
+def test_the_estimator_and_its_statistics_do_not_depend_on_cores_or_devices(run):
+    """The estimator made on one core as two CPU devices, compiled afresh (no compilation
+    cache), reports what the run's (every core, one device) wrote to estimator.json, bit for
+    bit: its table's counts and its held-out statistics."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+    tests = str(Path(__file__).parent)
+    one = subprocess.run([sys.executable, "-c", ONE_CORE_ESTIMATOR, tests], env=env,
+                         capture_output=True, text=True, check=True)  # fmt: skip
+    got = json.loads(one.stdout.splitlines()[-1])
+    want = json.loads((run[0] / "estimator.json").read_text())
+    del want["config"], want["fill_s_compile_included"], got["fill_s_compile_included"]
+    assert got == want
+    assert want["held_out"]["samples"] > 0 and want["held_out"]["estimator_mae"] > 0
 
 
 def test_sweep_parsing_and_learnability():

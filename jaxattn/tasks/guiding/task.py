@@ -244,8 +244,14 @@ def estimator_quality(table, samples) -> dict:
     """Mean absolute error of the estimator's prediction of the next image position against the
     "no change" prediction, over held-out primitives (``valid`` samples) where the guided robot
     was in view before and after (and, for ``covered_*``, the estimator had seen the cell and
-    action)."""
+    action). Each mean is rounded once from the exact sum of its float32 errors, so it is the
+    same number whatever the order of the samples or of a machine's reduction."""
+    import math
+
     import numpy as np
+
+    def mean(errors):
+        return math.fsum(errors.astype(np.float64).tolist()) / errors.size if errors.size else None
 
     s = {k: np.asarray(v).reshape(-1) for k, v in samples.items()}
     table = np.asarray(table)
@@ -253,17 +259,13 @@ def estimator_quality(table, samples) -> dict:
     pred = table[s["cell"], s["action"]]
     covered = keep & ~np.isnan(pred)
     pred = np.where(np.isnan(pred), s["before"], pred)
-    err_est = np.abs(pred - s["after"])[keep]
-    err_none = np.abs(s["before"] - s["after"])[keep]
+    err_est = np.abs(pred - s["after"])  # float32, as the arena computes its positions
+    err_none = np.abs(s["before"] - s["after"])
     return {
         "samples": int(keep.sum()),
-        "estimator_mae": float(err_est.mean()) if keep.any() else None,
-        "no_change_mae": float(err_none.mean()) if keep.any() else None,
+        "estimator_mae": mean(err_est[keep]),
+        "no_change_mae": mean(err_none[keep]),
         "covered_fraction": float(covered.sum() / max(keep.sum(), 1)),
-        "covered_estimator_mae": float(np.abs(pred - s["after"])[covered].mean())
-        if covered.any()
-        else None,
-        "covered_no_change_mae": float(np.abs(s["before"] - s["after"])[covered].mean())
-        if covered.any()
-        else None,
+        "covered_estimator_mae": mean(err_est[covered]),
+        "covered_no_change_mae": mean(err_none[covered]),
     }
