@@ -301,6 +301,7 @@ def _stacked():
         ({"trials": 10**12}, f"train: trials = 1000000000000: {INT32_TRIALS}"),
         ({"set_ids": [0, 1, 2]}, f"train: set_ids = [0, 1, 2]: {IDS}"),
         ({"set_ids": [0, 2**32]}, f"train: set_ids = [0, 4294967296]: {IDS}"),
+        ({"set_ids": 5}, f"train: set_ids = 5: {IDS}"),
         ({"lparams": _stacked(), "names": "abc"},
          "train: learner_names = 'abc': must be a sequence of distinct strings"),
         ({"lparams": _stacked(), "names": ("a", "a", "b")},

@@ -33,7 +33,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -486,6 +486,9 @@ def _check_observation(task, layers: Layers, tparams) -> None:
         )
 
 
+_CHUNK = checks.Rule(lo=1, integer=True, text="must be None or an integer >= 1")
+
+
 def _rule(name: str, value, rule: checks.Rule) -> None:
     rule.check(f"train: {name}", checks.whole(value))
 
@@ -499,34 +502,25 @@ def check_sizes(*, sets, trials, seed, set_ids, chunk, start_trial, snapshot_tri
     _rule("sets", sets, checks.SETS)
     _rule("trials", trials, checks.TRIALS)
     if chunk is not None:
-        _rule(
-            "chunk", chunk, checks.Rule(lo=1, integer=True, text="must be None or an integer >= 1")
-        )
-    within = checks.Rule(lo=0, hi=trials, integer=True)
-    _rule(
-        "start_trial",
-        start_trial,
-        replace(within, text=f"must be an integer in [0, trials={trials}]"),
-    )
+        _rule("chunk", chunk, _CHUNK)
+    within = f"must be an integer in [0, trials={trials}]"
+    _rule("start_trial", start_trial, checks.Rule(lo=0, hi=trials, integer=True, text=within))
     _rule("seed", seed, checks.SEED)
-    if set_ids is not None:
-        ids = [checks.whole(i) for i in set_ids] if not isinstance(set_ids, str | bytes) else None
-        if (
-            ids is None
-            or len(ids) != sets
-            or any(checks.UINT32.problem(i) for i in ids)
-            or len(set(ids)) != len(ids)
-        ):
-            raise ConfigError(
-                "train: set_ids", set_ids, f"must be sets={sets} distinct integers in [0, 2**32)"
-            )
+    if set_ids is not None and not _ids_ok(set_ids, sets):
+        raise ConfigError(
+            "train: set_ids", set_ids, f"must be sets={sets} distinct integers in [0, 2**32)"
+        )
     for t in snapshot_trials:
-        if within.problem(checks.whole(t)):
-            raise ConfigError(
-                "train: snapshot_trials",
-                tuple(snapshot_trials),
-                f"each must be an integer in [0, trials={trials}]",
-            )
+        if checks.Rule(lo=0, hi=trials, integer=True).problem(checks.whole(t)):
+            raise ConfigError("train: snapshot_trials", tuple(snapshot_trials), f"each {within}")
+
+
+def _ids_ok(set_ids, sets: int) -> bool:
+    if isinstance(set_ids, str | bytes) or not hasattr(set_ids, "__iter__"):
+        return False
+    ids = [checks.whole(i) for i in set_ids]
+    bad = any(checks.UINT32.problem(i) for i in ids)
+    return not bad and len(ids) == sets and len(set(ids)) == len(ids)
 
 
 def schedule(start_trial: int, trials: int, chunk: int, snapshot_trials=()) -> list:
