@@ -3,6 +3,7 @@
 #   make test        - lint, then the test suite (the documentation's -W build among its tests)
 #   make docs        - the documentation site, into build/docs/
 #   make notebook    - JupyterLab on notebooks/explore_qtables.ipynb
+#   make notebook-run - the same notebook run headless to its end, its figures into results/
 #   make browser     - Debian's Chromium, in which the tests open the documentation site
 #
 # On a machine with an NVIDIA GPU, add GPU=cuda12 (or cuda13, after the CUDA major version of
@@ -16,12 +17,17 @@ BIN    := $(VENV)/bin
 EXTRAS := dev$(comma)gymnax$(comma)docs$(if $(GPU),$(comma)$(GPU))
 STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
-.PHONY: venv reproduce test lint docs bench notebook browser clean
+.PHONY: venv reproduce test lint docs bench notebook notebook-run browser clean
+
+# pip's --quiet still shows what the build backend warns; setuptools' banner on every editable
+# install ("Editable installation ... folders with the same name as your package") is not
+# for a user to act on, so it is filtered out; pip's own warnings and errors still show.
+EDITABLE := PYTHONWARNINGS='ignore:Editable installation' $(BIN)/python -m pip install --quiet -e
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[$(EXTRAS)]'
+	$(EDITABLE) '.[$(EXTRAS)]'
 	@rm -f $(VENV)/.installed-*
 	@touch $(STAMP)
 
@@ -55,17 +61,25 @@ bench: $(STAMP)
 
 IS_ROOT := $(filter 0,$(shell id -u))
 
-# The notebook in JupyterLab, from the project's venv with the dev and notebook extras. Its
-# kernel starts in the repository's root, as in the tests, so that its paths (results/...) are
-# the README's; as root (a container) JupyterLab needs --allow-root.
+# The notebook in JupyterLab, from the project's venv with the dev and notebook extras (the
+# notebook's paths, results/..., are the repository's wherever its kernel starts); as root (a
+# container) JupyterLab needs --allow-root.
 NOTEBOOK_STAMP := $(VENV)/.notebook-installed
 $(NOTEBOOK_STAMP): $(STAMP)
-	$(BIN)/python -m pip install --quiet -e '.[dev,notebook]'
+	$(EDITABLE) '.[dev,notebook]'
 	@touch $(NOTEBOOK_STAMP)
 
 notebook: $(NOTEBOOK_STAMP)
 	$(BIN)/jupyter lab notebooks/explore_qtables.ipynb \
 	    --MappingKernelManager.root_dir=$(CURDIR) $(if $(IS_ROOT),--allow-root)
+
+# The notebook executed headless (nbclient's `jupyter execute`, of the dev extra) with its own
+# parameters, the venv's kernel: its figures and files go to results/explore_qtables (its paths
+# are the repository's wherever the kernel starts), the explorer shows its first maps, and the
+# notebook file is left as it is. A cell that runs longer than 10 minutes fails it.
+notebook-run: $(STAMP)
+	JUPYTER_PATH=$(CURDIR)/$(VENV)/share/jupyter JAXATTN_NOTEBOOK_WIDGETS=0 \
+	    $(BIN)/jupyter execute --timeout=600 notebooks/explore_qtables.ipynb
 
 # tests/test_site.py opens every page of the site in headless Chromium, Debian's package (as
 # root, else through sudo). Without it the test fails in CI and is skipped elsewhere.

@@ -29,6 +29,7 @@ extensions = [
     "sphinx.ext.napoleon",  # the docstrings' Google-style "Args:" / "Returns:" sections
     "sphinx.ext.viewcode",
     "sphinxarg.ext",  # the CLI page, from the argparse parser itself
+    "sphinx_copybutton",  # a copy button on every code block, copying its text as shown
     "cli_page",  # ... with every option, help text and example as typed (docs/cli_page.py)
     "plain_docstrings",  # the docstrings' plain-text lists and blocks (docs/plain_docstrings.py)
     "offline_math",  # MathJax from the site itself; titles' maths as text (docs/offline_math.py)

@@ -359,8 +359,44 @@ def learning_curves(run: Explored, path) -> Path | None:
 
 EXPLORER_NOTE = (
     "Explorer (run folder, set, learner, snapshot, ẏ cell): its controls need a Jupyter front "
-    "end with ipywidgets; here the static sections below are the report."
+    "end with ipywidgets; here its first maps, and the static sections below are the report."
 )
+WIDGETS = "JAXATTN_NOTEBOOK_WIDGETS"  # 1: show the explorer's controls, 0: its static maps
+
+
+def widget_front_end() -> bool:
+    """Whether this kernel's outputs go to a front end that shows widgets: :data:`WIDGETS` if
+    it is ``1`` or ``0``, else whether the cell running now was sent by a notebook front end
+    (JupyterLab and Notebook 7 send the cell's id with it; nbclient's runners, as nbconvert,
+    papermill and ``jupyter execute``, and a plain Python or IPython do not)."""
+    import os
+
+    setting = os.environ.get(WIDGETS, "").strip()
+    if setting in ("0", "1"):
+        return setting == "1"
+    try:
+        from IPython import get_ipython
+    except ImportError:
+        return False
+    kernel = getattr(get_ipython(), "kernel", None)
+    parent = kernel.get_parent() if kernel is not None else None
+    return bool((parent or {}).get("metadata", {}).get("cellId"))
+
+
+def checkout_root() -> Path:
+    """The checkout this ``jaxattn`` runs from (the folder of its pyproject.toml), where the
+    notebook's relative paths start wherever its kernel was started; the working directory for
+    an installed ``jaxattn`` outside a checkout."""
+    import jaxattn
+
+    root = Path(jaxattn.__file__).resolve().parents[1]
+    return root if (root / "pyproject.toml").is_file() else Path.cwd()
+
+
+def in_checkout(path) -> Path:
+    """``path`` as the notebook reads and writes it: an absolute path as it is, a relative one
+    from :func:`checkout_root`."""
+    return checkout_root() / Path(path).expanduser()
 
 
 def ydot_labels(run: Explored) -> list[str]:
@@ -507,7 +543,7 @@ class Explorer:
 
         folder = self.folder.value.strip()
         try:
-            run = load_outputs(folder) if folder else self.base
+            run = load_outputs(in_checkout(folder)) if folder else self.base
         except (CheckpointError, ConfigError, OSError, ValueError) as err:
             self._say(f"{folder}: {err}" if folder not in str(err) else str(err))
             return
@@ -553,10 +589,25 @@ class Explorer:
         return bundle
 
 
+def first_selection(run: Explored) -> tuple[int, str, int, int]:
+    """What the explorer shows first: set 0, ``proposed`` (else the last learner), the last
+    snapshot and the middle ẏ cell, as ``(set, learner, trial, ẏ cell)``."""
+    learner = DOMINANT if DOMINANT in run.names else run.names[-1]
+    return 0, learner, max(run.snapshots), len(ydot_labels(run)) // 2
+
+
 def explorer(run: Explored, out, folder: str | None = None) -> Explorer | None:
-    """An :class:`Explorer` of ``run`` drawing into ``out``, or ``None`` without ipywidgets."""
+    """An :class:`Explorer` of ``run`` drawing into ``out`` where a widget front end shows
+    it (:func:`widget_front_end`) and ipywidgets is installed, else ``None``: no widget is made,
+    so that a headless client has no widget message to wait on."""
     import importlib.util
 
-    if importlib.util.find_spec("ipywidgets") is None:
+    if not widget_front_end() or importlib.util.find_spec("ipywidgets") is None:
         return None
     return Explorer(run, out, folder)
+
+
+def explorer_maps(run: Explored, out) -> list[Path]:
+    """The maps the explorer shows first (:func:`first_selection`), drawn into ``out``: what
+    the notebook shows in its place without a widget front end."""
+    return selection_figures(run, out, *first_selection(run))

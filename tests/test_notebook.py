@@ -1,14 +1,19 @@
-"""notebooks/explore_qtables.ipynb runs end to end on a tiny config, both ways (training here
-and loading a `reproduce capture` folder), and writes the same numbers the experiment writes; its
-explorer's controls redraw the maps; the committed notebook holds the outputs of a run (the docs
-render them), without widget views that need a kernel.
+"""notebooks/explore_qtables.ipynb runs headless to its end on a tiny config, both ways
+(training here and loading a `reproduce capture` folder), with ipywidgets installed and from
+another working directory than the repository's, and writes the same numbers the experiment
+writes into the repository's results/; headless, its explorer makes no widget and shows its
+first maps, in a front end its controls (which redraw the maps); the committed notebook holds
+the outputs of a headless run (the docs render them).
 
-``python tests/test_notebook.py`` executes the notebook with its own parameters (from the
-repository's root) and stores its outputs into it, which is how they are made current."""
+``python tests/test_notebook.py`` executes the notebook with its own parameters and stores its
+outputs into it, which is how they are made current (``make notebook-run`` runs it the same way,
+its outputs left out)."""
 
 import json
+import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import nbformat
@@ -39,8 +44,8 @@ WIDGET_VIEW = "application/vnd.jupyter.widget-view+json"
 
 
 def _execute(tmp_path, cwd=ROOT, **params):
-    """Run the notebook in ``cwd`` (its stored outputs cleared first) with ``params`` injected
-    after its parameters cell."""
+    """Run the notebook headless in ``cwd`` (its stored outputs cleared first) with ``params``
+    injected after its parameters cell; a cell that runs 240 s fails it (a hang)."""
     from nbclient import NotebookClient
 
     nb = nbformat.read(NOTEBOOK, as_version=4)
@@ -59,13 +64,68 @@ def _execute(tmp_path, cwd=ROOT, **params):
         timeout=240,
         resources={"metadata": {"path": str(cwd)}},
     )
-    client.execute()  # raises CellExecutionError if any cell errors
+    # the kernel decides by itself that no front end shows widgets (JAXATTN_NOTEBOOK_WIDGETS unset)
+    env = {k: v for k, v in os.environ.items() if k != "JAXATTN_NOTEBOOK_WIDGETS"}
+    client.execute(env=env)  # raises CellExecutionError if any cell errors
     return nb
+
+
+def _asked(kc, code: str, metadata: dict) -> str:
+    """What ``code`` prints, sent to the kernel as an execute request with ``metadata`` (a
+    front end's own fields, which nbclient's requests do not carry)."""
+    content = {"code": code, "silent": False, "store_history": False, "user_expressions": {},
+               "allow_stdin": False, "stop_on_error": True}  # fmt: skip
+    msg = kc.session.msg("execute_request", content, metadata=metadata)
+    kc.shell_channel.send(msg)
+    printed = []
+    while True:
+        reply = kc.get_iopub_msg(timeout=120)
+        if reply["parent_header"].get("msg_id") != msg["header"]["msg_id"]:
+            continue
+        kind, body = reply["msg_type"], reply["content"]
+        assert kind != "error", body.get("evalue")
+        if kind == "stream":
+            printed.append(body["text"])
+        if kind == "status" and body["execution_state"] == "idle":
+            return "".join(printed).strip()
+
+
+def test_a_kernel_shows_widgets_only_for_a_front_ends_cells(tmp_path):
+    """JupyterLab's execute requests carry the cell's id; nbclient's (nbconvert, ``jupyter
+    execute``, papermill) do not: the explorer is made for the first only.
+    JAXATTN_NOTEBOOK_WIDGETS (1 or 0) decides over both."""
+    from jaxattn.experiments import qtables
+
+    km = _kernel_manager(tmp_path)
+    km.start_kernel(env={k: v for k, v in os.environ.items() if k != qtables.WIDGETS})
+    kc = km.client()
+    kc.start_channels()
+    try:
+        kc.wait_for_ready(timeout=120)
+        ask = "from jaxattn.experiments import qtables; print(qtables.widget_front_end())"
+        lab = {"cellId": "9a1b", "deletedCells": [], "recordTiming": False}
+        assert [_asked(kc, ask, m) for m in ({}, lab)] == ["False", "True"]
+        for setting in ("0", "1"):
+            _asked(kc, f"import os; os.environ[qtables.WIDGETS] = {setting!r}", {})
+            got = [_asked(kc, ask, m) for m in ({}, lab)]
+            assert got == [str(setting == "1")] * 2, setting
+    finally:
+        kc.stop_channels()
+        km.shutdown_kernel(now=True)
 
 
 def _explorer_outputs(nb) -> list:
     (cell,) = [c for c in nb.cells if c.cell_type == "code" and "qtables.explorer(" in c.source]
     return cell.outputs
+
+
+def _widget_views(nb) -> list:
+    return [o for c in nb.cells if c.cell_type == "code" for o in c.outputs
+            if WIDGET_VIEW in o.get("data", {})]  # fmt: skip
+
+
+def _files(folder: Path) -> set:
+    return {p.relative_to(folder) for p in folder.rglob("*")}
 
 
 def _images(nb) -> int:
@@ -99,29 +159,38 @@ def test_notebook_trains_and_loads_with_the_experiments_numbers(tmp_path):
     assert "d2_mean" in want3["snapshots"][-1]
 
     temp = set(Path(tempfile.gettempdir()).glob("explore_qtables_*"))
+    in_notebooks = _files(ROOT / "notebooks")
+    started = time.time() - 1  # file times may lag the clock by a little
+    # loaded: OUT the default, DEPTH_CHECKPOINT relative to the repository (from notebooks/,
+    # the same path names another folder)
     for mode, params in {
         "train": dict(TINY, CHECKPOINT=None, OUT=str(tmp_path / "out_train")),
-        "load": {"CHECKPOINT": str(folder), "DEPTH_CHECKPOINT": str(folder3)},  # OUT: default
+        "load": {"CHECKPOINT": str(folder), "DEPTH_CHECKPOINT": os.path.relpath(folder3, ROOT)},
     }.items():
-        cwd = tmp_path / f"cwd_{mode}"
-        cwd.mkdir()
+        cwd = tmp_path / f"cwd_{mode}" if mode == "train" else ROOT / "notebooks"
+        cwd.mkdir(exist_ok=True)
         nb = _execute(tmp_path / mode, cwd=cwd, COMPARE_SETS=2, **params)
-        out = Path(params.get("OUT", cwd / "results" / "explore_qtables"))
-        # curves, Q slices, one set's policy, Fig. 4, all policies, single-set maps; Q3 slices
-        # and the three-layer Fig. 4
-        assert _images(nb) == 8, mode
+        out = Path(params.get("OUT", ROOT / "results" / "explore_qtables"))
+        # the explorer's three maps; curves, Q slices, one set's policy, Fig. 4, all policies,
+        # single-set maps; Q3 slices and the three-layer Fig. 4
+        assert _images(nb) == 11, mode
         got = json.loads((out / "dominance.json").read_text())
         assert got == want, mode  # same tables -> the experiment's numbers, bit for bit
         got3 = json.loads((out / "depth3" / "dominance.json").read_text())
         assert got3 == want3, mode
         for name in ("fig4.png", "policy.png", "curves.png", "q_slices.png", "fig4_sets.png"):
             assert (out / name).read_bytes()[:4] == b"\x89PNG", (mode, name)
-        # the explorer: a widget view, the note as its text, its first maps drawn
-        (shown,) = _explorer_outputs(nb)
-        assert WIDGET_VIEW in shown["data"], mode
-        assert shown["data"]["text/plain"] == qtables.EXPLORER_NOTE, mode
+        # the explorer made no widget (nothing for a headless client to wait on): its note,
+        # then its first maps as images
+        assert "widgets" not in nb.metadata and not _widget_views(nb), mode
+        note, *maps = _explorer_outputs(nb)
+        assert note["output_type"] == "stream" and note["text"] == qtables.EXPLORER_NOTE + "\n"
+        assert [m["output_type"] for m in maps] == ["display_data"] * 3, mode
         for name in ("explore_q.png", "explore_policy.png", "explore_d1.png"):
             assert (out / "explore" / name).read_bytes()[:4] == b"\x89PNG", (mode, name)
+        if mode == "load":  # the repository's results/, kernel started in notebooks/
+            assert out.stat().st_mtime >= started and (out / "fig4.png").stat().st_mtime >= started
+            assert _files(ROOT / "notebooks") == in_notebooks
         # the learning curves are fig3.png's, pixel for pixel, trained here or loaded
         assert (out / "curves.png").read_bytes() == (folder / "fig3.png").read_bytes(), mode
     assert set(Path(tempfile.gettempdir()).glob("explore_qtables_*")) == temp  # nothing in /tmp
@@ -134,7 +203,7 @@ def test_explorer_controls_redraw_the_maps(tmp_path):
     from jaxattn.experiments import capture, qtables
 
     run = qtables.train_small(2, 300, 0.0225, (100, 300), 0)
-    ex = qtables.explorer(run, tmp_path / "maps")
+    ex = qtables.Explorer(run, tmp_path / "maps")
     assert [p.name for p in ex.paths] == ["explore_q.png", "explore_policy.png", "explore_d1.png"]
     assert (ex.learner.value, ex.snapshot.value, ex.set.value, ex.error) == ("proposed", 300, 0, "")
     assert [v for _, v in ex.ydot.options] == list(range(6)) and ex.ydot.value == 3
@@ -143,6 +212,10 @@ def test_explorer_controls_redraw_the_maps(tmp_path):
         return {p.name: p.read_bytes() for p in ex.paths}
 
     seen = [drawn()]
+    # what a headless run shows in the explorer's place: the same first maps
+    assert qtables.first_selection(run) == (0, "proposed", 300, 3)
+    first = qtables.explorer_maps(run, tmp_path / "first")
+    assert {p.name: p.read_bytes() for p in first} == seen[0]
     for control, value in ((ex.learner, "sarsa1"), (ex.snapshot, 100), (ex.set, 1),
                            (ex.ydot, 0)):  # fmt: skip
         control.value = value
@@ -173,7 +246,7 @@ def test_explorer_controls_redraw_the_maps(tmp_path):
 
 def test_the_committed_notebook_holds_outputs_without_widget_views():
     """The docs render the notebook as committed: every code cell has its outputs (no error),
-    and no output needs a kernel's widgets (the explorer shows its note)."""
+    and no output needs a kernel's widgets (the explorer shows its note and first maps)."""
     nb = nbformat.read(NOTEBOOK, as_version=4)
     code = [c for c in nb.cells if c.cell_type == "code"]
     assert all(c.outputs for c in code if "parameters" not in c.metadata.get("tags", [])), [
@@ -183,25 +256,18 @@ def test_the_committed_notebook_holds_outputs_without_widget_views():
     assert "error" not in kinds
     assert not any(WIDGET_VIEW in o.get("data", {}) for c in code for o in c.outputs)
     assert "widgets" not in nb.metadata
-    (note,) = _explorer_outputs(nb)
+    note, *maps = _explorer_outputs(nb)
     from jaxattn.experiments import qtables
 
-    assert note["data"]["text/plain"] == qtables.EXPLORER_NOTE
-    assert _images(nb) == 8
+    assert note["text"] == qtables.EXPLORER_NOTE + "\n" and len(maps) == 3
+    assert _images(nb) == 11
 
 
 def store_outputs() -> None:
-    """Execute the notebook with its own parameters from the repository's root and store its
-    outputs into it, the widget views (which need a kernel) left out."""
-    import tempfile
-
+    """Execute the notebook headless with its own parameters and store its outputs into it."""
     with tempfile.TemporaryDirectory(prefix="jaxattn-notebook-") as tmp:
         nb = _execute(Path(tmp))
-    for c in nb.cells:
-        if c.cell_type == "code":
-            for o in c.outputs:
-                o.get("data", {}).pop(WIDGET_VIEW, None)
-    nb.metadata.pop("widgets", None)
+    assert not _widget_views(nb) and "widgets" not in nb.metadata
     nbformat.write(nb, NOTEBOOK)
 
 

@@ -4,8 +4,9 @@ listings, two) opened in headless Chromium at 1280 px, driven over the Chrome De
 
 Each page must load every image, fit the window (no element past its right edge, no code block
 or table cut behind a scroll bar), show no raw TeX (MathJax is served by the site itself, so
-this holds offline), and log no error to the console (a script, a missing file). The CLI page
-shows its options as typed.
+this holds offline), give every code block a copy button, and log no error to the console (a
+script, a missing file). The CLI page shows its options as typed; a copy button, clicked, puts
+its block's text on the clipboard as the page's source has it.
 
 Chromium comes from Debian's package (``make browser``; .ci/run installs it). Without it the
 tests fail in CI (``CI`` set) and are skipped elsewhere, saying why.
@@ -80,20 +81,28 @@ MEASURE = r"""
     const text = n.textContent;
     if (/\\\(|\\\[|\$\$/.test(text) && visible(el)) tex.push(text.trim().slice(0, 80));
   }
+  const blocks = document.querySelectorAll("div.highlight pre").length;
+  const copyButtons = document.querySelectorAll("div.highlight pre + button.copybtn").length;
   const typeset = document.querySelectorAll("mjx-container").length;
   const untypeset = [...document.querySelectorAll("span.math, div.math")]
     .filter((m) => !m.querySelector("mjx-container")).length;
   return JSON.stringify({
     images, wide: wide.slice(0, 10), cut: cut.slice(0, 10), tex: tex.slice(0, 10),
-    typeset, untypeset,
+    typeset, untypeset, blocks, copyButtons,
     scrollWidth: document.documentElement.scrollWidth, text: document.body.innerText,
   });
 })()
 """
 
-# Resolves once the images (lazy ones too) are in and MathJax (where the page has it) is done.
+# Resolves once the images (lazy ones too) are in, MathJax (where the page has it) is done and
+# the copy buttons (added once clipboard.js has loaded) are there, or after 10 s of waiting.
 SETTLE = """
 (async () => {
+  const blocks = () => document.querySelectorAll("div.highlight pre").length;
+  const buttons = () => document.querySelectorAll("button.copybtn").length;
+  for (let waited = 0; buttons() < blocks() && waited < 10000; waited += 50) {
+    await new Promise((done) => setTimeout(done, 50));
+  }
   await Promise.all([...document.images].map((i) => {
     i.loading = "eager";
     return i.complete ? null : new Promise((done) => { i.onload = i.onerror = done; });
@@ -285,6 +294,57 @@ def test_no_raw_tex_is_left(pages):
 def test_no_console_errors(pages):
     errors = {page: r["errors"] for page, r in pages.items() if r["errors"]}
     assert not errors, errors
+
+
+def test_every_code_block_has_a_copy_button(pages):
+    missing = {
+        page: f"{r['copyButtons']} buttons for {r['blocks']} code blocks"
+        for page, r in pages.items()
+        if r["copyButtons"] != r["blocks"]
+    }
+    assert not missing, missing
+    assert pages["getting-started.html"]["blocks"] >= 6
+    assert pages["notebooks/explore_qtables.html"]["blocks"] >= 15  # its code cells too
+
+
+def _fenced_blocks(markdown: str) -> list[str]:
+    """The text of each fenced code block of a MyST page, as written."""
+    blocks, block = [], None
+    for line in markdown.splitlines():
+        if line.startswith("```") and block is None and not line.startswith("```{"):
+            block = []
+        elif line.startswith("```") and block is not None:
+            blocks.append("\n".join(block))
+            block = None
+        elif block is not None:
+            block.append(line)
+    return blocks
+
+
+def test_a_copy_button_copies_its_block_as_written(browser_binary, docs_site, tmp_path):
+    """Clicked (a real mouse click), each copy button of the getting-started page puts its
+    block's text on the clipboard exactly as docs/getting-started.md has it, and says so."""
+    from websockets.sync.client import connect
+
+    source = Path(__file__).parents[1] / "docs" / "getting-started.md"
+    written = _fenced_blocks(source.read_text())
+    with chromium(browser_binary, tmp_path) as url, connect(url, max_size=None) as socket:
+        browser = Browser(socket)
+        browser.call("Browser.grantPermissions", permissions=["clipboardReadWrite"])
+        assert browser.open((docs_site / "getting-started.html").as_uri())["blocks"] == len(written)
+        for i, text in enumerate(written):
+            where = json.loads(browser.evaluate(f"""(() => {{
+              const button = document.querySelectorAll("button.copybtn")[{i}];
+              button.scrollIntoView({{block: "center"}});
+              const r = button.getBoundingClientRect();
+              return JSON.stringify({{x: r.x + r.width / 2, y: r.y + r.height / 2}});
+            }})()"""))  # fmt: skip
+            for kind in ("mousePressed", "mouseReleased"):
+                browser.call("Input.dispatchMouseEvent", session=True, type=kind, button="left",
+                             clickCount=1, **where)  # fmt: skip
+            assert browser.evaluate("navigator.clipboard.readText()") == text, i
+            tooltip = f'document.querySelectorAll("button.copybtn")[{i}].dataset.tooltip'
+            assert browser.evaluate(tooltip) == "Copied!", i
 
 
 def test_the_cli_page_shows_options_as_typed(pages):
