@@ -56,7 +56,7 @@ class Rule:
 
     Numbers in ``[lo, hi]`` (``lo_open``/``hi_open``: the bound excluded; None: unbounded),
     whole numbers with ``integer``, one of ``choices``; with ``each``, a tuple whose every entry
-    is. A number that is not whole is held as float32 (see the module docstring); ``nan``
+    is. Without ``integer`` a number is held as float32 (see the module docstring); ``nan``
     allows NaN too (a value that is not there). ``text`` is what the error says is allowed
     (default: from the bounds); ``finite_text``, what it says of a value that is not a finite
     number (default: ``text``)."""
