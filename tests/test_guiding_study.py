@@ -10,6 +10,7 @@ on fresh ones (the same programs).
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -21,7 +22,9 @@ from compiles import count_chunk_compiles
 
 from jaxattn.app import config as C
 from jaxattn.experiments import guiding, guiding_diagnosis, guiding_study
-from jaxattn.files.resume import prepare_output
+from jaxattn.files import run_folder
+from jaxattn.files.outputs import RecoveryWarning
+from jaxattn.files.resume import RunComplete, prepare_output
 from jaxattn.tasks import guiding as G
 from jaxattn.tasks.guiding.task import scripted_action
 
@@ -206,6 +209,31 @@ def test_the_run_compiles_once_and_writes_valid_metrics(run, monkeypatch):
     monkeypatch.setattr(guiding_task, "random_primitives", lambda *a: pytest.fail("filled"))
     _, report = guiding.estimator_table(tiny_cfg(), out)
     assert report["simulated_hours"] == est["simulated_hours"]
+
+
+def test_a_damaged_finished_run_is_written_again_to_the_same_numbers(run, tmp_path):
+    """The guiding run's folder is sealed; with metrics.json deleted and the estimator's record
+    cut short, a resume writes them again from the final train state (no episode is played
+    again), and a resume after that finds the run complete."""
+    out, metrics, _ = run
+    assert run_folder.damage(out) is None
+    copy = tmp_path / "g"
+    shutil.copytree(out, copy)
+    (copy / "metrics.json").unlink()
+    (copy / "estimator.json").write_text("{")
+    assert run_folder.damage(copy) == "estimator.json is damaged (its digest does not match " \
+        "manifest.json)"  # fmt: skip
+    with pytest.warns(RecoveryWarning, match="estimator.json is damaged .*; writing the run's"):
+        again = guiding.run(tiny_cfg(), copy, progress=False, resume=True)
+    assert again["timing"]["resumed_from_trial"] == EPISODES
+    strip = lambda m: {k: v for k, v in json.loads(json.dumps(m)).items() if k != "timing"}  # noqa: E731
+    assert strip(again) == strip(metrics)
+    assert json.loads((copy / "estimator.json").read_text()) == json.loads(
+        (out / "estimator.json").read_text()
+    )
+    assert run_folder.damage(copy) is None
+    with pytest.raises(RunComplete):
+        guiding.run(tiny_cfg(), copy, progress=False, resume=True)
 
 
 ONE_CORE_ESTIMATOR = """
