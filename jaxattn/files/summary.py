@@ -3,11 +3,10 @@ command ends with."""
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
-from jaxattn.files.outputs import write_json
+from jaxattn.files.outputs import read_json, write_json
 
 SUMMARY = "summary.json"
 
@@ -33,8 +32,9 @@ def write_summary(out: Path, task: str, field: str | None, rows: list[dict]) -> 
 
 
 def read_summary(out: Path) -> dict | None:
-    path = Path(out) / SUMMARY
-    return json.loads(path.read_text()) if path.exists() else None
+    """``summary.json`` of ``out``, or None if it is missing or cannot be read."""
+    data = read_json(Path(out) / SUMMARY)
+    return data if isinstance(data, dict) and isinstance(data.get("rows"), list) else None
 
 
 def format_summary(rows: list[dict], field: str | list[str] | None = None) -> str:
