@@ -189,7 +189,8 @@ def test_notebook_trains_and_loads_with_the_experiments_numbers(tmp_path):
         for name in ("explore_q.png", "explore_policy.png", "explore_d1.png"):
             assert (out / "explore" / name).read_bytes()[:4] == b"\x89PNG", (mode, name)
         if mode == "load":  # the repository's results/, kernel started in notebooks/
-            assert out.stat().st_mtime >= started and (out / "fig4.png").stat().st_mtime >= started
+            for name in ("dominance.json", "fig4.png", "explore/explore_q.png"):
+                assert (out / name).stat().st_mtime >= started, name
             assert _files(ROOT / "notebooks") == in_notebooks
         # the learning curves are fig3.png's, pixel for pixel, trained here or loaded
         assert (out / "curves.png").read_bytes() == (folder / "fig3.png").read_bytes(), mode
