@@ -5,6 +5,7 @@
 #   make notebook    - JupyterLab on notebooks/explore_qtables.ipynb
 #   make notebook-run - the same notebook run headless to its end, its figures into results/
 #   make browser     - Debian's Chromium, in which the tests open the documentation site
+#   make lock        - a new requirements.lock (the newest releases pyproject allows), checked
 #
 # On a machine with an NVIDIA GPU, add GPU=cuda12 (or cuda13, after the CUDA major version of
 # the driver): the same commands then install CUDA-enabled jax at the version pyproject pins,
@@ -17,21 +18,45 @@ BIN    := $(VENV)/bin
 EXTRAS := dev$(comma)gymnax$(comma)docs$(if $(GPU),$(comma)$(GPU))
 STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
-.PHONY: venv reproduce test lint docs bench notebook notebook-run browser clean
+.PHONY: venv lock reproduce test lint docs bench notebook notebook-run browser clean
 
 # pip's --quiet still shows what the build backend warns; setuptools' banner on every editable
 # install ("Editable installation ... folders with the same name as your package") is not
 # for a user to act on, so it is filtered out; pip's own warnings and errors still show.
 EDITABLE := PYTHONWARNINGS='ignore:Editable installation' $(BIN)/python -m pip install --quiet -e
 
-$(STAMP): pyproject.toml
+# The environment is locked: requirements.lock holds every package of the dev, gymnax and docs
+# extras at the version the documented numbers were made with, with the SHA-256 of each of its
+# files; the venv installs exactly those, then the project itself (editable; a GPU extra adds
+# jax's CUDA plugins on top). `make lock` refreshes the lock (below).
+LOCK := requirements.lock
+
+$(STAMP): pyproject.toml $(LOCK)
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet --require-hashes --no-deps -r $(LOCK)
 	$(EDITABLE) '.[$(EXTRAS)]'
 	@rm -f $(VENV)/.installed-*
 	@touch $(STAMP)
 
 venv: $(STAMP)
+
+# A new lock: the newest release each range of pyproject.toml allows, resolved by uv (for
+# Python 3.11 and newer, with the hashes of every file of each release), the venv made from it,
+# then the tests that pin what a run computes (the capture golden checksum, the arena's
+# fingerprint, the lock itself) and the list of what moved. Commit requirements.lock once the
+# numbers the docs state are regenerated with it.
+LOCK_ARGS := --extra dev --extra gymnax --extra docs --generate-hashes --python-version 3.11 \
+             --custom-compile-command 'make lock' --no-annotate
+PINNING_TESTS := tests/test_lock.py tests/test_reliability.py::test_golden_checksum \
+                 tests/test_guiding_env.py::test_the_arenas_fingerprint_is_pinned
+lock: $(STAMP)
+	$(BIN)/python -m pip install --quiet uv
+	cp $(LOCK) $(VENV)/lock.before
+	$(BIN)/uv pip compile pyproject.toml $(LOCK_ARGS) --upgrade --quiet -o $(LOCK)
+	$(MAKE) venv
+	@$(BIN)/python tests/test_lock.py $(VENV)/lock.before $(LOCK)
+	$(BIN)/python -m pytest -q -p no:xdist $(PINNING_TESTS)
 
 reproduce: $(STAMP)
 	$(BIN)/jaxattn reproduce all --out results

@@ -237,6 +237,15 @@ def fingerprint() -> str:
     return hashlib.sha256(b"".join(np.asarray(x).tobytes() for x in out)).hexdigest()[:16]
 
 
+# The arena's fingerprint with requirements.lock's packages: like the capture task's golden
+# checksum, it changes when a package (or the code) changes what the arena computes.
+ARENA_FINGERPRINT = "fa3be967722ddc8a"
+
+
+def test_the_arenas_fingerprint_is_pinned():
+    assert fingerprint() == ARENA_FINGERPRINT
+
+
 @pytest.mark.timeout(300)
 def test_the_suites_compiler_flag_computes_the_arenas_numbers():
     """The suite compiles with XLA's legacy CPU fusion emitters (conftest.py); a process with

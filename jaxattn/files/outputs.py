@@ -102,19 +102,31 @@ def timing_record(result, **extra) -> dict:
     }
 
 
+# The packages whose versions the numbers of a run depend on: XLA's code (jax, jaxlib), the
+# host's arithmetic (numpy, ml_dtypes; scipy's LAPACK, which jaxlib's CPU linear algebra
+# calls), the arena's physics (mujoco, mujoco-mjx) and the classic-control dynamics (gymnax).
+# requirements.lock pins them all (docs/dependencies.md).
+NUMBERS_DEPEND_ON = ("jax", "jaxlib", "numpy", "ml_dtypes", "scipy", "mujoco", "mujoco-mjx",
+                     "gymnax")  # fmt: skip
+
+
 def versions() -> dict:
-    import jax
-    import jaxlib
-    import numpy
+    """Where a run's numbers come from: Python, every package of :data:`NUMBERS_DEPEND_ON`
+    (None where one is not installed), jaxattn and the instruction set XLA compiled for."""
+    from importlib import metadata
 
     import jaxattn
     from jaxattn.trainer.host import cpu_isa
 
+    def version(name):
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return None
+
     return {
         "python": platform.python_version(),
-        "jax": jax.__version__,
-        "jaxlib": jaxlib.__version__,
-        "numpy": numpy.__version__,
+        **{name: version(name) for name in NUMBERS_DEPEND_ON},
         "jaxattn": jaxattn.__version__,
         "cpu_isa": cpu_isa(),  # the instruction set XLA compiled CPU code for
     }
