@@ -117,7 +117,9 @@ def test_memory_estimate_and_refusal(tmp_path, capsys, monkeypatch):
     assert est["tables"] == 2 * tables  # on the devices and the host's final copy
     assert est["snapshots"] == len(cfg.checkpoint.trials) * tables
     assert est["success"] == 24 * 2 * 5 * 60
-    assert est["total"] == sum(v for k, v in est.items() if k != "total")
+    parts = ("tables", "snapshots", "chunk", "success")
+    assert est["total"] == sum(est[k] for k in parts)
+    assert est["device"] == tables + est["chunk"] and est["host"] == est["total"] - est["device"]
     monkeypatch.setenv(runs.MEMORY_LIMIT_ENV, "1M")
     assert runs.memory_limit() == (2**20, "JAXATTN_MEMORY_LIMIT=1M")
     out = tmp_path / "big"
@@ -175,3 +177,55 @@ def test_an_interrupted_grid_resumes_to_the_uninterrupted_numbers(tmp_path, monk
                 for layer in ta[learner]:
                     assert np.array_equal(ta[learner][layer], tb[learner][layer])
     assert (out / "summary.json").read_text() == (whole / "summary.json").read_text()
+
+
+def test_on_an_accelerator_the_guard_counts_device_and_host_memory_apart(monkeypatch):
+    """With accelerators, what lives on the devices is held against each device's memory
+    (spread over them) and the rest against the host's limit, never their sum against it."""
+    cfg = _cfg()
+    batch = runs.build_configs(cfg, [cfg] * 24)
+    r = cfg.run
+    est = runs.batch_memory(batch, sets=r.sets, trials=r.trials, chunk=r.chunk, snapshots=2)
+    monkeypatch.setenv(runs.MEMORY_LIMIT_ENV, str(est["host"]))  # the host part just fits
+    monkeypatch.setattr(runs, "device_memory", lambda: (est["device"] // 2 + 8, 2, "a GPU's"))
+    runs.check_memory(est, 24)  # device part over two devices fits too: no refusal
+    assert est["total"] > est["host"]  # while the sum would have been refused
+    monkeypatch.setattr(runs, "device_memory", lambda: (est["device"] // 3, 2, "a GPU's memory"))
+    with pytest.raises(runs.GridTooLarge, match=r"on each of 2 device\(s\) .* of a GPU's memory"):
+        runs.check_memory(est, 24)
+    monkeypatch.setattr(runs, "device_memory", lambda: (est["device"], 1, "a GPU's memory"))
+    monkeypatch.setenv(runs.MEMORY_LIMIT_ENV, str(est["host"] - 1))
+    with pytest.raises(runs.GridTooLarge, match=r"grid points need about .* on the host"):
+        runs.check_memory(est, 24)
+    monkeypatch.setattr(runs, "device_memory", lambda: None)  # a CPU: the whole sum
+    monkeypatch.setenv(runs.MEMORY_LIMIT_ENV, str(est["total"] - 1))
+    with pytest.raises(runs.GridTooLarge, match="above the memory limit"):
+        runs.check_memory(est, 24)
+
+
+def test_no_snapshots_and_what_a_run_writes(tmp_path, capsys):
+    """``--set checkpoint.trials=`` takes no snapshots (and draws nothing from them); the line a
+    run prints before it starts bounds what it writes."""
+    out = tmp_path / "none"
+    argv = ["reproduce", "capture", "--out", str(out), *SMALL]
+    assert main([*argv, "--set", "checkpoint.trials="]) == 0
+    err = capsys.readouterr().err
+    line = next(x for x in err.splitlines() if x.startswith("capture: writes at most about"))
+    assert "(no snapshots, train state 2 x " in line, line
+    saved = json.loads((out / "config.json").read_text())["identity"]["config"]["checkpoint"]
+    assert saved["trials"] == []
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["train_state"]
+    assert not (out / "fig4.png").exists() and not (out / "dominance.json").exists()
+    assert (out / "fig3.png").exists()
+    assert main(["reproduce", "capture", "--no-progress", "--resume", str(out)]) == 0
+    assert "the run is complete" in capsys.readouterr().out
+    cfg = C.resolve(C.apply_sets(_cfg(), ["checkpoint.trials=20,60"]))
+    b = runs.build_configs(cfg, [cfg])
+    disk = runs.estimate_disk(b, sets=2, trials=60, snapshots=2)
+    tables = 2 * 3 * sum(c * 3 * 4 for c in (21 * 25, 21 * 25 * 6))  # S x L x cells x A x 4
+    assert disk["snapshots"] == 2 * tables
+    assert disk["train_state"] == 2 * (tables + 2 * 5 * 8)  # and 60 success bits in 8 bytes
+    written = tmp_path / "two"
+    assert main(R + [str(written), *SMALL, "--set", "checkpoint.trials=20,60"]) == 0
+    on_disk = sum(p.stat().st_size for p in written.rglob("*") if p.is_file())
+    assert on_disk <= disk["total"]

@@ -13,6 +13,7 @@ and ``sweep.png``.
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,6 +28,8 @@ from jaxattn.app.runs import (
     batch_memory,
     check_memory,
     check_static,
+    disk_line,
+    estimate_disk,
     greedy_success,
     grid_points,
     sweep_configs,
@@ -168,6 +171,10 @@ def run(exp, cfg, out: Path, build: Callable, outputs: Outputs, *, sweep=None,
 
     state = prepare_output(out, ident, force=force, resume=resume, total=r.trials,
                            relies_on=relies_on)  # fmt: skip
+    if progress and distributed.is_primary():  # what it will write, before it starts
+        snaps = len(cfg.checkpoint.trials)
+        disk = estimate_disk(batch, sets=r.sets, trials=r.trials, snapshots=snaps)
+        tqdm.write(f"{exp.name}: {disk_line(disk, snaps, out)}", file=sys.stderr)
     job = _Run(exp, cfg, cfgs, out, sweep, batch, outputs, state, {"checkpoint_s": 0.0})
     try:
         return _train_and_write(job, ident, workers, progress, greedy)
@@ -264,7 +271,7 @@ def _write(job: _Run, result, writes, figures) -> dict:
         figures.submit(f"{__name__}:curves", success[w], result.run_names,
                        folder / job.outputs.curves, title, labels)  # fmt: skip
         snapshots = _snapshots(job, result, folder, w, c)
-        for part in job.outputs.per_folder:
+        for part in job.outputs.per_folder if snapshots else ():  # (they draw the snapshots)
             figures.submit(part, folder, snapshots, job.batch.names, c, job.batch.layers, point)
         # (computed here while the workers draw)
         metrics = metrics_record(

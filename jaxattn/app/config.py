@@ -105,9 +105,10 @@ class RunConfig:
 
 @dataclass(frozen=True)
 class CheckpointConfig:
-    # Q-table snapshots after these trials; () resolves to "early" and "final":
-    # (min(1000, run.trials), run.trials), i.e. (1000, 20000) at paper scale.
-    trials: tuple[int, ...] = ()
+    # Q-table snapshots after these trials; None resolves to "early" and "final":
+    # (min(1000, run.trials), run.trials), i.e. (1000, 20000) at paper scale; () takes none
+    # (`--set checkpoint.trials=`: no snapshots, and so no Fig. 4, policy.png, dominance.json)
+    trials: tuple[int, ...] | None = None
     # resume checkpoints every this many trials (0: only at snapshots)
     every: int = bounded(
         0, lo=0, integer=True, text="must be an integer >= 0 (0: only at checkpoint.trials)"
@@ -255,7 +256,7 @@ def from_dict(cls, data: dict):
         default = getattr(cls(), key)
         if dataclasses.is_dataclass(default):
             kwargs[key] = from_dict(type(default), value)
-        elif isinstance(default, tuple):
+        elif isinstance(default, tuple) or (default is None and isinstance(value, list)):
             kwargs[key] = tuple(value)
         else:
             kwargs[key] = value
@@ -287,13 +288,20 @@ def _unknown(cfg, name: str, value) -> ConfigError:
     return ConfigError(name, value, hint)
 
 
-def _element_kind(cfg, name: str) -> type:
-    """Element type of a tuple field, from its annotation (``tuple[int, ...]`` -> int)."""
+def _annotation(cfg, name: str) -> str:
     *path, leaf = name.split(".")
     for part in path:
         cfg = getattr(cfg, part)
-    annotation = str(next(f.type for f in fields(cfg) if f.name == leaf))
-    return int if "int" in annotation else float
+    return str(next(f.type for f in fields(cfg) if f.name == leaf))
+
+
+def _is_list_field(cfg, name: str) -> bool:
+    return "tuple" in _annotation(cfg, name)
+
+
+def _element_kind(cfg, name: str) -> type:
+    """Element type of a tuple field, from its annotation (``tuple[int, ...]`` -> int)."""
+    return int if "int" in _annotation(cfg, name) else float
 
 
 def parse_value(cfg, name: str, text: str):
@@ -302,6 +310,9 @@ def parse_value(cfg, name: str, text: str):
         raise _unknown(cfg, name, text)
     default = get_field(cfg, name)
     text = text.strip()
+    listed = isinstance(default, tuple) or (default is None and _is_list_field(cfg, name))
+    if listed and _unbracket(text).strip() == "":
+        return ()  # an empty list: validation says where one is allowed
     if text == "":
         raise ConfigError(name, text, "empty value")
 
@@ -325,12 +336,9 @@ def parse_value(cfg, name: str, text: str):
         except ValueError:
             raise ConfigError(name, text, f"not a valid {kind.__name__}") from None
 
-    if isinstance(default, tuple):
+    if listed:
         kind = _element_kind(cfg, name)
-        inner = _unbracket(text)
-        if inner.strip() == "":
-            raise ConfigError(name, text, "empty list")
-        values = tuple(scalar(kind, p) for p in inner.split(","))
+        values = tuple(scalar(kind, p) for p in _unbracket(text).split(","))
         if name.startswith("learner.") and len(values) == 1:
             values = values * _n_layers(cfg, len(default))  # one value sets every layer
         return values
@@ -457,7 +465,7 @@ def resolve(cfg: CaptureExperiment) -> CaptureExperiment:
     """Fill the fields whose defaults depend on others (``checkpoint.trials``; per-layer
     learner values of equal entries follow ``learner.layers``)."""
     cfg = replace(cfg, learner=_follow_layers(cfg.learner))
-    if not cfg.checkpoint.trials and isinstance(cfg.run.trials, int) and cfg.run.trials >= 1:
+    if cfg.checkpoint.trials is None and isinstance(cfg.run.trials, int) and cfg.run.trials >= 1:
         t = cfg.run.trials
         snaps = tuple(sorted({min(1000, t), t}))
         cfg = replace(cfg, checkpoint=replace(cfg.checkpoint, trials=snaps))
@@ -520,6 +528,7 @@ def validate(cfg: CaptureExperiment) -> CaptureExperiment:
         f"layer beyond the first), at most {checks.CELLS_MAX} (cell indices are int32)",
     )
     check_fields(r, "run")
+    _check(isinstance(c.trials, tuple), "checkpoint.trials", c.trials, "must be a list of trials")
     for tr in c.trials:
         _check(
             isinstance(tr, int) and 1 <= tr <= r.trials,

@@ -126,22 +126,88 @@ def estimate_memory(
         "success": points * sets * runs * trials,
     }
     est["total"] = sum(est.values())
+    # where each part lives: on the devices one copy of the tables and the chunk; on the host
+    # the final copy of the tables, the snapshots and the success (the same memory on a CPU)
+    est["device"] = one + est["chunk"]
+    est["host"] = est["total"] - est["device"]
     return est
 
 
+def device_memory() -> tuple[int, int, str] | None:
+    """``(bytes each, devices, what they are)`` of the accelerators a train call would use (its
+    allocator's limit), or None where the devices are the host's CPU."""
+    devices = jax.local_devices()
+    if devices[0].platform == "cpu":
+        return None
+    stats = devices[0].memory_stats() or {}
+    limit = stats.get("bytes_limit")
+    if not limit:
+        return None
+    return int(limit), len(devices), f"{devices[0].device_kind}'s memory"
+
+
 def check_memory(est: dict[str, int], points: int) -> None:
-    """Refuse (:class:`GridTooLarge`) a train call whose estimate is above the limit."""
+    """Refuse (:class:`GridTooLarge`) a train call whose estimate is above the limit: on a CPU
+    all of it against :func:`memory_limit`; with accelerators, what lives on the devices
+    (spread over them) against each device's memory (:func:`device_memory`) and what lives on
+    the host against :func:`memory_limit`."""
     limit, source = memory_limit()
-    if est["total"] <= limit:
-        return
-    parts = ", ".join(f"{k} {gb(v)}" for k, v in est.items() if k != "total")
+    parts = {k: v for k, v in est.items() if k not in ("total", "device", "host")}
     what, fewer = "the run needs", "fewer sets or checkpoint.trials"
     if points > 1:
         what, fewer = f"--sweep: {points} grid points need", f"sweep fewer values, or {fewer}"
+    accelerators = device_memory() if "device" in est else None
+    if accelerators is None:
+        need, on = est["total"], ""
+    else:
+        each, n, kind = accelerators
+        per_device = -(-est["device"] // n)
+        if per_device > each:
+            raise GridTooLarge(
+                f"{what} about {gb(per_device)} on each of {n} device(s) (tables "
+                f"{gb(parts['tables'] // 2 / n)}, chunk {gb(parts['chunk'] / n)}), above the "
+                f"{gb(each)} of {kind}: fewer sets, or a smaller run.chunk"
+            )
+        need, on = est["host"], " on the host"
+        parts = {"tables": parts["tables"] // 2, "snapshots": parts["snapshots"],
+                 "success": parts["success"]}  # fmt: skip
+    if need <= limit:
+        return
+    text = ", ".join(f"{k} {gb(v)}" for k, v in parts.items())
     raise GridTooLarge(
-        f"{what} about {gb(est['total'])} ({parts}), above the memory limit {gb(limit)} "
+        f"{what} about {gb(need)}{on} ({text}), above the memory limit {gb(limit)} "
         f"({source}; {MEMORY_LIMIT_ENV}=BYTES sets it): {fewer}"
     )
+
+
+def estimate_disk(batch: Batch, *, sets: int, trials: int, snapshots: int,
+                  train_state: bool = True) -> dict[str, int]:  # fmt: skip
+    """Bytes a run of ``batch`` writes at most (orbax compresses the tables), by kind of file:
+    ``snapshots`` (float32 tables of every
+    learner, set and sweep value, per snapshot trial), ``train_state`` (the newest and the one
+    before: tables and success bits), ``metrics`` (``metrics.json``: two curves of ``trials``
+    numbers per run and sweep value, about 20 bytes a number) and ``figures`` (about 0.4 MB a
+    folder); ``total`` their sum."""
+    layers, points = batch.layers, _points(batch)
+    runs = len(batch.names) + len(batch.task.references)
+    one = sum(points * sets * len(batch.names) * c * layers.n_actions * 4 for c in layers.sizes)
+    est = {
+        "snapshots": snapshots * one,
+        "train_state": 2 * (one + points * sets * runs * -(-trials // 8)) if train_state else 0,
+        "metrics": points * runs * 2 * trials * 20,
+        "figures": points * 400_000,
+    }
+    est["total"] = sum(est.values())
+    return est
+
+
+def disk_line(est: dict[str, int], snapshots: int, out) -> str:
+    """What a run will write, as the line the command prints before it starts."""
+    one = est["snapshots"] // snapshots if snapshots else 0
+    parts = [f"snapshots {snapshots} x {gb(one)}" if snapshots else "no snapshots",
+             f"train state 2 x {gb(est['train_state'] / 2)}", f"metrics.json {gb(est['metrics'])}",
+             f"figures {gb(est['figures'])}"]  # fmt: skip
+    return f"writes at most about {gb(est['total'])} into {out} ({', '.join(parts)})"
 
 
 class Batch(NamedTuple):
