@@ -73,6 +73,7 @@ def identity(cfg: C.CaptureExperiment, sweep) -> dict:
 
 EXPERIMENT = Experiment(
     name="capture",
+    order=1,  # in `jaxattn reproduce all`
     summary="Fig. 3 (and Fig. 4) of the paper",
     description=(
         "Train sarsa1, sarsa2 and proposed (and run the two references) on the capture task; "

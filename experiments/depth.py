@@ -311,6 +311,7 @@ _AXIS = "an axis of the depth grid (not settable)"
 _FOLLOWS = "follows run.trials in the depth experiment (not settable)"
 EXPERIMENT = Experiment(
     name="depth",
+    order=2,  # in `jaxattn reproduce all`
     summary="when does attentive depth pay? a (σ², n) phase diagram",
     description=(
         "Train the K = 3 learners (sarsa1, sarsa2, sarsa3, proposed, proposed2) and the "

@@ -228,6 +228,7 @@ def generalize_curves(record: dict, path) -> Path:
 
 EXPERIMENT = Experiment(
     name="generalize",
+    order=5,  # in `jaxattn reproduce all`
     summary="sarsa1, sarsa2, proposed on gymnax's MountainCar, CartPole, Acrobot",
     description=(
         "Train sarsa1 (positions), sarsa2 (positions and velocities) and proposed (both layers) "

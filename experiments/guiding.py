@@ -288,6 +288,7 @@ def _write(cfg, out, state, result, estimator_s, diagnose) -> dict:
 
 EXPERIMENT = Experiment(
     name="guiding",
+    order=4,  # in `jaxattn reproduce all`
     summary="Fig. 8: the guiding task, estimator pre-learning",
     description=(
         "Pre-learn the estimator, then train sarsa1, sarsa2, proposed and random primitives on "

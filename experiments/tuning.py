@@ -657,6 +657,7 @@ def _run(cfg, out, sweep=None, progress: bool = True, force: bool = False, resum
 _SET_BY_THE_PROTOCOL = "set by the tuning protocol (not settable)"
 EXPERIMENT = Experiment(
     name="tuning",
+    order=3,  # in `jaxattn reproduce all`
     summary="does the proposed learner's advantage survive tuning α and ε per learner?",
     description=(
         "Tune α (every layer) x ε per learner on tuning sets, at σ² = 0.0225 and 0.15 and on "

@@ -210,9 +210,12 @@ def _parser() -> argparse.ArgumentParser:
 
     p = _Parser(prog="jaxattn", description=_plain(__doc__.split("\n")[0]))
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    rep = sub.add_parser("reproduce", help="train and write a figure's files")
+    known = experiment.names()
+    rep = sub.add_parser(
+        "reproduce", help=f"train and write a figure's files: {', '.join(known)} or all"
+    )
     rsub = rep.add_subparsers(dest="experiment", required=True, parser_class=_Parser)
-    for name in experiment.names():
+    for name in known:
         _experiment_parser(rsub, experiment.get(name))
     show = sub.add_parser("show", help="pictures of a task")
     ssub = show.add_subparsers(dest="what", required=True, parser_class=_Parser)
@@ -223,7 +226,7 @@ def _parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     sg.add_argument("--no-progress", action="store_true", help=PROGRESS_HELP)
     sub.add_parser("bench", help="throughput benchmarks: jaxattn bench [--quick] [--out DIR]")
-    everything = [experiment.get(n) for n in experiment.BUILTIN]
+    everything = experiment.project()
     allp = rsub.add_parser(
         "all",
         help="every figure, paper scale",
@@ -473,7 +476,7 @@ def _reproduce_all(args) -> int:
     from jaxattn.app import experiment
     from jaxattn.files.resume import can_resume
 
-    everything = [experiment.get(name) for name in experiment.BUILTIN]
+    everything = experiment.project()
     for exp in everything:  # before hours of work, not after
         _requirements(exp)
     for exp in everything:
@@ -499,6 +502,7 @@ def main(argv: list[str] | None = None) -> int:
         import importlib
 
         return importlib.import_module("jaxattn.benchmarks.run").main(argv[1:])
+    from jaxattn.core.errors import ConfigError
     from jaxattn.trainer import distributed
 
     worker = distributed.worker_cluster()  # a process of a multi-process run (supervised)
@@ -506,7 +510,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             args = _parse(argv)
             cluster = _cluster(args)
-        except (UsageError, distributed.DistributedError) as err:
+        except (UsageError, ConfigError, distributed.DistributedError) as err:
             print(f"error: {err}", file=sys.stderr)
             return EXIT_USAGE
         if cluster is not None:

@@ -12,14 +12,18 @@ from this table (:mod:`jaxattn.app.cli`), and a library user runs any entry the 
 >>> cfg = capture.prepare(capture.config())          # the defaults, checked
 >>> # capture.run(cfg, "results/capture")             # what `jaxattn reproduce capture` does
 
-The project's own experiments are listed in :data:`BUILTIN` by module name and imported when
-first asked for, so that building the command line imports no JAX.
+Every experiment is found the same way (:func:`names`, :func:`get`): the entry points of the
+group ``jaxattn.experiments`` (the project's own are declared in its ``pyproject.toml``; a
+package of one's own declares ``[project.entry-points."jaxattn.experiments"]`` the same way),
+then the modules or files named in ``$JAXATTN_EXPERIMENTS`` (separated by ``:``), each of which
+defines ``EXPERIMENT`` or calls :func:`register`, then those registered in this process. An
+entry is imported when first asked for, so that building the command line imports no JAX.
 """
 
 from __future__ import annotations
 
 import difflib
-import importlib
+import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,14 +31,9 @@ from typing import Any
 
 from jaxattn.core.errors import ConfigError
 
-# The project's experiments, in the order `jaxattn reproduce all` runs them: name -> module.
-BUILTIN = {
-    "capture": "jaxattn.experiments.capture",
-    "depth": "jaxattn.experiments.depth",
-    "tuning": "jaxattn.experiments.tuning",
-    "guiding": "jaxattn.experiments.guiding",
-    "generalize": "jaxattn.experiments.generalize",
-}
+GROUP = "jaxattn.experiments"  # the entry-point group experiments are declared in
+ENV = "JAXATTN_EXPERIMENTS"  # modules or .py files of experiments, separated by os.pathsep
+PROJECT = "jaxattn"  # the distribution whose experiments `jaxattn reproduce all` runs, in order
 # `jaxattn show WHAT`: pictures of a task, name -> module with main(out, progress) -> paths.
 SHOW = {"guiding": "jaxattn.experiments.show_guiding"}
 
@@ -86,6 +85,7 @@ class Experiment:
     report: Callable[[Path, Any], list[str]] | None = None
     finished: Callable[[Path, Any], bool] | None = None
     in_all: Mapping[str, Any] = field(default_factory=dict)  # run() arguments in `all`
+    order: int = 0  # its place in `jaxattn reproduce all` (the project's experiments)
     requires: Mapping[str, str] = field(default_factory=dict)  # module -> how to install it
     greedy: bool = False  # --greedy N: run(..., greedy=N) also plays the final tables greedily
 
@@ -111,38 +111,134 @@ class Experiment:
 
 
 _REGISTRY: dict[str, Experiment] = {}
+_SOURCE: dict[str, str] = {}  # name -> where it was declared
+_LOADED_ENV: set[str] = set()  # the $JAXATTN_EXPERIMENTS entries imported so far
+
+
+def _declare(exp: Experiment, source: str, replace: bool = False) -> Experiment:
+    if not isinstance(exp, Experiment):
+        raise TypeError(f"{source}: an Experiment, not {type(exp).__name__}")
+    known = _REGISTRY.get(exp.name)
+    if known is not None and known is not exp and not replace:
+        raise ConfigError(
+            "experiment", exp.name, f"declared twice: by {_SOURCE[exp.name]} and by {source}"
+        )
+    _REGISTRY[exp.name] = exp
+    _SOURCE.setdefault(exp.name, source)
+    if replace:  # its source is the entry it replaces (so names() finds no second one)
+        _SOURCE[exp.name] = _SOURCE.get(exp.name, source)
+    return exp
 
 
 def register(exp: Experiment, replace: bool = False) -> Experiment:
     """Add ``exp`` to the registry (the command line shows it from then on). A name already
-    taken is refused unless ``replace``."""
+    taken by another experiment is refused (one line naming both) unless ``replace``."""
     if not isinstance(exp, Experiment):
         raise TypeError(f"register: an Experiment, not {type(exp).__name__}")
-    if not replace and exp.name in names() and _REGISTRY.get(exp.name) is not exp:
-        raise ValueError(f"register: an experiment named {exp.name!r} is registered already")
-    _REGISTRY[exp.name] = exp
-    return exp
+    return _declare(exp, f"register() in {_caller()}", replace)
+
+
+def _caller() -> str:
+    import inspect
+
+    frame = inspect.stack()[2]
+    return f"{frame.filename}:{frame.lineno}"
 
 
 def unregister(name: str) -> None:
     """Remove ``name`` (an experiment added with :func:`register`)."""
     _REGISTRY.pop(name, None)
+    _SOURCE.pop(name, None)
+
+
+def _entry_points() -> list:
+    from importlib.metadata import entry_points
+
+    return list(entry_points(group=GROUP))
+
+
+def _project_names() -> list[str]:
+    """The names of the project's own experiments."""
+    return [ep.name for ep in _entry_points() if ep.dist is not None and ep.dist.name == PROJECT]
+
+
+def _load_env() -> None:
+    """Import what ``$JAXATTN_EXPERIMENTS`` names (once each): a module name or a ``.py`` file
+    that defines ``EXPERIMENT`` or calls :func:`register`."""
+    for item in [x for x in os.environ.get(ENV, "").split(os.pathsep) if x.strip()]:
+        if item in _LOADED_ENV:
+            continue
+        _LOADED_ENV.add(item)
+        module = _import(item.strip())
+        exp = getattr(module, "EXPERIMENT", None)
+        if exp is not None:
+            _declare(exp, f"{ENV}={item}")
+
+
+def _import(item: str):
+    """The module ``item`` names: a path to a ``.py`` file, or a module to import."""
+    import importlib.util
+    import sys
+
+    if item.endswith(".py") or os.sep in item:
+        path = Path(item).expanduser()
+        if not path.is_file():
+            raise ConfigError(ENV, item, "no such file; a module name or a .py file")
+        name = f"jaxattn_user_{path.stem}"
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+        return module
+    try:
+        return importlib.import_module(item)
+    except ModuleNotFoundError as err:
+        raise ConfigError(ENV, item, f"cannot import it ({err})") from None
 
 
 def names() -> list[str]:
-    """Every experiment's name: the project's (:data:`BUILTIN`, in order), then those
-    registered since."""
-    return list(BUILTIN) + [n for n in _REGISTRY if n not in BUILTIN]
+    """Every experiment's name: the entry points' (the project's first, in their order), those
+    of ``$JAXATTN_EXPERIMENTS``, then those registered since. Two with one name are refused in
+    one line naming both sources."""
+    _load_env()
+    found = []
+    for ep in _entry_points():
+        if ep.name in found:
+            first = next(e for e in _entry_points() if e.name == ep.name)
+            raise ConfigError(
+                "experiment", ep.name, f"declared twice: by {_ep_source(first)} and by "
+                f"{_ep_source(ep)}",
+            )  # fmt: skip
+        found.append(ep.name)
+        known = _SOURCE.get(ep.name)
+        if known is not None and not known.startswith("entry point"):
+            raise ConfigError(
+                "experiment", ep.name, f"declared twice: by {_ep_source(ep)} and by {known}"
+            )
+    return found + [n for n in _REGISTRY if n not in found]
+
+
+def _ep_source(ep) -> str:
+    dist = f" of {ep.dist.name}" if ep.dist is not None else ""
+    return f"entry point {ep.value}{dist}"
+
+
+def project() -> list[Experiment]:
+    """The project's own experiments, in the order `jaxattn reproduce all` runs them (their
+    :attr:`Experiment.order`)."""
+    return sorted((get(name) for name in _project_names()), key=lambda e: e.order)
 
 
 def get(name: str) -> Experiment:
-    """The experiment ``name`` (a project experiment is imported on first use). An unknown
-    name is one line naming the known ones and the nearest."""
-    if name not in _REGISTRY and name in BUILTIN:
-        module = importlib.import_module(BUILTIN[name])
-        _REGISTRY[name] = module.EXPERIMENT
+    """The experiment ``name`` (imported on first use). An unknown name is one line naming the
+    known ones and the nearest."""
+    known = names()
     if name not in _REGISTRY:
-        known = names()
+        for ep in _entry_points():
+            if ep.name == name:
+                _declare(ep.load(), _ep_source(ep))
+                break
+    if name not in _REGISTRY:
         near = difflib.get_close_matches(name, known, n=1)
         hint = f"; did you mean {near[0]}?" if near else ""
         raise ConfigError("experiment", name, f"unknown; known: {', '.join(known)}{hint}")
