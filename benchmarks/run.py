@@ -11,7 +11,9 @@ Writes ``DIR/bench.json`` after every section (``partial`` until the end) and ``
   needed), whole kernel and step loop, in both draws layouts (:mod:`benchmarks.kernel`);
 * ``capture.scaling``: learner steps/s of each chunk path over parallel runs on every local
   device (``single_device``: the XLA path on one), compile and run seconds apart;
-* ``baselines``, ``ratios``: NumPy over runs and plain Python over one run.
+* ``baselines``, ``ratios``: NumPy over runs, plain Python over one run, and Numba, a compiled
+  scalar loop over runs on every core (:mod:`benchmarks.numba_baseline`; with the ``bench``
+  extra, else ``baselines.numba_unavailable`` says why).
 
 ``--quick`` keeps every section, shrunk; the size options shrink or skip (``0``) one.
 """
@@ -60,6 +62,8 @@ SIZES = {
     "numpy": (_ints, "RUNS,...", "NumPy baseline runs"),
     "numpy_trials": (int, "N", "trials per NumPy timing at 300 runs (fewer above)"),
     "python_trials": (int, "N", "trials per learner of the Python timing (0: skip)"),
+    "numba": (_ints, "RUNS,...", "Numba baseline runs (needs the bench extra)"),
+    "numba_trials": (int, "N", "trials per Numba timing at 300 runs (fewer above)"),
     "arena": (_ints, "W,...", "arena worlds (0: skip)"),
 }
 
@@ -93,6 +97,7 @@ def _settings(args, gpu: bool) -> dict:
         "kernel_ir": (100, 1_000),
         "numpy": (300,) if q else (30, 300, 3_000), "numpy_trials": 60 if q else 300,
         "python_trials": 100 if q else 1_000,
+        "numba": (300,) if q else (30, 300, 3_000), "numba_trials": 200 if q else 1_000,
         "arena": (64,) if q else ((4_096, 16_384) if gpu else (1, 64, 1_024)),
         "backends": tuple((args.backends or "xla,pallas").split(",")),
         "options": _option_fields(args.option),
@@ -102,7 +107,7 @@ def _settings(args, gpu: bool) -> dict:
         raise SystemExit("--backends takes xla and/or pallas")
     for key in PAIRS:
         s[key] = tuple(s[key]) if len(s[key]) >= 2 and all(s[key][:2]) else ()
-    for key in ("runs", "pallas_runs", "single_device_runs", "numpy", "arena"):
+    for key in ("runs", "pallas_runs", "single_device_runs", "numpy", "numba", "arena"):
         s[key] = tuple(r for r in s[key] if r > 0)
     return s
 
@@ -212,6 +217,7 @@ def _baselines(result: dict, s: dict, log) -> None:
     result["baselines"]["python"] = py
     if py:
         log(f"Python, one run: {py['steps_per_s']:,.0f} steps/s")
+    numba = _numba(result, s, log)
 
     def rate(rows, runs=None):  # the fastest row's steps/s (at ``runs``)
         return max((r["steps_per_s"] for r in rows if "steps_per_s" in r
@@ -222,7 +228,31 @@ def _baselines(result: dict, s: dict, log) -> None:
              "jax_best / numpy_300_runs": (rate(scaling), rate(rows, 300)),
              "jax_1_run / python_1_run": (rate(scaling, 1), pys),
              "numpy_300_runs / python_1_run": (rate(rows, 300), pys)}  # fmt: skip
+    pairs |= {f"jax_{r}_runs / numba_{r}_runs": (rate(scaling, r), rate(numba, r))
+              for r in sorted({n["runs"] for n in numba}) if rate(scaling, r)}  # fmt: skip
     result["ratios"] = {k: a / b if a and b else None for k, (a, b) in pairs.items()}
+
+
+def _numba(result: dict, s: dict, log) -> list[dict]:
+    """The Numba rows (sized as NumPy's), or none and ``numba_unavailable`` saying why."""
+    from . import numba_baseline as cb
+
+    rows = result["baselines"]["numba"]
+    why = cb.unavailable() if s["numba"] else None
+    result["baselines"]["numba_unavailable"] = why
+    if why:
+        log(f"Numba: {why}")
+        return rows
+    for r in s["numba"]:
+        trials = max(2, int(s["numba_trials"] * 300 / max(r, 300)))
+        rows.append(cb.throughput(max(1, r // 3), trials, repeats=s["repeats"]))
+        log(_numba_line(rows[-1]))
+    return rows
+
+
+def _numba_line(r: dict) -> str:
+    return (f"Numba, {r['runs']:,} runs, {r['threads']} threads: {r['steps_per_s']:,.0f} "
+            f"steps/s (compile {r['compile_s']:.2f} s, run {r['run_s']:.3f} s)")  # fmt: skip
 
 
 # -- the table -----------------------------------------------------------------------------------
@@ -286,6 +316,9 @@ def table(result: dict) -> str:
               for r in result["baselines"]["numpy"]]  # fmt: skip
     if result["baselines"]["python"]:
         lines.append(f"Python, one run: {result['baselines']['python']['steps_per_s']:,.0f}")
+    lines += [_numba_line(r) for r in result["baselines"]["numba"]]
+    if why := result["baselines"].get("numba_unavailable"):
+        lines.append(f"Numba: {why}")
     lines += [f"  {k}: {'-' if v is None else f'{v:,.1f}'}" for k, v in result["ratios"].items()]
     lines += [""] + [_fig3_line(f) for f in cap["fig3"]]
     lines += [_command_line(result["command"])] if result.get("command") else []
@@ -321,7 +354,8 @@ def main(argv: list[str]) -> int:
               "machine": _machine(jax), "versions": versions(), "settings": s,
               "options": dataclasses.asdict(_options(s)), "load_before": load_before,
               "capture": {"scaling": [], "single_device": [], "fig3": []},
-              "baselines": {"numpy": [], "python": {}}, "ratios": {}}  # fmt: skip
+              "baselines": {"numpy": [], "python": {}, "numba": [], "numba_unavailable": None},
+              "ratios": {}}  # fmt: skip
 
     def save():
         result["elapsed_s"] = time.perf_counter() - t_start

@@ -3,8 +3,8 @@ op count, and the baselines' statistical agreement with JAX.
 
 Speed is never asserted here (the machine is shared); what is asserted is that the suite writes
 every section with numbers that hold together, and that the NumPy and Python baselines compute
-the same thing as the JAX trainer (their success rates agree within stated error), so the
-ratios of their throughputs compare equal work.
+the same thing as the JAX trainer (their success rates agree within stated error), and the Numba
+baseline the same as NumPy's, so the ratios of their throughputs compare equal work.
 """
 
 from __future__ import annotations
@@ -24,6 +24,11 @@ from jaxattn.app.config import CaptureExperiment, RunConfig, set_field
 from jaxattn.benchmarks import numpy_baseline as nb
 from jaxattn.benchmarks import python_baseline as pb
 from jaxattn.trainer.options import DRAWS_LAYOUTS, CompileOptions
+
+try:
+    import numba as NUMBA
+except ImportError:
+    NUMBA = None
 
 ROOT = Path(__file__).resolve().parent.parent
 NAMES = ("sarsa1", "sarsa2", "proposed", "reference1", "reference2")
@@ -45,7 +50,8 @@ def bench_json(tmp_path_factory):
         "--runs", "1,30", "--single-device-runs", "30", "--repeats", "2", "--target-steps", "2e4",
         "--pallas-runs", "30", "--pallas-target-steps", "1e4", "--fig3", "6,40",
         "--pallas-fig3", "2,20", "--command", "2,20", "--kernel-ir", "2,4", "--numpy", "30",
-        "--numpy-trials", "4", "--python-trials", "4", "--arena", "0", "--option", "block=64",
+        "--numpy-trials", "4", "--python-trials", "4", "--numba", "30", "--numba-trials", "4",
+        "--arena", "0", "--option", "block=64",
     ]  # fmt: skip
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
@@ -92,9 +98,55 @@ def test_bench_json_throughput(bench_json):
         scaling[0]["steps_per_s"] / py["steps_per_s"]
     )
     assert ratios["jax_300_runs / numpy_300_runs"] is None  # 300 runs not timed here
+    _check_numba_record(data, scaling, stdout)
     assert data["arena"] == {"skipped": "no worlds asked for"}
     assert (out / "bench.txt").read_text().strip() in stdout
     assert "Capture learner throughput" in stdout and "(interpreted)" in stdout
+
+
+def _check_numba_record(data, scaling, stdout):
+    """Numba's row where numba imports (with its ratio to JAX at 30 runs), else the one field
+    that says it is unavailable and how to install it."""
+    base, ratios = data["baselines"], data["ratios"]
+    if NUMBA is None:
+        assert base["numba"] == [] and "jax_30_runs / numba_30_runs" not in ratios
+        assert "pip install -e '.[bench]'" in base["numba_unavailable"]
+        assert f"Numba: {base['numba_unavailable']}" in stdout
+        return
+    (row,) = base["numba"]
+    assert base["numba_unavailable"] is None
+    assert (row["runs"], row["sets"], row["trials"], row["repeats"]) == (30, 10, 4, 2)
+    assert row["threads"] == min(NUMBA.config.NUMBA_NUM_THREADS, len(os.sched_getaffinity(0)))
+    assert row["learner_steps"] == 30 * 4 * 25 and row["compile_s"] > 0
+    assert row["run_s"] == pytest.approx(float(np.median(row["run_s_all"])))
+    assert row["steps_per_s"] == pytest.approx(row["learner_steps"] / row["run_s"])
+    assert ratios["jax_30_runs / numba_30_runs"] == pytest.approx(
+        max(r["steps_per_s"] for r in scaling if r["runs"] == 30) / row["steps_per_s"]
+    )
+    assert f"Numba, 30 runs, {row['threads']} threads" in stdout
+
+
+def test_the_bench_records_numba_unavailable_without_it(monkeypatch):
+    """Where numba does not import, the record's one field ``numba_unavailable`` says so and
+    names the install line; no row and no ratio is made of it."""
+    from jaxattn.benchmarks import numba_baseline as cb
+    from jaxattn.benchmarks.run import _baselines
+
+    monkeypatch.setitem(sys.modules, "numba", None)  # `import numba` raises ImportError
+    assert cb.throughput(1, 2) == {"unavailable": cb.unavailable()}
+    result = {
+        "capture": {"scaling": [{"runs": 3, "steps_per_s": 1e6}]},
+        "baselines": {"numpy": [], "python": {}, "numba": [], "numba_unavailable": None},
+    }
+    s = {"numpy": (3,), "numpy_trials": 2, "python_trials": 0, "numba": (3,),
+         "numba_trials": 2, "repeats": 1}  # fmt: skip
+    lines = []
+    _baselines(result, s, lines.append)
+    why = result["baselines"]["numba_unavailable"]
+    assert why.startswith("numba does not import") and why.endswith("pip install -e '.[bench]'")
+    assert result["baselines"]["numba"] == [] and f"Numba: {why}" in lines
+    assert not any("numba" in k for k in result["ratios"])
+    assert result["baselines"]["numpy"][0]["runs"] == 3
 
 
 def test_bench_json_fig3_command_and_kernel_ir(bench_json):
@@ -253,16 +305,21 @@ def jax_runs():
     return np.asarray(res.success[0]), res.run_names
 
 
+@pytest.fixture(scope="module")
+def numpy_runs():
+    return nb.run(SETS, TRIALS, seed=4)
+
+
 def _check(result):
     assert result["rows"], result
     bad = [r for r in result["rows"] if not abs(r["z"]) < Z_TOLERANCE]
     assert not bad, bad
 
 
-def test_numpy_baseline_agrees_with_jax(jax_runs):
+def test_numpy_baseline_agrees_with_jax(jax_runs, numpy_runs):
     js, jn = jax_runs
     assert tuple(jn) == NAMES
-    ns, nn, _ = nb.run(SETS, TRIALS, seed=4)
+    ns, nn, _ = numpy_runs
     assert ns.shape == (SETS, 5, TRIALS) and nn == NAMES
     result = agreement(js, jn, ns, nn)
     _check(result)
@@ -280,6 +337,35 @@ def test_python_baseline_agrees_with_jax(jax_runs):
     _check(agreement(js, jn, ps, pn))
 
 
+def test_numba_baseline_agrees_with_numpy(numpy_runs):
+    """The compiled loop computes what NumPy's does: every run name and both halves of the
+    trials agree (|z| < 4 across sets, own random numbers), and a set's numbers are the same on
+    one thread as on two (each set seeds the generator of the thread that runs it)."""
+    cb = _numba_baseline()
+    ns, nn, _ = numpy_runs
+    cs, cn, _ = cb.run(SETS, TRIALS, seed=7, threads=2)
+    assert cs.shape == (SETS, 5, TRIALS) and cs.dtype == np.bool_ and cn == NAMES
+    _check(agreement(ns, nn, cs, cn))
+    np.testing.assert_array_equal(cb.run(SETS, TRIALS, seed=7, threads=1)[0], cs)
+
+
+def test_numba_references_catch_at_numpys_rate():
+    """The references, which do not learn, catch at the rate NumPy's references give over
+    200,000 agents of its own (about 14 % at sigma^2 = 0.15): 60,000 trials of each within
+    4 binomial standard errors (every trial meets a new agent)."""
+    cb = _numba_baseline()
+    cfg = CaptureExperiment()
+    g, n = nb.Geometry(cfg), 200_000
+    p, u, _ = nb.agent_paths(np.random.default_rng(8), n, g, cfg)
+    want = nb._references(p, u, g, cfg).mean(axis=0)  # [2]
+    cs, names, _ = cb.run(200, 300, learners=(), seed=9)
+    assert names == ("reference1", "reference2") and cs.shape == (200, 2, 300)
+    got = cs.mean(axis=(0, 2))
+    se = np.sqrt(want * (1 - want) / n + got * (1 - got) / cs[:, 0].size)
+    assert np.all(np.abs(got - want) < Z_TOLERANCE * se), (got, want, se)
+    assert np.all((0.12 < want) & (want < 0.16))
+
+
 def test_agreement_detects_a_different_task(jax_runs):
     """The check has power: a baseline of a different task (sigma^2 = 0.0225, where reference 2
     catches far more often) fails it."""
@@ -292,7 +378,7 @@ def test_agreement_detects_a_different_task(jax_runs):
     assert z[("reference2", "first half")] > 3 * Z_TOLERANCE
 
 
-@pytest.mark.parametrize("baseline", ["numpy", "python"])
+@pytest.mark.parametrize("baseline", ["numpy", "python", "numba"])
 def test_baseline_updates_by_hand(baseline):
     """One trial of one ``proposed`` run with epsilon = 1, alpha = 0.5, gamma = 0.5. From zero
     tables every non-terminal TD error is gamma*b - b = -0.0035 and the terminal one r - b; each
@@ -302,8 +388,9 @@ def test_baseline_updates_by_hand(baseline):
     cfg = set_field(cfg, "learner.alpha", (0.5, 0.5))
     cfg = set_field(cfg, "learner.gamma", 0.5)
     tables = []
-    if baseline == "numpy":
-        s, _, _ = nb.run(1, 1, learners=("proposed",), references=False, cfg=cfg, tables=tables)
+    if baseline in ("numpy", "numba"):
+        mod = nb if baseline == "numpy" else _numba_baseline()
+        s, _, _ = mod.run(1, 1, learners=("proposed",), references=False, cfg=cfg, tables=tables)
         caught = bool(s[0, 0, 0])
     else:
         caught = pb.run_one("proposed", 1, cfg=cfg, tables=tables)[0]
@@ -312,6 +399,14 @@ def test_baseline_updates_by_hand(baseline):
     for q in tables:
         q = np.asarray(q, np.float64).ravel()
         np.testing.assert_allclose(sorted(q[q != 0]), expected, rtol=1e-5)
+
+
+def _numba_baseline():
+    """The Numba baseline, compiled (once a process), or the test skipped without numba."""
+    pytest.importorskip("numba")
+    from jaxattn.benchmarks import numba_baseline as cb
+
+    return cb
 
 
 def test_a_caught_error_keeps_its_head_and_a_stderr_its_tail():
