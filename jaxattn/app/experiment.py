@@ -23,6 +23,7 @@ entry is imported when first asked for, so that building the command line import
 from __future__ import annotations
 
 import difflib
+import functools
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -151,10 +152,13 @@ def unregister(name: str) -> None:
     _SOURCE.pop(name, None)
 
 
-def _entry_points() -> list:
+@functools.cache
+def _entry_points() -> tuple:
+    """The group's entry points, read once a process (reading them scans every installed
+    distribution)."""
     from importlib.metadata import entry_points
 
-    return list(entry_points(group=GROUP))
+    return tuple(entry_points(group=GROUP))
 
 
 def _project_names() -> list[str]:
