@@ -83,6 +83,7 @@ EXPERIMENT = Experiment(
     config=C.CaptureExperiment,
     prepare=prepare,
     run=run,
+    sweep_example="task.sigma2=0.15,0.0225",
     sweepable=frozenset(C.SWEEPABLE),
     resumable=True,
     cluster=True,

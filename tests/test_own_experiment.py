@@ -165,3 +165,34 @@ def test_the_docs_page_shows_this_code():
     shown = [line for line in block.splitlines() if line.strip()]
     assert len(shown) > 60
     assert [line for line in shown if line not in here] == ["experiment.register(WALK)"]
+
+
+def test_its_help_labels_and_colours_are_its_own(monkeypatch, capsys):
+    """What the command and figures show of an experiment come from it: every experiment's
+    --sweep example is one of its own fields with values it accepts, a field it does not sweep
+    is refused for that reason, each policy has a colour of its own, and the curves average
+    over the experiment's window."""
+    from jaxattn.app.cli import sweep_example
+    from jaxattn.figures import plots
+    from jaxattn.figures.labels import colors_of
+
+    for name in experiment.names():
+        exp = experiment.get(name)
+        if not exp.sweepable:
+            continue
+        example = exp.sweep_example or sweep_example(exp)
+        field, values = C.parse_sweep(exp.default_config(), example, exp.sweepable)
+        assert field in exp.sweepable, name
+        for v in values:
+            exp.prepare(C.set_field(exp.default_config(), field, v))
+    assert sweep_example(WALK) == "task.slip=0.3,0.6"
+    assert main(["reproduce", "walk", "--sweep", "learner.lam=1,0.5"]) == 2
+    err = capsys.readouterr().err
+    assert "learner.lam = '1,0.5': not sweepable (this experiment does not sweep it)" in err
+    names = ["sarsa1", "sarsa2", "proposed", "always_right", "wiggle"]
+    colors = colors_of(names)
+    assert len(set(colors.values())) == len(names) and colors["sarsa1"] == "tab:blue"
+    seen = {}
+    monkeypatch.setattr(plots, "success_curves", lambda *a, **k: seen.update(k))
+    batch.curves(np.zeros((2, 5, 30), bool), names, "x.png", "", {}, window=10)
+    assert seen["windows"] == (10, 1)

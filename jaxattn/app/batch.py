@@ -54,8 +54,9 @@ from jaxattn.trainer import distributed
 class Outputs:
     """What an experiment's folders hold besides ``metrics.json`` and the snapshots.
 
-    ``curves``: the file name of the success curves; ``window``: the moving average of
-    ``success_std`` (trials); ``title(cfg, swept)``: the curves' title (``swept``: the folder
+    ``curves``: the file name of the success curves; ``window``: their moving average
+    (trials; the first panel's and that of ``metrics.json``'s ``success_std``, the second
+    panel averaging a tenth of it); ``title(cfg, swept)``: the curves' title (``swept``: the folder
     is one point of a sweep, see :func:`point_title`); ``per_folder``: ``"module:function"``
     names called in a figure worker as ``function(folder, snapshots, names, cfg, layers,
     point)`` (``snapshots``: trial -> tables of that folder; ``point``: its sweep point's name,
@@ -116,11 +117,14 @@ def _label(name: str, sweep) -> str:
     return name
 
 
-def curves(success, names, path: Path, title: str, labels: dict) -> Path:
-    """The success curves of one folder (:func:`jaxattn.figures.plots.success_curves`)."""
+def curves(success, names, path: Path, title: str, labels: dict, window: int = 2000) -> Path:
+    """The success curves of one folder (:func:`jaxattn.figures.plots.success_curves`): moving
+    averages of ``window`` trials (the band's) and of a tenth of it."""
     from jaxattn.figures import plots
 
-    return plots.success_curves(success, names, path, title=title, labels=labels)
+    windows = (window, max(1, window // 10))
+    return plots.success_curves(success, names, path, windows=windows, title=title,
+                                labels=labels)  # fmt: skip
 
 
 @dataclass
@@ -269,7 +273,7 @@ def _write(job: _Run, result, writes, figures) -> dict:
         point = point_name(job.sweep, w) if job.sweep else ""
         title = point_title(job.outputs.title(c, bool(job.sweep)), point)
         figures.submit(f"{__name__}:curves", success[w], result.run_names,
-                       folder / job.outputs.curves, title, labels)  # fmt: skip
+                       folder / job.outputs.curves, title, labels, job.outputs.window)  # fmt: skip
         snapshots = _snapshots(job, result, folder, w, c)
         for part in job.outputs.per_folder if snapshots else ():  # (they draw the snapshots)
             figures.submit(part, folder, snapshots, job.batch.names, c, job.batch.layers, point)
@@ -287,7 +291,7 @@ def _write(job: _Run, result, writes, figures) -> dict:
         by_value[_summary_value(job.sweep, w)] = metrics
     if job.sweep:
         sweep_figure(job.exp.name, job.sweep, finals, errors, job.out / "sweep.png",
-                     job.cfg.run.sets)  # fmt: skip
+                     job.cfg.run.sets, labels, job.batch.names)  # fmt: skip
     figures.gather()
     writes.wait()
     written = {}
@@ -308,7 +312,8 @@ def point_title(title: str, point: str) -> str:
     return f"{title} ({point})" if title else point
 
 
-def sweep_figure(name: str, sweep, finals, errors, path: Path, sets: int) -> Path:
+def sweep_figure(name: str, sweep, finals, errors, path: Path, sets: int,
+                 labels: dict | None = None, learners=None) -> Path:  # fmt: skip
     """``sweep.png``: bars over the values of one swept field; for a grid, heatmaps of final
     success over its first two fields, one panel per learner, faceted over the third and later
     fields' values."""
@@ -319,8 +324,11 @@ def sweep_figure(name: str, sweep, finals, errors, path: Path, sets: int) -> Pat
     if len(grid) == 1:
         return plots.sweep_summary(
             grid[0][0], [point_value(v) for v in grid[0][1]], finals, path, se=errors,
-            title=title,
+            title=title, labels=labels,
         )  # fmt: skip
     axes = [(field, [point_value(v) for v in values]) for field, values in grid]
-    learners = {k: v for k, v in finals.items() if not k.startswith("reference")}
-    return plots.sweep_grid(axes, learners, path, se=errors, title=title)
+    learners = (
+        [k for k in finals if not k.startswith("reference")] if learners is None else learners
+    )
+    panels = {k: finals[k] for k in learners}
+    return plots.sweep_grid(axes, panels, path, se=errors, title=title, labels=labels)

@@ -72,7 +72,7 @@ SWEEP_HELP = (
     "DIR/F1=V1,F2=V2, sweep.png a heatmap per learner). A grid whose estimated memory is "
     "above half of this machine's (JAXATTN_MEMORY_LIMIT=BYTES sets the limit) is refused. "
     "Values are "
-    "comma-separated with no spaces: --sweep task.sigma2=0.15,0.0225. A per-layer field "
+    "comma-separated with no spaces: --sweep {example}. A per-layer field "
     "separates values with ';' and layers with ',' (quote it): --sweep 'learner.alpha=0.08;0.04' "
     "sweeps both layers together, --sweep 'learner.alpha=0.08,0;0,0.08' per-layer pairs. "
     "Sweepable: {fields} (default: no sweep)"
@@ -107,7 +107,10 @@ def _start_backend() -> None:
         except Exception:  # the command's own first use of a device raises it in its own words
             pass
 
-    threading.Thread(target=start, name="jaxattn-backend", daemon=True).start()
+    # not a daemon: a process that returns from main() before the backend is up (an
+    # in-process caller whose command failed early) waits for it rather than tearing XLA down
+    # under it; the command itself ends with os._exit (end_process)
+    threading.Thread(target=start, name="jaxattn-backend", daemon=False).start()
 
 
 def _add_cluster_args(p: argparse.ArgumentParser) -> None:
@@ -185,7 +188,8 @@ def _experiment_parser(rsub, exp) -> None:
         set_help += f"; not settable: {', '.join(exp.fixed)}"
     sweep_help = None
     if exp.sweepable:
-        sweep_help = SWEEP_HELP.format(fields=", ".join(sorted(exp.sweepable)))
+        sweep_help = SWEEP_HELP.format(fields=", ".join(sorted(exp.sweepable)),
+                                       example=exp.sweep_example or sweep_example(exp))  # fmt: skip
     resume_help = None
     if exp.resumable:
         resume_help = (
@@ -203,6 +207,30 @@ def _experiment_parser(rsub, exp) -> None:
         p, str(exp.default_out), set_help=set_help, sweep_help=sweep_help,
         resume_help=resume_help, cluster=exp.cluster,
     )  # fmt: skip
+
+
+def sweep_example(exp) -> str:
+    """``FIELD=V1,V2`` of one of ``exp``'s own sweepable scalar fields (a task's first), two
+    values its config checks accept: the default and another."""
+    from jaxattn.app import config as C
+    from jaxattn.files.outputs import format_value
+
+    cfg = exp.default_config()
+    for name in sorted(exp.sweepable, key=lambda n: (not n.startswith("task."), n)):
+        d = C.get_field(cfg, name)
+        if isinstance(d, bool) or not isinstance(d, int | float):
+            continue
+        for other in (d * 2, d / 2, d + 1, d - 1) if d else (1, 0.5):
+            other = type(d)(other) if isinstance(d, int) else other
+            if other == d:
+                continue
+            try:
+                exp.prepare(C.set_field(cfg, name, other))
+            except C.ConfigError:
+                continue
+            return f"{name}={format_value(d)},{format_value(other)}"
+    name = sorted(exp.sweepable)[0]
+    return f"{name}=V1,V2"
 
 
 def _parser() -> argparse.ArgumentParser:

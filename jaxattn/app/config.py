@@ -393,8 +393,9 @@ def parse_sweep(cfg, text: str, sweepable=None) -> tuple[str, list]:
     if name not in field_names(cfg):
         raise _unknown(cfg, name, text)
     if name not in sweepable:
+        why = "static shape" if name not in SWEEPABLE else "this experiment does not sweep it"
         raise ConfigError(
-            name, rest, f"not sweepable (static shape); sweepable: {', '.join(sorted(sweepable))}"
+            name, rest, f"not sweepable ({why}); sweepable: {', '.join(sorted(sweepable))}"
         )
     per_layer = name.startswith("learner.") and isinstance(get_field(cfg, name), tuple)
     if per_layer and "," in rest and ";" not in rest and "[" not in rest:

@@ -83,6 +83,7 @@ class Experiment:
     cluster: bool = False  # runs over several processes (--coordinator ...)
     examples: tuple[str, ...] = ()  # command lines, shown under "examples:" in --help
     set_example: str = "--set learner.epsilon=0.05"  # in the help of --set
+    sweep_example: str = ""  # FIELD=V1,V2 in the help of --sweep ("": one made from its fields)
     report: Callable[[Path, Any], list[str]] | None = None
     finished: Callable[[Path, Any], bool] | None = None
     in_all: Mapping[str, Any] = field(default_factory=dict)  # run() arguments in `all`

@@ -14,6 +14,17 @@ COLORS = {
     "random": "tab:gray",
     "scripted": "black",
 }
+# Colours of policies COLORS does not name (an experiment's own), in the order they come
+EXTRA_COLORS = ("tab:brown", "tab:pink", "tab:olive", "tab:cyan", "gold", "navy", "lime")
+
+
+def colors_of(names) -> dict[str, str]:
+    """A distinct colour for each of ``names``: :data:`COLORS`' own, then the next of
+    :data:`EXTRA_COLORS` for each name it does not know (in order), cycling."""
+    extra = [n for n in names if n not in COLORS]
+    return {n: COLORS.get(n) or EXTRA_COLORS[extra.index(n) % len(EXTRA_COLORS)] for n in names}
+
+
 # What the capture task's layers see (the labels' default)
 CAPTURE_LAYERS = ("Δx, Δy", "Δx, Δy, ẏ", "Δx, Δy, ẏ, ẏ_prev")
 REFERENCES = {

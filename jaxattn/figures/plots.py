@@ -18,7 +18,7 @@ import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jaxattn.core.analysis import mean_se, moving_average  # noqa: E402
-from jaxattn.figures.labels import COLORS, learner_labels  # noqa: E402
+from jaxattn.figures.labels import colors_of, learner_labels  # noqa: E402
 
 LABELS = learner_labels(2)  # the capture task's, K = 2
 
@@ -92,6 +92,7 @@ def _curve_figure(curves, n, windows, title, xlabel, dotted, labels,
         1, len(windows), figsize=(6 * len(windows), 4.2), squeeze=False, layout="constrained"
     )
     x = np.arange(1, n + 1)
+    seen: list[str] = []  # the runs in order, for their colours (colors_of)
     for p, (ax, w) in enumerate(zip(axes[0], windows, strict=True)):
         top, banded = 0.0, False
         skip = _curve_skip(w, n)
@@ -100,7 +101,8 @@ def _curve_figure(curves, n, windows, title, xlabel, dotted, labels,
             if name in hidden:
                 continue
             style = ":" if name in dotted else "-"
-            color = COLORS.get(name)
+            seen += [name] if name not in seen else []
+            color = colors_of(seen)[name]
             ax.plot(x, m, style, color=color, lw=1.6, label=(labels or LABELS).get(name, name))
             top = max(top, float(np.max(m[skip:])))
             if s is not None and name not in dotted:
@@ -192,11 +194,15 @@ def sweep_summary(
     path,
     se: dict[str, list[float | None]] | None = None,
     title: str = "",
+    labels: dict[str, str] | None = None,
 ) -> Path:
     """Final success of each learner / reference against the sweep values, ± the standard
-    error across sets (``se``, same layout as ``final``) as error bars."""
+    error across sets (``se``, same layout as ``final``) as error bars; ``labels``: the legend's
+    name of each (default: the capture task's)."""
+    names = labels or LABELS
+    colors = colors_of(list(final))
     fig, ax = plt.subplots(figsize=(6.4, 4.4), layout="constrained")
-    labels = [str(v) for v in values]
+    ticks = [str(v) for v in values]
     n = len(final)
     width = 0.8 / max(n, 1)
     for i, (name, ys) in enumerate(final.items()):
@@ -204,9 +210,9 @@ def sweep_summary(
         err = None
         if se is not None:
             err = [np.nan if e is None else e for e in se[name]]
-        ax.bar(xs, ys, width, yerr=err, capsize=3, color=COLORS.get(name),
-               label=LABELS.get(name, name), error_kw={"lw": 1.2, "ecolor": "0.55"})  # fmt: skip
-    ax.set_xticks(np.arange(len(values)), labels)
+        ax.bar(xs, ys, width, yerr=err, capsize=3, color=colors[name],
+               label=names.get(name, name), error_kw={"lw": 1.2, "ecolor": "0.55"})  # fmt: skip
+    ax.set_xticks(np.arange(len(values)), ticks)
     ax.set_xlabel(QUANTITIES.get(field, field))
     ax.set_ylabel("final success (last 10 % of trials)")
     ax.set_title(title or f"final success against {field}, mean ± SE over sets", fontsize=11)
@@ -247,12 +253,15 @@ def _success_map(ax, v, se, xlabels, ylabels, vmin, vmax, mark=None, paper=None)
     return im
 
 
-def sweep_grid(axes, final: dict[str, list[float]], path, se=None, title: str = "") -> Path:
+def sweep_grid(axes, final: dict[str, list[float]], path, se=None, title: str = "",
+               labels: dict[str, str] | None = None) -> Path:  # fmt: skip
     """Final success over a grid of swept fields: a heatmap per learner (columns) over the
     first two fields (rows: the first, columns: the second); a third and later fields give one
     row of panels per combination of their values (small multiples). ``axes`` is
     ``[(field, value labels)]``, ``final`` (and ``se``) per learner a list over the grid's
-    points, the first field outermost."""
+    points, the first field outermost; ``labels``: each learner's title (default: the capture
+    task's)."""
+    titles = labels or LABELS
     shape = [len(labels) for _, labels in axes]
     facets = int(np.prod(shape[2:])) if len(shape) > 2 else 1
     names = list(final)
@@ -277,7 +286,7 @@ def sweep_grid(axes, final: dict[str, list[float]], path, se=None, title: str = 
             ax = grid[r, c]
             e = None if errs[n] is None else errs[n][r]
             im = _success_map(ax, vals[n][r], e, axes[1][1], axes[0][1], vmin, vmax)
-            ax.set_title(LABELS.get(n, n) + (f"\n{facet_labels[r]}" if facets > 1 else ""),
+            ax.set_title(titles.get(n, n) + (f"\n{facet_labels[r]}" if facets > 1 else ""),
                          fontsize=9)  # fmt: skip
             ax.set_xlabel(QUANTITIES.get(axes[1][0], axes[1][0]), fontsize=8)
             ax.set_ylabel(QUANTITIES.get(axes[0][0], axes[0][0]), fontsize=8)
