@@ -243,8 +243,8 @@ def test_an_error_of_process_0_stops_every_process(runs):
     d = runs["dir"]
     (rc0, _, err0, _), (rc1, _, err1, _) = runs["existing"]
     line = (
-        f"error: {d / 'pair'} exists and is not empty: pass --force to overwrite it, "
-        f"or --resume {d / 'pair'} to continue it"
+        f"error: {d / 'pair'} exists and is not empty: pass --force (from Python: force=True) "
+        f"to overwrite it, or --resume {d / 'pair'} (resume=True) to continue it"
     )
     assert rc0 == 2 and err0.strip() == line, err0
     assert rc1 == 2 and err1.strip() == err0.strip().replace("error: ", "error: process 0: ")

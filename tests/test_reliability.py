@@ -141,7 +141,7 @@ def test_resume_needs_the_folders_config_json_and_its_own_experiment(tmp_path, c
     assert main(["reproduce", "capture", "--resume", str(out)]) == 2
     err = capsys.readouterr().err
     assert "config.json is missing: what made this folder, and with which config, cannot be " \
-           "told; start afresh with --force or another --out" in err  # fmt: skip
+           "told; start afresh with --force (force=True) or another --out" in err  # fmt: skip
 
 
 def test_background_writes_keep_order_wait_and_raise():

@@ -123,7 +123,7 @@ def read_identity(out: Path) -> dict:
             why = f"is unreadable ({type(err).__name__})"
     raise OutputError(
         f"{path} {why}: what made this folder, and with which config, cannot be told; "
-        f"start afresh with --force or another --out"
+        f"start afresh with --force (force=True) or another --out"
     )
 
 
@@ -189,8 +189,8 @@ def _prepare_output(out, ident, force, resume, total, relies_on) -> SavedState |
         if out.is_dir() and not run_folder.is_empty(out):
             if not force:
                 raise OutputError(
-                    f"{out} exists and is not empty: pass --force to overwrite it, "
-                    f"or --resume {out} to continue it"
+                    f"{out} exists and is not empty: pass --force (from Python: force=True) "
+                    f"to overwrite it, or --resume {out} (resume=True) to continue it"
                 )
             if not run_folder.is_run_folder(out):
                 raise OutputError(
@@ -271,7 +271,8 @@ def _newest_good_state(out: Path, ident: dict, relies_on) -> SavedState | None:
     if foreign and len(foreign) == len(refused):  # every state another's: is config.json?
         raise OutputError(
             f"{out}: its train state was written by another config than {IDENTITY} says "
-            f"({foreign[0]}); nothing was changed: start afresh with --force or another --out"
+            f"({foreign[0]}); nothing was changed: start afresh with --force (force=True) or "
+            f"another --out"
         )
     _drop(out, refused, "starting again from trial 0")
     return None
