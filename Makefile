@@ -1,6 +1,7 @@
 # Two commands do everything on a fresh machine with Python 3.11+:
 #   make reproduce   - every figure of the paper, into results/
 #   make test        - lint, then the test suite (the documentation's -W build among its tests)
+#   make test-quick  - the tests a library change most often breaks, in a few minutes
 #   make docs        - the documentation site, into build/docs/
 #   make notebook    - JupyterLab on notebooks/explore_qtables.ipynb
 #   make notebook-run - the same notebook run headless to its end, its figures into results/
@@ -18,7 +19,7 @@ BIN    := $(VENV)/bin
 EXTRAS := dev$(comma)gymnax$(comma)docs$(if $(GPU),$(comma)$(GPU))
 STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
-.PHONY: venv lock reproduce test lint docs bench notebook notebook-run browser clean
+.PHONY: venv lock reproduce test test-quick lint docs bench notebook notebook-run browser clean
 
 # pip's --quiet still shows what the build backend warns; setuptools' banner on every editable
 # install ("Editable installation ... folders with the same name as your package") is not
@@ -75,6 +76,17 @@ TEST_WORKERS ?= auto
 test: lint
 	@$(BIN)/python -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder); \
 	rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; fi; exit $$rc
+
+# The quick tier: the tests a change to the library most often breaks (the learners, the
+# capture task, the trainer's numbers, checkpoints, run folders' refusals, validation, the
+# lock), without the arena, the site, the notebook and the long end-to-end runs. No lint.
+QUICK_TESTS := tests/test_learners.py tests/test_learner_api.py tests/test_capture.py \
+               tests/test_dominance.py tests/test_episodic.py tests/test_checkpoint.py \
+               tests/test_boundary.py tests/test_limits.py tests/test_reliability.py \
+               tests/test_lock.py tests/test_packaging.py
+test-quick: $(STAMP)
+	@$(BIN)/python -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile) \
+	    $(QUICK_TESTS); rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; fi; exit $$rc
 
 # Warnings are errors: a broken cross-reference, a docstring that does not render or a page
 # left out of the table of contents fails the build (tests/test_docs.py builds the same way).
