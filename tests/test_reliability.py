@@ -144,6 +144,18 @@ def test_resume_needs_the_folders_config_json_and_its_own_experiment(tmp_path, c
            "told; start afresh with --force (force=True) or another --out" in err  # fmt: skip
 
 
+def test_json_records_write_a_missing_statistic_as_null_and_refuse_infinity(tmp_path):
+    """The standard error of one set is NaN in arrays and null in JSON (depth.json of
+    ``--sets 1`` was a ValueError traceback); an infinity is no statistic and is refused."""
+    from jaxattn.files.outputs import read_json, write_json
+
+    path = write_json(tmp_path / "r.json", {"se": float("nan"), "rows": [1.5, np.float64("nan")]})
+    assert read_json(path) == {"se": None, "rows": [1.5, None]}
+    with pytest.raises(ValueError, match="Out of range float"):
+        write_json(tmp_path / "inf.json", {"x": float("inf")})
+    assert not (tmp_path / "inf.json").exists() and list(tmp_path.iterdir()) == [path]
+
+
 def test_background_writes_keep_order_wait_and_raise():
     """Checkpoint writes on their thread: done in the order given, all on disk after wait()
     and after the block (also one that raised), a failed write raised by the next submit."""

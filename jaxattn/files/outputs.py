@@ -28,18 +28,20 @@ def write_json(path: Path, data, indent: int | None = 1) -> Path:
     """Write JSON atomically: a temporary file in the same folder, then rename.
 
     The file gets the permissions of any other new file (``0o666`` less the umask, as the
-    figures get), not ``tempfile``'s private ``0o600``. ``indent=None`` writes it compact, with
+    figures get), not ``tempfile``'s private ``0o600``. A float NaN is written as null (an
+    infinity is refused, ValueError). ``indent=None`` writes it compact, with
     Python's C encoder, about twice as fast for files of long arrays (``metrics.json``). A write
     that fails (a full disk) removes the temporary file and raises an :class:`OSError` naming
     ``path``.
     """
     path = Path(path)
+    text = json.dumps(_nan_as_null(data), indent=indent, allow_nan=False)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "w") as f:
-            f.write(json.dumps(data, indent=indent, allow_nan=False))
+            f.write(text)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -52,6 +54,18 @@ def write_json(path: Path, data, indent: int | None = 1) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def _nan_as_null(x):
+    """``x`` with every float NaN as None: a statistic that has no value (the standard error of
+    one set) is NaN in arrays and null in JSON. An infinity stays, and is refused."""
+    if isinstance(x, float):
+        return None if x != x else x
+    if isinstance(x, dict):
+        return {k: _nan_as_null(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_nan_as_null(v) for v in x]
+    return x
 
 
 def read_json(path: Path):
