@@ -305,6 +305,7 @@ EXPERIMENT = Experiment(
     examples=(
         "jaxattn reproduce guiding --sets 4 --episodes 10 --out results/guiding_quick",
         "jaxattn reproduce guiding --set estimator.hours=1 --out results/guiding_1h",
+        "jaxattn reproduce guiding --sets 1000 --out results/guiding_1000",
         "jaxattn reproduce guiding --resume results/guiding",
     ),
 )
