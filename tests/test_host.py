@@ -95,3 +95,29 @@ def test_the_capture_golden_checksum_does_not_depend_on_the_instruction_set():
     run = subprocess.run([sys.executable, "-c", GOLDEN_RUN], env=env, capture_output=True,
                          text=True, check=True)  # fmt: skip
     assert run.stdout.strip() == GOLDEN
+
+
+OPENBLAS = """
+import os
+import jaxattn
+import scipy.linalg
+from jaxattn.files.outputs import versions
+from jaxattn.trainer.host import openblas_core
+print(os.environ.get("OPENBLAS_CORETYPE"), openblas_core(), versions()["openblas"])
+"""
+
+
+def test_the_blas_kernels_are_pinned_and_recorded_and_a_users_own_win():
+    """scipy's OpenBLAS, which jaxlib's CPU LAPACK calls (MJX's Cholesky), picks its kernels
+    for the host when it loads: import jaxattn pins them to AVX2's on an x86-64 CPU with AVX2
+    and FMA, a run records what the loaded library uses, and a user's OPENBLAS_CORETYPE wins."""
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_CORETYPE"}
+    out = subprocess.run([sys.executable, "-c", OPENBLAS], env=env, capture_output=True,
+                         text=True, timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    if host.is_x86_64() and {"avx2", "fma"} <= host._cpu_flags():
+        assert out.stdout.split() == ["Haswell"] * 3
+    own = subprocess.run([sys.executable, "-c", OPENBLAS], capture_output=True, text=True,
+                         env={**env, "OPENBLAS_CORETYPE": "Sandybridge"}, timeout=120)  # fmt: skip
+    assert own.returncode == 0, own.stderr
+    assert own.stdout.split() == ["Sandybridge"] * 3

@@ -126,11 +126,12 @@ NUMBERS_DEPEND_ON = ("jax", "jaxlib", "numpy", "ml_dtypes", "scipy", "mujoco", "
 
 def versions() -> dict:
     """Where a run's numbers come from: Python, every package of :data:`NUMBERS_DEPEND_ON`
-    (None where one is not installed), jaxattn and the instruction set XLA compiled for."""
+    (None where one is not installed), jaxattn, the instruction set XLA compiled for and the
+    kernels of the OpenBLAS jaxlib's CPU linear algebra calls."""
     from importlib import metadata
 
     import jaxattn
-    from jaxattn.trainer.host import cpu_isa
+    from jaxattn.trainer.host import cpu_isa, openblas_core
 
     def version(name):
         try:
@@ -143,6 +144,7 @@ def versions() -> dict:
         **{name: version(name) for name in NUMBERS_DEPEND_ON},
         "jaxattn": jaxattn.__version__,
         "cpu_isa": cpu_isa(),  # the instruction set XLA compiled CPU code for
+        "openblas": openblas_core(),  # the kernels of scipy's OpenBLAS (jaxlib's CPU LAPACK)
     }
 
 

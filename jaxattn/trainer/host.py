@@ -9,6 +9,11 @@
   only if JAX's backend had not started before (docs/design.md, "The same numbers on every
   CPU"): XLA reads its flags once, when the backend starts. :func:`cpu_isa` says what this
   process's code is compiled for, and a cap that came too late says so (with a warning).
+* **One set of BLAS kernels.** jaxlib's CPU linear algebra (the Cholesky factorisation of
+  MJX's solver at every arena step) calls the OpenBLAS that scipy bundles, which picks its
+  kernels for the host CPU when it loads, outside XLA's cap: :func:`pin_openblas_core` sets
+  ``OPENBLAS_CORETYPE`` to :data:`OPENBLAS_CORE` (AVX2 and FMA kernels) on an x86-64 CPU that
+  has them, unless it is set already; :func:`openblas_core` says what the loaded library uses.
 * **Every core a device** and XLA CPU's concurrency-optimised scheduler off
   (:func:`configure`, what the command line does).
 """
@@ -26,6 +31,51 @@ ISA_FLAG = "xla_cpu_max_isa"
 DEVICES_FLAG = "xla_force_host_platform_device_count"
 SCHEDULER_FLAG = "xla_cpu_enable_concurrency_optimized_scheduler"
 TOO_LATE = f"{CPU_ISA} cap not applied: JAX started before jaxattn"
+
+OPENBLAS_CORE = "Haswell"  # OpenBLAS's AVX2 + FMA kernels (its OPENBLAS_CORETYPE name)
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def pin_openblas_core() -> None:
+    """Set ``OPENBLAS_CORETYPE`` to :data:`OPENBLAS_CORE` on an x86-64 CPU with AVX2 and FMA,
+    unless it names a core type already (a user's own wins). It takes effect only if no
+    OpenBLAS has loaded yet (scipy, numpy and jaxlib load theirs on first use)."""
+    if is_x86_64() and "OPENBLAS_CORETYPE" not in os.environ and {"avx2", "fma"} <= _cpu_flags():
+        os.environ["OPENBLAS_CORETYPE"] = OPENBLAS_CORE
+
+
+def openblas_core() -> str | None:
+    """The kernels scipy's loaded OpenBLAS (the one jaxlib's CPU LAPACK calls) uses, as
+    OpenBLAS names them (``"Haswell"``), or None where none is loaded or it cannot be asked."""
+    import ctypes
+
+    try:
+        with open("/proc/self/maps") as f:
+            paths = {line.split()[-1] for line in f if "openblas" in line.lower()}
+    except OSError:
+        return None
+    for path in sorted(p for p in paths if p.endswith(".so") and "scipy.libs" in p):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in ("scipy_openblas_get_corename", "openblas_get_corename"):
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn.restype = ctypes.c_char_p
+                return fn().decode()
+    return None
+
 
 # XLA_FLAGS as they were when JAX's backend started, where it started before pin_cpu_isa ran
 # (a process that computed with jax before importing jaxattn); None: the backend started later.
