@@ -59,8 +59,13 @@ lock: $(STAMP)
 	@$(BIN)/python tests/test_lock.py $(VENV)/lock.before $(LOCK)
 	$(BIN)/python -m pytest -q -p no:xdist $(PINNING_TESTS)
 
+# The OpenBLAS kernels the documented numbers were made with (jaxattn.trainer.host pins them
+# where the environment names none; these commands pin them also where it names others), on an
+# x86-64 CPU with AVX2 and FMA.
+BLAS := $(if $(shell grep -qw avx2 /proc/cpuinfo 2>/dev/null && grep -qw fma /proc/cpuinfo && echo y),OPENBLAS_CORETYPE=Haswell)
+
 reproduce: $(STAMP)
-	$(BIN)/jaxattn reproduce all --out results
+	$(BLAS) $(BIN)/jaxattn reproduce all --out results
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -74,7 +79,7 @@ lint: $(STAMP)
 # The files go out in tests/conftest.py's order (longest first), not xdist's (most tests first).
 TEST_WORKERS ?= auto
 test: lint
-	@$(BIN)/python -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder); \
+	@$(BLAS) $(BIN)/python -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder); \
 	rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; fi; exit $$rc
 
 # The quick tier: the tests a change to the library most often breaks (the learners, the
@@ -115,7 +120,7 @@ notebook: $(NOTEBOOK_STAMP)
 # are the repository's wherever the kernel starts), the explorer shows its first maps, and the
 # notebook file is left as it is. A cell that runs longer than 10 minutes fails it.
 notebook-run: $(STAMP)
-	JUPYTER_PATH=$(CURDIR)/$(VENV)/share/jupyter JAXATTN_NOTEBOOK_WIDGETS=0 \
+	$(BLAS) JUPYTER_PATH=$(CURDIR)/$(VENV)/share/jupyter JAXATTN_NOTEBOOK_WIDGETS=0 \
 	    $(BIN)/jupyter execute --timeout=600 notebooks/explore_qtables.ipynb
 
 # tests/test_site.py opens every page of the site in headless Chromium, Debian's package (as
