@@ -55,16 +55,18 @@ def pin_openblas_core() -> None:
 
 
 def openblas_core() -> str | None:
-    """The kernels scipy's loaded OpenBLAS (the one jaxlib's CPU LAPACK calls) uses, as
-    OpenBLAS names them (``"Haswell"``), or None where none is loaded or it cannot be asked."""
+    """The kernels of scipy's bundled OpenBLAS (the one jaxlib's CPU LAPACK calls), as OpenBLAS
+    names them (``"Haswell"``), whether or not it is loaded yet (it is loaded here if not: it
+    chooses them when it loads); None where there is none or it cannot be asked."""
     import ctypes
+    import glob
+    import importlib.util
 
-    try:
-        with open("/proc/self/maps") as f:
-            paths = {line.split()[-1] for line in f if "openblas" in line.lower()}
-    except OSError:
+    spec = importlib.util.find_spec("scipy")
+    if spec is None or not spec.submodule_search_locations:
         return None
-    for path in sorted(p for p in paths if p.endswith(".so") and "scipy.libs" in p):
+    site = os.path.dirname(list(spec.submodule_search_locations)[0])
+    for path in sorted(glob.glob(os.path.join(site, "scipy.libs", "libscipy_openblas*.so"))):
         try:
             lib = ctypes.CDLL(path)
         except OSError:
