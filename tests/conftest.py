@@ -38,7 +38,8 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["JAXATTN_TEST_CACH
 # module last; the site's browser test last, when the site it opens is built. The rest keep
 # their order. No test depends on the order.
 LONGEST_FIRST = (
-    "test_guiding_study.py", "test_guiding_env.py", "test_guiding_brax.py", "test_kernel.py",
+    "test_guiding_study.py", "test_run_folder.py", "test_guiding_env.py", "test_guiding_brax.py",
+    "test_kernel.py",
     "test_notebook.py", "test_reliability.py", "test_tuning.py", "test_bench.py",
     "test_distributed.py", "test_docs.py", "test_evaluate.py", "test_front_door.py",
     "test_train.py", "test_depth.py", "test_grid.py",

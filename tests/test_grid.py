@@ -225,7 +225,7 @@ def test_no_snapshots_and_what_a_run_writes(tmp_path, capsys):
     tables = 2 * 3 * sum(c * 3 * 4 for c in (21 * 25, 21 * 25 * 6))  # S x L x cells x A x 4
     assert disk["snapshots"] == 2 * tables
     assert disk["train_state"] == 2 * (tables + 2 * 5 * 8)  # and 60 success bits in 8 bytes
-    written = tmp_path / "two"
-    assert main(R + [str(written), *SMALL, "--set", "checkpoint.trials=20,60"]) == 0
-    on_disk = sum(p.stat().st_size for p in written.rglob("*") if p.is_file())
-    assert on_disk <= disk["total"]
+    none = runs.estimate_disk(b, sets=2, trials=60, snapshots=0)
+    assert none["total"] == disk["total"] - disk["snapshots"]
+    on_disk = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    assert on_disk <= none["total"]

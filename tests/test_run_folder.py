@@ -22,19 +22,23 @@ CLI = [sys.executable, "-m", "jaxattn.app.cli", "reproduce", "capture", "--no-pr
 SMALL = ["--sets", "2", "--trials", "400", "--set", "run.chunk=50", "--set",
          "checkpoint.every=100", "--set", "checkpoint.trials=100,400"]  # fmt: skip
 RESUME = ["reproduce", "capture", "--no-progress", "--resume"]
+# the soak's run: one set x 200 trials, a train state every 40, snapshots at 40 and 200
+SOAK = ["--sets", "1", "--trials", "200", "--set", "run.chunk=20", "--set", "checkpoint.every=40",
+        "--set", "checkpoint.trials=40,200"]  # fmt: skip
+SOAK_SNAPSHOTS = (40, 200)
 
 
 def _run(out: Path, *extra) -> int:
     return main(["reproduce", "capture", "--no-progress", "--out", str(out), *SMALL, *extra])
 
 
-def _numbers(out: Path) -> dict:
+def _numbers(out: Path, snapshots=(100, 400)) -> dict:
     """What a run computed: metrics.json without its timing, summary.json, every snapshot's
     tables (bytes)."""
     metrics = json.loads((out / "metrics.json").read_text())
     metrics.pop("timing")
     snaps = {}
-    for trial in (100, 400):
+    for trial in snapshots:
         loaded = ckpt.load(out / "checkpoints" / f"trial_{trial:09d}")
         snaps[trial] = {
             (name, layer): a.tobytes()
@@ -286,24 +290,23 @@ def test_recovery_uses_the_newest_state_that_verifies(finished, tmp_path, capsys
 
 
 @pytest.mark.timeout(500)
-def test_soak_killed_at_random_moments_then_resumed_equals_uninterrupted(finished, tmp_path):
+def test_soak_killed_at_random_moments_then_resumed_equals_uninterrupted(tmp_path):
     """Runs killed (SIGKILL) at 30 seeded random moments, each resumed after, over their
     checkpoint, snapshot, figure and record writes, end with the numbers of the run that was
     never stopped; a run that finished between kills is checked and started again."""
-    _, numbers, _ = finished
     out = tmp_path / "soak"
-    fresh = CLI + ["--out", str(out), *SMALL]
+    fresh = CLI + ["--out", str(out), *SOAK]
     t0 = time.monotonic()
     subprocess.run(fresh, check=True, capture_output=True)
     whole_s = time.monotonic() - t0
+    numbers = _numbers(out, SOAK_SNAPSHOTS)
     shutil.rmtree(out)
     rng = random.Random(20261225)
-    kills = finishes = 0
-    for _ in range(60):
+    kills = 0
+    for _ in range(80):
         if (out / run_folder.MANIFEST).exists():  # finished between kills: check, then again
-            assert _numbers(out) == numbers and run_folder.damage(out) is None
+            assert _numbers(out, SOAK_SNAPSHOTS) == numbers and run_folder.damage(out) is None
             shutil.rmtree(out)
-            finishes += 1
         cmd = CLI + ["--resume", str(out)] if (out / "config.json").exists() else fresh
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         try:
@@ -319,7 +322,7 @@ def test_soak_killed_at_random_moments_then_resumed_equals_uninterrupted(finishe
     assert kills == 30
     resumed = subprocess.run(CLI + ["--resume", str(out)], capture_output=True, text=True)
     assert resumed.returncode == 0 and "Traceback" not in resumed.stderr, resumed.stderr
-    assert _numbers(out) == numbers
+    assert _numbers(out, SOAK_SNAPSHOTS) == numbers
     assert run_folder.damage(out) is None
 
 
