@@ -198,7 +198,11 @@ def _prepare_output(out, ident, force, resume, total, relies_on) -> SavedState |
                     f"clears only a folder a run made: choose another --out"
                 )
         run_folder.take(out, clear=force)
-        write_identity(out, ident)
+        try:
+            write_identity(out, ident)
+        except BaseException:
+            run_folder.release(out)
+            raise
         return None
     _check_resumable(out)
     run_folder.take(out)
