@@ -6,6 +6,7 @@ Nothing here runs at import; a function writes only the file it is asked to writ
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import platform
@@ -128,10 +129,23 @@ def versions() -> dict:
     """Where a run's numbers come from: Python, every package of :data:`NUMBERS_DEPEND_ON`
     (None where one is not installed), jaxattn, the instruction set XLA compiled for and the
     kernels of the OpenBLAS jaxlib's CPU linear algebra calls."""
+    from jaxattn.trainer.host import cpu_isa
+
+    packages, openblas = _installed()
+    return {
+        **packages,
+        "cpu_isa": cpu_isa(),  # the instruction set XLA compiled CPU code for
+        "openblas": openblas,  # the kernels of scipy's OpenBLAS (jaxlib's CPU LAPACK)
+    }
+
+
+@functools.cache
+def _installed() -> tuple[dict, str | None]:
+    """What :func:`versions` reads of the installation, once a process (it does not change)."""
     from importlib import metadata
 
     import jaxattn
-    from jaxattn.trainer.host import cpu_isa, openblas_core
+    from jaxattn.trainer.host import openblas_core
 
     def version(name):
         try:
@@ -139,13 +153,10 @@ def versions() -> dict:
         except metadata.PackageNotFoundError:
             return None
 
-    return {
-        "python": platform.python_version(),
-        **{name: version(name) for name in NUMBERS_DEPEND_ON},
-        "jaxattn": jaxattn.__version__,
-        "cpu_isa": cpu_isa(),  # the instruction set XLA compiled CPU code for
-        "openblas": openblas_core(),  # the kernels of scipy's OpenBLAS (jaxlib's CPU LAPACK)
-    }
+    packages = {"python": platform.python_version()}
+    packages |= {name: version(name) for name in NUMBERS_DEPEND_ON}
+    packages["jaxattn"] = jaxattn.__version__
+    return packages, openblas_core()
 
 
 def format_value(v) -> str:
