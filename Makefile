@@ -16,7 +16,7 @@ PYTHON ?= python3
 GPU    ?=
 VENV   := .venv
 BIN    := $(VENV)/bin
-EXTRAS := dev$(comma)gymnax$(comma)docs$(if $(GPU),$(comma)$(GPU))
+EXTRAS := dev$(comma)gymnax$(comma)docs$(comma)bench$(if $(GPU),$(comma)$(GPU))
 STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
 .PHONY: venv lock reproduce test test-quick lint docs bench notebook notebook-run browser clean
@@ -26,9 +26,9 @@ STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 # for a user to act on, so it is filtered out; pip's own warnings and errors still show.
 EDITABLE := PYTHONWARNINGS='ignore:Editable installation' $(BIN)/python -m pip install --quiet -e
 
-# The environment is locked: requirements.lock holds every package of the dev, gymnax and docs
-# extras at the version the documented numbers were made with, with the SHA-256 of each of its
-# files; the venv installs exactly those, then the project itself (editable; a GPU extra adds
+# The environment is locked: requirements.lock holds every package of the dev, gymnax, docs and
+# bench extras at the version the documented numbers were made with, with the SHA-256 of each of
+# its files; the venv installs exactly those, then the project itself (editable; a GPU extra adds
 # jax's CUDA plugins on top). `make lock` refreshes the lock (below).
 LOCK := requirements.lock
 
@@ -47,7 +47,7 @@ venv: $(STAMP)
 # then the tests that pin what a run computes (the capture golden checksum, the arena's
 # fingerprint, the lock itself) and the list of what moved. Commit requirements.lock once the
 # numbers the docs state are regenerated with it.
-LOCK_ARGS := --extra dev --extra gymnax --extra docs --generate-hashes --python-version 3.11 \
+LOCK_ARGS := --extra dev --extra gymnax --extra docs --extra bench --generate-hashes --python-version 3.11 \
              --custom-compile-command 'make lock' --no-annotate
 PINNING_TESTS := tests/test_lock.py tests/test_reliability.py::test_golden_checksum \
                  tests/test_guiding_env.py::test_the_arenas_fingerprint_is_pinned

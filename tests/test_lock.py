@@ -55,7 +55,7 @@ def _requirement_names(specs) -> set[str]:
 def test_the_lock_covers_every_dependency_the_project_declares():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     declared = _requirement_names(project["dependencies"])
-    for extra in ("dev", "gymnax", "docs"):  # the extras `make venv` installs
+    for extra in ("dev", "gymnax", "docs", "bench"):  # the extras `make venv` installs
         declared |= _requirement_names(project["optional-dependencies"][extra])
     assert declared - set(read_lock()) == set()
 
