@@ -53,8 +53,8 @@ from jaxattn.core.analysis import (
     per_set_final,
 )
 from jaxattn.files import run_folder
-from jaxattn.files.outputs import read_json, timing_record, versions, write_json
-from jaxattn.files.resume import output_folder, seal_output
+from jaxattn.files.outputs import read_json, timing_record, versions
+from jaxattn.files.resume import output_folder, write_record
 from jaxattn.trainer import distributed
 
 # The grid (chosen): six sigma^2 from 0.01 to 0.3, roughly evenly spaced in log sigma^2 and
@@ -220,12 +220,7 @@ def run(
             "versions": versions(),
         }
 
-        def write():  # process 0 alone; the others wait for it, and fail if it fails
-            write_json(out / "depth.json", record)
-            depth_diagram(record, out / "depth.png")
-            seal_output(out)
-
-        distributed.on_primary(write)
+        write_record(out, "depth.json", record, lambda r: depth_diagram(r, out / "depth.png"))
     return record
 
 

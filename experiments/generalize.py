@@ -24,8 +24,8 @@ from tqdm import tqdm
 from jaxattn.app import config as C
 from jaxattn.app.experiment import EPISODES, SETS, Experiment
 from jaxattn.core.analysis import final_window, mean_se, moving_average
-from jaxattn.files.outputs import versions, write_json
-from jaxattn.files.resume import output_folder, seal_output
+from jaxattn.files.outputs import versions
+from jaxattn.files.resume import output_folder, write_record
 
 LEARNERS = ("sarsa1", "sarsa2", "proposed")
 LAYER_NAMES = ("positions", "positions, velocities")
@@ -158,17 +158,10 @@ def run(
             }
         timing["total_s"] = time.perf_counter() - t_all
         record["timing"] = timing
-        record["versions"] = dict(versions(), gymnax=_gymnax_version())
-        write_json(out / "generalize.json", record)
-        generalize_curves(record, out / "generalize.png")
-        seal_output(out)
+        record["versions"] = versions()  # (gymnax's among them)
+        write_record(out, "generalize.json", record,
+                     lambda r: generalize_curves(r, out / "generalize.png"))  # fmt: skip
     return record
-
-
-def _gymnax_version() -> str:
-    from importlib.metadata import version
-
-    return version("gymnax")
 
 
 def summary_lines(record: dict) -> list[str]:

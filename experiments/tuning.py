@@ -47,9 +47,8 @@ from jaxattn.app.experiment import Experiment
 from jaxattn.core import defaults as D
 from jaxattn.core.analysis import final_window, mean_se, paired_difference, per_set_final
 from jaxattn.files import run_folder
-from jaxattn.files.outputs import read_json, versions, write_json
-from jaxattn.files.resume import output_folder, seal_output
-from jaxattn.trainer import distributed
+from jaxattn.files.outputs import read_json, versions
+from jaxattn.files.resume import output_folder, write_record
 from jaxattn.trainer.options import FAST_CPU_COMPILE, CompileOptions
 
 # The trainer, its evaluation and the learners import JAX: imported where used, so that the
@@ -518,12 +517,7 @@ def run(cfg: C.CaptureExperiment, out: Path, progress: bool = True, force: bool 
             "versions": versions(),
         }
 
-        def write():  # process 0 alone; the others wait for it, and fail if it fails
-            write_json(out / "tuning.json", record)
-            figure(record, out / "tuning.png")
-            seal_output(out)
-
-        distributed.on_primary(write)
+        write_record(out, "tuning.json", record, lambda r: figure(r, out / "tuning.png"))
     return record
 
 

@@ -156,6 +156,8 @@ def save(path, arrays: dict, meta: dict, keep: Path | None = None) -> Path:
     """
     import orbax.checkpoint as ocp
 
+    from jaxattn.files.run_folder import remove
+
     path = Path(path).absolute()
     flat = _flatten(arrays)
     meta = dict(meta, format=FORMAT, digests={k: _digest(v) for k, v in flat.items()})
@@ -182,13 +184,13 @@ def save(path, arrays: dict, meta: dict, keep: Path | None = None) -> Path:
         raise cause from None
     if path.is_dir():
         old = Path(keep).absolute() if keep is not None else path.with_name(path.name + ".old")
-        _remove(old)
+        remove(old)
         path.rename(old)
         tmp.rename(path)
         if keep is None:
-            _remove(old)
+            remove(old)
     else:
-        _remove(path)  # not a checkpoint (a file in its place): nothing to keep
+        remove(path)  # not a checkpoint (a file in its place): nothing to keep
         tmp.rename(path)
     return path
 
@@ -230,16 +232,6 @@ def _check_file_list(path: Path) -> None:
             raise CheckpointError(f"{path}: incomplete checkpoint ({name} is missing)") from None
         if not same:
             raise CheckpointError(f"{path}: {name} is damaged (digest mismatch)")
-
-
-def _remove(path: Path) -> None:
-    """Remove the folder or file ``path`` if there is one."""
-    import shutil
-
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    elif path.exists() or path.is_symlink():
-        path.unlink()
 
 
 @dataclass

@@ -165,6 +165,20 @@ def output_folder(out: Path, ident: dict, *, force: bool = False, resume: bool =
         release_output(out)
 
 
+def write_record(out: Path, name: str, record: dict, draw: Callable[[dict], object]) -> None:
+    """The last files of a run that writes one record: ``out/name`` (JSON), what ``draw(record)``
+    draws, then the manifest; by process 0 alone (the others wait for it, and fail if it
+    fails)."""
+    from jaxattn.trainer import distributed
+
+    def write():
+        write_json(Path(out) / name, record)
+        draw(record)
+        seal_output(out)
+
+    distributed.on_primary(write)
+
+
 def release_output(out: Path) -> None:
     """Drop this process's hold of the folder ``out`` (:func:`prepare_output`)."""
     run_folder.release(out)
