@@ -342,3 +342,24 @@ def test_sigterm_is_one_line_and_resumable(finished, tmp_path):
     assert not (out / "manifest.json").exists()
     assert main([*RESUME, str(out)]) == 0
     assert _numbers(out) == numbers
+
+
+def test_a_sigterm_python_had_to_drop_is_sent_again(monkeypatch):
+    """SIGTERM's exception raised inside a gc callback (jax's) is dropped by Python: the
+    command's unraisable hook sends the signal again, so that it stops the run at its next
+    step; other dropped exceptions go to the hook before it."""
+    from types import SimpleNamespace
+
+    from jaxattn.app import cli
+
+    got, passed = [], []
+    before = signal.signal(signal.SIGTERM, lambda *a: got.append("TERM"))
+    try:
+        hook = cli._interrupts_not_lost(passed.append)
+        hook(SimpleNamespace(exc_value=cli.Terminated()))
+        time.sleep(0.05)
+        other = SimpleNamespace(exc_value=ValueError("x"))
+        hook(other)
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    assert got == ["TERM"] and passed == [other]

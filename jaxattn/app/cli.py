@@ -580,9 +580,11 @@ def _run(argv: list[str], worker=None) -> int:
     _notes_as_lines()
     main_thread = threading.current_thread() is threading.main_thread()
     before = signal.signal(signal.SIGTERM, _terminated) if main_thread else None
+    hook, sys.unraisablehook = sys.unraisablehook, _interrupts_not_lost(sys.unraisablehook)
     try:
         return _run_command(argv, worker, usage)
     finally:
+        sys.unraisablehook = hook
         if main_thread:
             signal.signal(signal.SIGTERM, before)
 
@@ -648,6 +650,21 @@ class Terminated(KeyboardInterrupt):
 
 def _terminated(signum, frame):
     raise Terminated()
+
+
+def _interrupts_not_lost(hook=sys.unraisablehook):
+    """``sys.unraisablehook`` that sends SIGTERM or SIGINT again when its exception was raised
+    where Python can only drop it (in a gc callback, such as jax's): the signal then stops the
+    command at its next step instead of being lost."""
+
+    def unraisable(info):
+        if isinstance(info.exc_value, KeyboardInterrupt):
+            again = signal.SIGTERM if isinstance(info.exc_value, Terminated) else signal.SIGINT
+            os.kill(os.getpid(), again)
+            return
+        hook(info)
+
+    return unraisable
 
 
 def _resume_hint(args) -> str:
